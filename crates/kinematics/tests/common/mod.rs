@@ -1,0 +1,36 @@
+//! Helpers shared by the kinematics integration tests.
+#![allow(dead_code)]
+
+use mneme_kinematics::{Clip, LoadOptions, Model};
+use std::path::PathBuf;
+
+pub fn fixtures() -> PathBuf {
+    PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../../fixtures")
+}
+
+pub fn humanoid() -> Model {
+    Model::from_urdf_file(fixtures().join("humanoid.urdf"), LoadOptions::deepmimic_humanoid())
+        .expect("bundled humanoid loads")
+}
+
+pub const CLIPS: [&str; 15] = [
+    "backflip",
+    "cartwheel",
+    "crawl",
+    "dance_a",
+    "dance_b",
+    "getup_facedown",
+    "getup_faceup",
+    "jump",
+    "kick",
+    "punch",
+    "roll",
+    "run",
+    "spin",
+    "spinkick",
+    "walk",
+];
+
+pub fn clip(model: &Model, name: &str) -> Clip {
+    Clip::load_deepmimic(model, fixtures().join(format!("motions/humanoid3d_{name}.txt"))).expect("clip loads")
+}
