@@ -66,8 +66,34 @@ impl Model {
             });
         }
         out[0] = pose.root;
-        for (i, j) in self.joints.iter().enumerate() {
-            out[j.child_link] = out[j.parent_link] * j.origin * self.joint_motion(i, &pose.values);
+        for j in &self.joints {
+            let parent = &out[j.parent_link];
+            // parent * origin, skipping the rotation product for the common rotation-free origin.
+            let mut frame = if j.origin.rotation.into_inner().w == 1.0 {
+                Isometry3::from_parts(
+                    Translation3::from(parent.translation.vector + parent.rotation * j.origin.translation.vector),
+                    parent.rotation,
+                )
+            } else {
+                parent * j.origin
+            };
+            let o = j.value_offset;
+            match j.kind {
+                JointKind::Fixed => {}
+                JointKind::Revolute { axis, .. } | JointKind::Continuous { axis } => {
+                    frame.rotation *= UnitQuaternion::from_axis_angle(&axis, pose.values[o]);
+                }
+                JointKind::Spherical => frame.rotation *= quat_at(&pose.values, o),
+                JointKind::Prismatic { axis, .. } => {
+                    frame.translation.vector += frame.rotation * (axis.into_inner() * pose.values[o]);
+                }
+                JointKind::Floating => {
+                    let t = Vector3::new(pose.values[o], pose.values[o + 1], pose.values[o + 2]);
+                    frame.translation.vector += frame.rotation * t;
+                    frame.rotation *= quat_at(&pose.values, o + 3);
+                }
+            }
+            out[j.child_link] = frame;
         }
         Ok(())
     }

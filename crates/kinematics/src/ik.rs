@@ -187,40 +187,54 @@ impl IkSolver {
             model.velocity_axes(&self.link_poses, &mut self.axes);
             self.jtj.fill(0.0);
             self.jte.fill(0.0);
-            for (i, marker) in self.markers.markers.iter().enumerate() {
-                if !is_valid(i) {
-                    continue;
-                }
-                let p = self.predicted[i];
-                let e = targets[i] - p;
-                let dofs = &self.link_dofs[marker.link];
-                for &d in dofs {
-                    self.column[d] = self.axes.column(d, &p);
-                }
-                for (a, &da) in dofs.iter().enumerate() {
-                    let ca = self.column[da];
-                    self.jte[da] += ca.dot(&e);
-                    for &db in &dofs[..=a] {
-                        self.jtj[(da, db)] += ca.dot(&self.column[db]);
+            {
+                // Column-major n x n: entry (row a, column b) at b * n + a; only a >= b is filled.
+                let jtj = self.jtj.as_mut_slice();
+                let jte = self.jte.as_mut_slice();
+                for (i, marker) in self.markers.markers.iter().enumerate() {
+                    if !is_valid(i) {
+                        continue;
+                    }
+                    let p = self.predicted[i];
+                    let e = targets[i] - p;
+                    let dofs = &self.link_dofs[marker.link];
+                    let cols = &mut self.column[..dofs.len()];
+                    for (c, &d) in cols.iter_mut().zip(dofs) {
+                        *c = self.axes.column(d, &p);
+                    }
+                    for (a, &da) in dofs.iter().enumerate() {
+                        let ca = cols[a];
+                        jte[da] += ca.dot(&e);
+                        for (cb, &db) in cols[..=a].iter().zip(&dofs[..=a]) {
+                            jtj[db * n + da] += ca.dot(cb);
+                        }
                     }
                 }
             }
             let first = if self.config.solve_root { 0 } else { ROOT_DOFS };
-            // Damped system over the solved DoFs (lower triangle filled: link_dofs are ascending).
+            // Damped system over the solved DoFs: mirror the lower triangle, damp the diagonal, and
+            // pin the root DoFs (identity rows) when the root is not solved.
             let mut system = std::mem::take(&mut self.system);
-            for a in 0..n {
+            {
+                let src = self.jtj.as_slice();
+                let dst = system.as_mut_slice();
                 for b in 0..n {
-                    system[(a, b)] = if a < first || b < first {
-                        if a == b { 1.0 } else { 0.0 }
-                    } else if b <= a {
-                        self.jtj[(a, b)]
-                    } else {
-                        self.jtj[(b, a)]
-                    };
+                    for a in b..n {
+                        let v = src[b * n + a];
+                        dst[b * n + a] = v;
+                        dst[a * n + b] = v;
+                    }
                 }
-                if a >= first {
-                    let v = system[(a, a)];
-                    system[(a, a)] = v * (1.0 + self.lambda) + 1e-9;
+                for a in 0..first {
+                    for b in 0..n {
+                        dst[b * n + a] = 0.0;
+                        dst[a * n + b] = 0.0;
+                    }
+                    dst[a * n + a] = 1.0;
+                }
+                for a in first..n {
+                    let v = dst[a * n + a];
+                    dst[a * n + a] = v * (1.0 + self.lambda) + 1e-9;
                 }
             }
             self.step.copy_from(&self.jte);

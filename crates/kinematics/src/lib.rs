@@ -11,6 +11,7 @@
 //! loaded with scale 0.25 ([`LoadOptions::deepmimic_humanoid`]); Y is up, X forward, Z to the
 //! character's right (the right hip sits at +Z); quaternions are stored (w, x, y, z).
 
+pub mod bundled;
 pub mod deepmimic;
 pub mod error;
 pub mod features;
@@ -20,6 +21,10 @@ pub mod markers;
 pub mod model;
 pub mod pose;
 
+/// The nalgebra version this crate's public types use.
+pub use nalgebra;
+
+pub use bundled::{BUNDLED_HUMANOID_URDF, bundled_humanoid};
 pub use deepmimic::{Clip, DeepMimicLayout, LoopMode, planar_alignment};
 pub use error::{KinematicsError, Result};
 pub use features::{FeatureDecoder, FeatureExtractor, FeatureSpec, RootFeatures, unwrap_rotation_vector, yaw_about};

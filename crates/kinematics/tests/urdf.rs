@@ -107,3 +107,11 @@ fn bad_scale_is_rejected() {
     );
     assert!(e.is_err());
 }
+
+#[test]
+fn embedded_humanoid_equals_the_fixture() {
+    let embedded = mneme_kinematics::bundled_humanoid().unwrap();
+    let file = common::humanoid();
+    assert_eq!(embedded.links.len(), file.links.len());
+    assert_eq!(format!("{:?}", embedded.joints), format!("{:?}", file.joints));
+}
