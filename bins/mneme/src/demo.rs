@@ -1,0 +1,130 @@
+//! `mneme demo`: the main job on the bundled data.
+//!
+//! Today it runs everything that exists: it loads the bundled humanoid and the 15 DeepMimic clips,
+//! builds a shuffled evaluation stream of all of them (time-warped, repeated, noisy) and writes it
+//! with its ground truth, then tracks the stream's virtual markers with the on-line IK solver and
+//! reports how well the body is recovered. It grows into the full learning demo as the pipeline lands.
+
+use std::path::PathBuf;
+use std::time::Instant;
+
+use anyhow::{Context, Result};
+use clap::Args;
+use mneme_eval::{StreamConfig, build_stream, shuffled_order};
+use mneme_kinematics::nalgebra::{Isometry3, Point3, Vector3};
+use mneme_kinematics::{FeatureSpec, IkConfig, IkSolver, JointKind, MarkerSet, Pose};
+use rand::SeedableRng;
+use rand_chacha::ChaCha8Rng;
+use rand_distr::{Distribution, Normal};
+
+/// Arguments of `mneme demo`.
+#[derive(Args, Debug)]
+pub struct DemoArgs {
+    /// Directory holding `motions/humanoid3d_*.txt`.
+    #[arg(long, default_value = "fixtures")]
+    pub fixtures: PathBuf,
+    /// Directory the outputs are written to.
+    #[arg(long, default_value = "out/demo")]
+    pub out: PathBuf,
+    /// Seed of the stream.
+    #[arg(long, default_value_t = 0)]
+    pub seed: u64,
+}
+
+pub fn run(args: DemoArgs) -> Result<()> {
+    let started = Instant::now();
+    let model = crate::inputs::model(None, 1.0, true)?;
+    let markers = MarkerSet::from_collision_geometry(&model)?;
+    let balls = model.joints.iter().filter(|j| j.kind == JointKind::Spherical).count();
+    let hinges = model.joints.iter().filter(|j| matches!(j.kind, JointKind::Revolute { .. })).count();
+    println!(
+        "model '{}': {} links, {} joints ({balls} spherical, {hinges} revolute), {} DoF + 6 root, {:.1} kg, {} virtual markers",
+        model.name,
+        model.links.len(),
+        model.joints.len(),
+        model.num_dofs,
+        model.total_mass(),
+        markers.len()
+    );
+
+    let mut paths: Vec<PathBuf> = std::fs::read_dir(args.fixtures.join("motions"))
+        .with_context(|| format!("listing {}", args.fixtures.join("motions").display()))?
+        .filter_map(|e| e.ok().map(|e| e.path()))
+        .filter(|p| p.extension().is_some_and(|e| e == "txt"))
+        .collect();
+    paths.sort();
+    let clips = crate::inputs::clips(&model, &paths)?;
+    println!("\n{:<16} {:>7} {:>8} {:>9}  loop", "clip", "frames", "rate Hz", "length s");
+    for c in &clips {
+        println!(
+            "{:<16} {:>7} {:>8.1} {:>9.2}  {:?}",
+            c.label,
+            c.clip.poses.len(),
+            c.clip.mean_rate(),
+            c.clip.duration(),
+            c.clip.loop_mode
+        );
+    }
+
+    let spec = FeatureSpec::heading_invariant(&model);
+    let config =
+        StreamConfig { rate: 60.0, blend: 0.4, min_cycles: 1, max_cycles: 3, warp: 0.2, noise: 0.005, seed: args.seed };
+    let order = shuffled_order(clips.len(), 2, args.seed);
+    let stream = build_stream(&model, &clips, &order, &spec, &config)?;
+    let out = args.out.join("stream.csv");
+    let labels = args.out.join("stream.labels.json");
+    crate::stream::write_stream_files(&out, &labels, &stream, &config)?;
+    println!(
+        "\nstream: {} clips in random order (2 passes, speed ±20 %, 1-3 cycles of looping clips, noise σ=0.005)\n        {} frames x {} channels at 60 Hz = {:.1} s, {} true boundaries\n        written to {} and {}",
+        order.len(),
+        stream.len(),
+        stream.channels.len(),
+        stream.len() as f64 / stream.rate,
+        stream.boundaries.len(),
+        out.display(),
+        labels.display()
+    );
+
+    // Track the stream's markers (5 mm noise) with on-line IK, as the daemon does with a mocap rig.
+    let mut solver = IkSolver::new(&model, markers.clone(), IkConfig::default());
+    let mut links = vec![Isometry3::identity(); model.links.len()];
+    let mut clean = vec![Point3::origin(); markers.len()];
+    let mut noisy = clean.clone();
+    let mut solved = clean.clone();
+    let mut pose = Pose::rest(&model);
+    let mut rng = ChaCha8Rng::seed_from_u64(args.seed ^ 0x1c);
+    let noise = Normal::new(0.0, 0.005)?;
+    let (mut sum_rms, mut worst, mut joint_err, mut n_joint) = (0.0, 0.0f64, 0.0, 0usize);
+    let ik_started = Instant::now();
+    for truth in &stream.poses {
+        model.forward_kinematics(truth, &mut links)?;
+        markers.positions(&links, &mut clean)?;
+        for (n, c) in noisy.iter_mut().zip(&clean) {
+            *n = c + Vector3::from_fn(|_, _| noise.sample(&mut rng));
+        }
+        solver.solve(&model, &noisy, None, &mut pose)?;
+        model.forward_kinematics(&pose, &mut links)?;
+        markers.positions(&links, &mut solved)?;
+        let rms =
+            (solved.iter().zip(&clean).map(|(a, b)| (a - b).norm_squared()).sum::<f64>() / markers.len() as f64).sqrt();
+        sum_rms += rms;
+        worst = worst.max(rms);
+        for (j, joint) in model.joints.iter().enumerate() {
+            if joint.kind == JointKind::Spherical {
+                joint_err += pose.joint_rotation(&model, j).angle_to(&truth.joint_rotation(&model, j));
+                n_joint += 1;
+            }
+        }
+    }
+    let ik_time = ik_started.elapsed().as_secs_f64();
+    println!(
+        "\non-line IK over the stream's {} markers (+5 mm noise): marker RMS {:.2} mm mean, {:.2} mm worst frame; ball-joint error {:.2}° mean; {:.1} µs per frame",
+        markers.len(),
+        1e3 * sum_rms / stream.len() as f64,
+        1e3 * worst,
+        (joint_err / n_joint as f64).to_degrees(),
+        1e6 * ik_time / stream.len() as f64
+    );
+    println!("\ndone in {:.2} s", started.elapsed().as_secs_f64());
+    Ok(())
+}

@@ -1,0 +1,48 @@
+//! `mneme`: the command-line tool over mneme's libraries.
+//!
+//! Subcommands build evaluation streams from real clips (`stream`) and run the main job on the
+//! bundled data (`demo`). The binary owns argument parsing, logging and exit codes; all the work is
+//! done by the library crates.
+
+mod demo;
+mod inputs;
+mod stream;
+
+use clap::{Parser, Subcommand};
+
+/// Learns motion primitives from a person's movement, on-line and without labels.
+#[derive(Parser, Debug)]
+#[command(name = "mneme", version, about, long_about = None)]
+struct Cli {
+    /// Log level filter (error, warn, info, debug, trace), or a tracing env-filter directive.
+    #[arg(long, global = true, default_value = "warn", env = "MNEME_LOG")]
+    log: String,
+    #[command(subcommand)]
+    command: Command,
+}
+
+#[derive(Subcommand, Debug)]
+enum Command {
+    /// Build an evaluation stream from clips, with exact ground truth, as CSV or NPY plus labels.
+    Stream(stream::StreamArgs),
+    /// Run the main job on the bundled data and print what it found.
+    Demo(demo::DemoArgs),
+}
+
+fn main() -> std::process::ExitCode {
+    let cli = Cli::parse();
+    let filter =
+        tracing_subscriber::EnvFilter::try_new(&cli.log).unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("warn"));
+    tracing_subscriber::fmt().with_env_filter(filter).with_writer(std::io::stderr).init();
+    let result = match cli.command {
+        Command::Stream(args) => stream::run(args),
+        Command::Demo(args) => demo::run(args),
+    };
+    match result {
+        Ok(()) => std::process::ExitCode::SUCCESS,
+        Err(e) => {
+            eprintln!("mneme: error: {e:#}");
+            std::process::ExitCode::FAILURE
+        }
+    }
+}
