@@ -1,0 +1,44 @@
+# mneme: the two commands of a fresh machine are `make demo` (main job on the bundled data) and
+# `make test` (every Rust and Python test). Python tools live in .venv, built from pinned files.
+
+PYTHON ?= python3
+VENV := .venv
+VPY := $(VENV)/bin/python
+CARGO ?= cargo
+
+.PHONY: demo test rust-test py-test lint bench peers fixtures clean-venv
+
+demo:
+	$(CARGO) run --release --quiet -p mneme-cli -- demo
+
+test: rust-test py-test
+
+rust-test:
+	$(CARGO) test --workspace
+
+$(VENV)/.installed: requirements-test.txt
+	$(PYTHON) -m venv $(VENV)
+	$(VPY) -m pip install --quiet --disable-pip-version-check -r requirements-test.txt
+	touch $@
+
+py-test: $(VENV)/.installed
+	$(CARGO) build --release --quiet -p mneme-cli
+	MNEME_BIN=$(CURDIR)/target/release/mneme $(VPY) -m pytest -q tests/python
+
+lint:
+	$(CARGO) fmt --all --check
+	$(CARGO) clippy --workspace --all-targets -- -D warnings
+
+bench:
+	$(CARGO) bench --workspace
+
+# Peer implementations (pybullet, pinocchio) for reference fixtures and peer benchmarks.
+.venv-peers/.installed: requirements-peers.txt
+	$(PYTHON) -m venv .venv-peers
+	.venv-peers/bin/python -m pip install --quiet --disable-pip-version-check -r requirements-peers.txt
+	touch $@
+
+peers: .venv-peers/.installed
+
+fixtures:
+	$(PYTHON) scripts/extract_fixtures.py
