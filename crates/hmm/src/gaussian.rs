@@ -1,0 +1,1133 @@
+//! HMMs with one Gaussian per state, diagonal or full covariance.
+//!
+//! Emission log-densities are computed for a whole sequence at once as one matrix product (faer,
+//! SIMD-dispatched at run time): with `x̃ = x − c` for a centre `c` (the data mean during training,
+//! the mean of the state means otherwise, which keeps the expansion free of cancellation),
+//! `log N(x; μ, σ²) = κ − ½ Σ_d x̃_d²/σ_d² + Σ_d x̃_d μ̃_d/σ_d²`, i.e. `[x̃², x̃] · W + κ`. The M-step
+//! statistics are the transposed product `Γᵀ [x̃², x̃]`.
+//!
+//! The M-step is hmmlearn's MAP update (means prior and weight, covariance prior and weight, the
+//! same formulas, including the `max(·, 1e-5)` guard on diagonal denominators), so that a model
+//! trained here from the same start matches hmmlearn's `GaussianHMM` to rounding; a variance floor is
+//! applied after it. Departures from hmmlearn, made so that degenerate data never produces NaN:
+//! a state that receives no posterior mass keeps its previous parameters, and a transition row that
+//! receives none keeps its previous row (hmmlearn would divide 0 by 0).
+
+use faer::linalg::matmul::matmul;
+use faer::{Accum, Mat, MatMut, MatRef, Par, Side};
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+use rand_distr::{Distribution, StandardNormal};
+use serde::{Deserialize, Serialize};
+
+use crate::core::{Chain, Lattice, argmax, forward_backward, forward_log_likelihood, forward_step, predict, viterbi};
+use crate::data::Sequences;
+use crate::error::{HmmError, Result};
+use crate::kmeans::kmeans;
+use crate::markov::{Topology, check_stochastic, update_row};
+use crate::train::{FitReport, InitStrategy, TrainConfig, e_step};
+
+const LN_2PI: f64 = 1.837_877_066_409_345_3;
+/// Version of the serialised form written by this build.
+pub const FORMAT_VERSION: u32 = 1;
+
+/// Covariance structure of each state's Gaussian.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+pub enum Covariance {
+    /// Independent channels: one variance per channel and state.
+    Diagonal,
+    /// A full D x D covariance per state.
+    Full,
+}
+
+/// Priors and floors of the Gaussian M-step (hmmlearn's names and defaults for the priors).
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct GaussianPrior {
+    /// Prior mean (hmmlearn `means_prior`), broadcast to every channel.
+    pub means_prior: f64,
+    /// Weight of the prior mean (hmmlearn `means_weight`); 0 = none.
+    pub means_weight: f64,
+    /// Covariance prior added to every covariance entry (hmmlearn `covars_prior`).
+    pub covars_prior: f64,
+    /// Covariance prior weight (hmmlearn `covars_weight`).
+    pub covars_weight: f64,
+    /// Absolute variance floor applied after each M-step.
+    pub min_variance: f64,
+    /// Variance floor as a fraction of each channel's variance over the training data.
+    pub relative_variance_floor: f64,
+}
+
+impl Default for GaussianPrior {
+    fn default() -> Self {
+        Self {
+            means_prior: 0.0,
+            means_weight: 0.0,
+            covars_prior: 1e-2,
+            covars_weight: 1.0,
+            min_variance: 1e-9,
+            relative_variance_floor: 1e-3,
+        }
+    }
+}
+
+impl GaussianPrior {
+    /// Exactly hmmlearn's M-step (its default priors, no extra variance floor).
+    pub fn hmmlearn() -> Self {
+        Self { min_variance: 0.0, relative_variance_floor: 0.0, ..Self::default() }
+    }
+}
+
+/// A hidden Markov model with Gaussian emissions.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(try_from = "GaussianHmmRepr", into = "GaussianHmmRepr")]
+pub struct GaussianHmm {
+    n_states: usize,
+    dim: usize,
+    covariance: Covariance,
+    topology: Topology,
+    startprob: Vec<f64>,
+    transmat: Vec<f64>,
+    means: Vec<f64>,
+    covars: Vec<f64>,
+}
+
+/// The serialised form, with a format version.
+#[derive(Debug, Clone, Serialize, Deserialize)]
+struct GaussianHmmRepr {
+    version: u32,
+    n_states: usize,
+    dim: usize,
+    covariance: Covariance,
+    topology: Topology,
+    startprob: Vec<f64>,
+    transmat: Vec<f64>,
+    means: Vec<f64>,
+    covars: Vec<f64>,
+}
+
+impl From<GaussianHmm> for GaussianHmmRepr {
+    fn from(m: GaussianHmm) -> Self {
+        Self {
+            version: FORMAT_VERSION,
+            n_states: m.n_states,
+            dim: m.dim,
+            covariance: m.covariance,
+            topology: m.topology,
+            startprob: m.startprob,
+            transmat: m.transmat,
+            means: m.means,
+            covars: m.covars,
+        }
+    }
+}
+
+impl TryFrom<GaussianHmmRepr> for GaussianHmm {
+    type Error = HmmError;
+
+    fn try_from(r: GaussianHmmRepr) -> Result<Self> {
+        if r.version != FORMAT_VERSION {
+            return Err(HmmError::UnsupportedVersion { found: r.version, supported: FORMAT_VERSION });
+        }
+        let mut m = GaussianHmm::new(r.n_states, r.dim, r.covariance, r.topology)?;
+        m.set_startprob(&r.startprob)?;
+        m.set_transmat(&r.transmat)?;
+        m.set_means(&r.means)?;
+        m.set_covars(&r.covars)?;
+        Ok(m)
+    }
+}
+
+impl std::fmt::Display for GaussianHmm {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        write!(
+            f,
+            "GaussianHmm({} states, {} dims, {:?}, {:?})",
+            self.n_states, self.dim, self.covariance, self.topology
+        )
+    }
+}
+
+/// Precomputed per-model emission terms.
+enum Terms {
+    Diagonal {
+        /// Row-major 2D x K: rows 0..D are −½/σ², rows D..2D are μ̃/σ².
+        w: Vec<f64>,
+        konst: Vec<f64>,
+    },
+    Full {
+        /// Per state, row-major D x D inverse of the lower Cholesky factor.
+        linv: Vec<Mat<f64>>,
+        konst: Vec<f64>,
+    },
+}
+
+impl GaussianHmm {
+    /// A model with `n_states` states over `dim` channels: chain initialised for the topology
+    /// (expected state duration 10 frames), zero means, unit variances.
+    pub fn new(n_states: usize, dim: usize, covariance: Covariance, topology: Topology) -> Result<Self> {
+        if n_states == 0 || dim == 0 {
+            return Err(HmmError::InvalidConfig("an HMM needs at least one state and one dimension".into()));
+        }
+        let (startprob, transmat) = topology.initial_chain(n_states, 10.0);
+        let covars = match covariance {
+            Covariance::Diagonal => vec![1.0; n_states * dim],
+            Covariance::Full => {
+                let mut c = vec![0.0; n_states * dim * dim];
+                for k in 0..n_states {
+                    for d in 0..dim {
+                        c[k * dim * dim + d * dim + d] = 1.0;
+                    }
+                }
+                c
+            }
+        };
+        Ok(Self { n_states, dim, covariance, topology, startprob, transmat, means: vec![0.0; n_states * dim], covars })
+    }
+
+    /// Number of hidden states.
+    pub fn n_states(&self) -> usize {
+        self.n_states
+    }
+
+    /// Observation dimension.
+    pub fn dim(&self) -> usize {
+        self.dim
+    }
+
+    /// Covariance structure.
+    pub fn covariance(&self) -> Covariance {
+        self.covariance
+    }
+
+    /// Transition topology.
+    pub fn topology(&self) -> Topology {
+        self.topology
+    }
+
+    /// Start probabilities (K).
+    pub fn startprob(&self) -> &[f64] {
+        &self.startprob
+    }
+
+    /// Transition matrix, row-major K x K.
+    pub fn transmat(&self) -> &[f64] {
+        &self.transmat
+    }
+
+    /// State means, row-major K x D.
+    pub fn means(&self) -> &[f64] {
+        &self.means
+    }
+
+    /// Covariances: K x D variances (diagonal) or K x D x D matrices (full), row-major.
+    pub fn covars(&self) -> &[f64] {
+        &self.covars
+    }
+
+    /// Sets the start probabilities (must be stochastic and respect the topology).
+    pub fn set_startprob(&mut self, p: &[f64]) -> Result<()> {
+        if p.len() != self.n_states {
+            return Err(HmmError::Dimension { what: "startprob", expected: self.n_states, got: p.len() });
+        }
+        check_stochastic(p, self.n_states, "startprob")?;
+        self.startprob.copy_from_slice(p);
+        Ok(())
+    }
+
+    /// Sets the transition matrix (row-major K x K, rows stochastic). Zeros it contains stay zero
+    /// through training, whatever the topology says.
+    pub fn set_transmat(&mut self, a: &[f64]) -> Result<()> {
+        let k = self.n_states;
+        if a.len() != k * k {
+            return Err(HmmError::Dimension { what: "transmat", expected: k * k, got: a.len() });
+        }
+        check_stochastic(a, k, "transmat")?;
+        self.transmat.copy_from_slice(a);
+        Ok(())
+    }
+
+    /// Sets the means (row-major K x D, finite).
+    pub fn set_means(&mut self, m: &[f64]) -> Result<()> {
+        if m.len() != self.n_states * self.dim {
+            return Err(HmmError::Dimension { what: "means", expected: self.n_states * self.dim, got: m.len() });
+        }
+        if let Some(i) = m.iter().position(|v| !v.is_finite()) {
+            return Err(HmmError::NonFinite { what: "means", index: i });
+        }
+        self.means.copy_from_slice(m);
+        Ok(())
+    }
+
+    /// Sets the covariances (K x D positive variances, or K symmetric positive-definite D x D).
+    pub fn set_covars(&mut self, c: &[f64]) -> Result<()> {
+        let (k, d) = (self.n_states, self.dim);
+        let expected = match self.covariance {
+            Covariance::Diagonal => k * d,
+            Covariance::Full => k * d * d,
+        };
+        if c.len() != expected {
+            return Err(HmmError::Dimension { what: "covars", expected, got: c.len() });
+        }
+        if let Some(i) = c.iter().position(|v| !v.is_finite()) {
+            return Err(HmmError::NonFinite { what: "covars", index: i });
+        }
+        match self.covariance {
+            Covariance::Diagonal => {
+                if let Some(i) = c.iter().position(|v| *v <= 0.0) {
+                    return Err(HmmError::NotPositiveDefinite { state: i / d });
+                }
+            }
+            Covariance::Full => {
+                for s in 0..k {
+                    let m = &c[s * d * d..(s + 1) * d * d];
+                    for i in 0..d {
+                        for j in 0..i {
+                            if (m[i * d + j] - m[j * d + i]).abs() > 1e-9 * (1.0 + m[i * d + j].abs()) {
+                                return Err(HmmError::NotPositiveDefinite { state: s });
+                            }
+                        }
+                    }
+                    cholesky_lower(m, d).ok_or(HmmError::NotPositiveDefinite { state: s })?;
+                }
+            }
+        }
+        self.covars.copy_from_slice(c);
+        Ok(())
+    }
+
+    fn chain(&self) -> Chain {
+        Chain::new(&self.startprob, &self.transmat)
+    }
+
+    fn check_dim(&self, seqs: &Sequences) -> Result<()> {
+        if seqs.dim() != self.dim {
+            return Err(HmmError::Dimension { what: "observation dimension", expected: self.dim, got: seqs.dim() });
+        }
+        Ok(())
+    }
+
+    /// The centre used for scoring: the mean of the state means.
+    fn model_center(&self) -> Vec<f64> {
+        let mut c = vec![0.0; self.dim];
+        for k in 0..self.n_states {
+            for d in 0..self.dim {
+                c[d] += self.means[k * self.dim + d];
+            }
+        }
+        c.iter_mut().for_each(|v| *v /= self.n_states as f64);
+        c
+    }
+
+    fn terms(&self, center: &[f64]) -> Result<Terms> {
+        let (k, d) = (self.n_states, self.dim);
+        match self.covariance {
+            Covariance::Diagonal => {
+                let mut w = vec![0.0; 2 * d * k];
+                let mut konst = vec![0.0; k];
+                for s in 0..k {
+                    let mut c = -0.5 * d as f64 * LN_2PI;
+                    for j in 0..d {
+                        let var = self.covars[s * d + j];
+                        let mu = self.means[s * d + j] - center[j];
+                        let p = 1.0 / var;
+                        w[j * k + s] = -0.5 * p;
+                        w[(d + j) * k + s] = mu * p;
+                        c -= 0.5 * (var.ln() + mu * mu * p);
+                    }
+                    konst[s] = c;
+                }
+                Ok(Terms::Diagonal { w, konst })
+            }
+            Covariance::Full => {
+                let mut linv = Vec::with_capacity(k);
+                let mut konst = Vec::with_capacity(k);
+                for s in 0..k {
+                    let cov = &self.covars[s * d * d..(s + 1) * d * d];
+                    let l = cholesky_lower(cov, d).ok_or(HmmError::NotPositiveDefinite { state: s })?;
+                    let logdet: f64 = (0..d).map(|i| 2.0 * l[(i, i)].ln()).sum();
+                    let mut inv = Mat::<f64>::identity(d, d);
+                    faer::linalg::triangular_solve::solve_lower_triangular_in_place(l.as_ref(), inv.as_mut(), Par::Seq);
+                    linv.push(inv);
+                    konst.push(-0.5 * (d as f64 * LN_2PI + logdet));
+                }
+                Ok(Terms::Full { linv, konst })
+            }
+        }
+    }
+
+    /// Prepared (centred) data of one sequence for `terms`: `[x̃², x̃]` (diagonal) or `x̃` (full).
+    fn prepare(&self, x: &[f64], center: &[f64]) -> Vec<f64> {
+        let d = self.dim;
+        let t = x.len() / d;
+        match self.covariance {
+            Covariance::Diagonal => {
+                let mut z = vec![0.0; t * 2 * d];
+                for (row, zr) in x.chunks_exact(d).zip(z.chunks_exact_mut(2 * d)) {
+                    for j in 0..d {
+                        let v = row[j] - center[j];
+                        zr[j] = v * v;
+                        zr[d + j] = v;
+                    }
+                }
+                z
+            }
+            Covariance::Full => x.chunks_exact(d).flat_map(|row| row.iter().zip(center).map(|(a, c)| a - c)).collect(),
+        }
+    }
+
+    /// T x K log emission densities of prepared data.
+    fn log_emissions_prepared(&self, z: &[f64], terms: &Terms, center: &[f64], out: &mut Vec<f64>) {
+        let (k, d) = (self.n_states, self.dim);
+        match terms {
+            Terms::Diagonal { w, konst, .. } => {
+                let t = z.len() / (2 * d);
+                out.clear();
+                out.resize(t * k, 0.0);
+                let zr = MatRef::from_row_major_slice(z, t, 2 * d);
+                let wr = MatRef::from_row_major_slice(w, 2 * d, k);
+                let o = MatMut::from_row_major_slice_mut(out, t, k);
+                matmul(o, Accum::Replace, zr, wr, 1.0, Par::Seq);
+                for row in out.chunks_exact_mut(k) {
+                    for (v, c) in row.iter_mut().zip(konst) {
+                        *v += c;
+                    }
+                }
+            }
+            Terms::Full { linv, konst } => {
+                let t = z.len() / d;
+                out.clear();
+                out.resize(t * k, 0.0);
+                let mut diff = vec![0.0; t * d];
+                let mut y = Mat::<f64>::zeros(t, d);
+                for s in 0..k {
+                    let mu = &self.means[s * d..(s + 1) * d];
+                    for (dr, zr) in diff.chunks_exact_mut(d).zip(z.chunks_exact(d)) {
+                        for j in 0..d {
+                            dr[j] = zr[j] - (mu[j] - center[j]);
+                        }
+                    }
+                    let dm = MatRef::from_row_major_slice(&diff, t, d);
+                    matmul(y.as_mut(), Accum::Replace, dm, linv[s].as_ref().transpose(), 1.0, Par::Seq);
+                    for r in 0..t {
+                        let mut q = 0.0;
+                        for j in 0..d {
+                            let v = y[(r, j)];
+                            q += v * v;
+                        }
+                        out[r * k + s] = konst[s] - 0.5 * q;
+                    }
+                }
+            }
+        }
+    }
+
+    /// T x K log emission densities of one raw sequence (row-major T x D).
+    pub fn log_emissions(&self, x: &[f64]) -> Result<Vec<f64>> {
+        if x.len() % self.dim != 0 || x.is_empty() {
+            return Err(HmmError::Dimension { what: "frames (multiple of dim)", expected: self.dim, got: x.len() });
+        }
+        let center = self.model_center();
+        let terms = self.terms(&center)?;
+        let z = self.prepare(x, &center);
+        let mut out = Vec::new();
+        self.log_emissions_prepared(&z, &terms, &center, &mut out);
+        Ok(out)
+    }
+
+    /// Total log-likelihood of the sequences (hmmlearn `score`).
+    pub fn score(&self, seqs: &Sequences) -> Result<f64> {
+        self.check_dim(seqs)?;
+        let chain = self.chain();
+        let center = self.model_center();
+        let terms = self.terms(&center)?;
+        let mut lattice = Lattice::default();
+        let mut logb = Vec::new();
+        let mut total = 0.0;
+        for i in 0..seqs.len() {
+            let z = self.prepare(seqs.get(i), &center);
+            self.log_emissions_prepared(&z, &terms, &center, &mut logb);
+            total += forward_log_likelihood(&chain, &logb, &mut lattice);
+        }
+        Ok(total)
+    }
+
+    /// Log-likelihood per frame: [`GaussianHmm::score`] divided by the number of frames.
+    pub fn score_per_frame(&self, seqs: &Sequences) -> Result<f64> {
+        Ok(self.score(seqs)? / seqs.frames() as f64)
+    }
+
+    /// Log-likelihood and posterior state probabilities (T x K, all sequences stacked), as
+    /// hmmlearn's `score_samples`.
+    pub fn score_samples(&self, seqs: &Sequences) -> Result<(f64, Vec<f64>)> {
+        self.check_dim(seqs)?;
+        let chain = self.chain();
+        let center = self.model_center();
+        let terms = self.terms(&center)?;
+        let mut lattice = Lattice::default();
+        let mut logb = Vec::new();
+        let mut total = 0.0;
+        let mut post = Vec::with_capacity(seqs.frames() * self.n_states);
+        for i in 0..seqs.len() {
+            let z = self.prepare(seqs.get(i), &center);
+            self.log_emissions_prepared(&z, &terms, &center, &mut logb);
+            let mut gamma = vec![0.0; logb.len()];
+            total += forward_backward(&chain, &logb, &mut lattice, &mut gamma, None);
+            post.extend_from_slice(&gamma);
+        }
+        Ok((total, post))
+    }
+
+    /// Most probable state path (Viterbi) of every sequence, stacked, and the sum of their joint
+    /// log-probabilities (hmmlearn `decode`).
+    pub fn decode(&self, seqs: &Sequences) -> Result<(f64, Vec<usize>)> {
+        self.check_dim(seqs)?;
+        let chain = self.chain();
+        let center = self.model_center();
+        let terms = self.terms(&center)?;
+        let mut logb = Vec::new();
+        let mut path = Vec::new();
+        let mut all = Vec::with_capacity(seqs.frames());
+        let mut total = 0.0;
+        for i in 0..seqs.len() {
+            let z = self.prepare(seqs.get(i), &center);
+            self.log_emissions_prepared(&z, &terms, &center, &mut logb);
+            total += viterbi(&chain, &logb, &mut path);
+            all.extend_from_slice(&path);
+        }
+        Ok((total, all))
+    }
+
+    /// Joint log-probability of observations and a given state path (one sequence).
+    pub fn path_log_probability(&self, x: &[f64], path: &[usize]) -> Result<f64> {
+        let logb = self.log_emissions(x)?;
+        let k = self.n_states;
+        if path.len() * k != logb.len() {
+            return Err(HmmError::Dimension { what: "path length", expected: logb.len() / k, got: path.len() });
+        }
+        let mut lp = self.startprob[path[0]].ln() + logb[path[0]];
+        for t in 1..path.len() {
+            lp += self.transmat[path[t - 1] * k + path[t]].ln() + logb[t * k + path[t]];
+        }
+        Ok(lp)
+    }
+
+    /// Baum-Welch training on `seqs` (hmmlearn `fit`), starting from the current parameters for every
+    /// group that `config.initialize` leaves out.
+    pub fn fit(&mut self, seqs: &Sequences, config: &TrainConfig, prior: &GaussianPrior) -> Result<FitReport> {
+        self.check_dim(seqs)?;
+        config.validate()?;
+        let (k, d) = (self.n_states, self.dim);
+        // Data statistics: centre (for the expansion) and variance (for the floor).
+        let n = seqs.frames() as f64;
+        let mut center = vec![0.0; d];
+        for row in seqs.all().chunks_exact(d) {
+            for j in 0..d {
+                center[j] += row[j];
+            }
+        }
+        center.iter_mut().for_each(|c| *c /= n);
+        let mut data_var = vec![0.0; d];
+        for row in seqs.all().chunks_exact(d) {
+            for j in 0..d {
+                data_var[j] += (row[j] - center[j]).powi(2);
+            }
+        }
+        data_var.iter_mut().for_each(|v| *v /= n);
+        let floor: Vec<f64> =
+            data_var.iter().map(|v| (prior.relative_variance_floor * v).max(prior.min_variance)).collect();
+        self.initialize(seqs, config, &floor, &data_var)?;
+
+        let prepared: Vec<Vec<f64>> = (0..seqs.len()).map(|i| self.prepare(seqs.get(i), &center)).collect();
+        let mut report = FitReport::new();
+        loop {
+            let chain = self.chain();
+            let terms = self.terms(&center)?;
+            let full = self.covariance == Covariance::Full;
+            let stats = e_step(
+                seqs.len(),
+                &chain,
+                config.parallel,
+                |i, out| self.log_emissions_prepared(&prepared[i], &terms, &center, out),
+                |i, gamma| gaussian_stats(&prepared[i], gamma, k, d, full),
+            )?;
+            let mut acc = GaussianStats::zeros(k, d, full);
+            for s in &stats.emission {
+                acc.add(s);
+            }
+            if config.update.start {
+                update_row(&mut self.startprob, &stats.start, config.start_prior);
+            }
+            if config.update.trans {
+                for i in 0..k {
+                    update_row(
+                        &mut self.transmat[i * k..(i + 1) * k],
+                        &stats.trans[i * k..(i + 1) * k],
+                        config.trans_prior,
+                    );
+                }
+            }
+            self.m_step_emissions(&acc, &center, prior, &floor, config)?;
+            if report.record(stats.log_likelihood, config) {
+                break;
+            }
+        }
+        Ok(report)
+    }
+
+    fn m_step_emissions(
+        &mut self,
+        acc: &GaussianStats,
+        center: &[f64],
+        prior: &GaussianPrior,
+        floor: &[f64],
+        config: &TrainConfig,
+    ) -> Result<()> {
+        let (k, d) = (self.n_states, self.dim);
+        let (w, cw, cp) = (prior.means_weight, prior.covars_weight, prior.covars_prior);
+        for s in 0..k {
+            let post = acc.post[s];
+            if post < 1e-10 {
+                continue; // no mass: keep this state's parameters
+            }
+            let obs = &acc.obs[s * d..(s + 1) * d];
+            let mut mu_c: Vec<f64> = (0..d).map(|j| self.means[s * d + j] - center[j]).collect();
+            if config.update.means {
+                for j in 0..d {
+                    mu_c[j] = (w * (prior.means_prior - center[j]) + obs[j]) / (w + post);
+                }
+            }
+            if config.update.covars {
+                match self.covariance {
+                    Covariance::Diagonal => {
+                        let obs2 = &acc.obs2[s * d..(s + 1) * d];
+                        let c_d = (cw - 1.0).max(0.0) + post;
+                        for j in 0..d {
+                            let md = mu_c[j] - (prior.means_prior - center[j]);
+                            let c_n = w * md * md + obs2[j] - 2.0 * mu_c[j] * obs[j] + mu_c[j] * mu_c[j] * post;
+                            let var = (cp + c_n) / c_d.max(1e-5);
+                            self.covars[s * d + j] = var.max(floor[j]);
+                        }
+                    }
+                    Covariance::Full => {
+                        let sxx = &acc.obs_outer[s * d * d..(s + 1) * d * d];
+                        let den = (cw - d as f64).max(0.0) + post;
+                        let cov = &mut self.covars[s * d * d..(s + 1) * d * d];
+                        for i in 0..d {
+                            for j in 0..d {
+                                let mdi = mu_c[i] - (prior.means_prior - center[i]);
+                                let mdj = mu_c[j] - (prior.means_prior - center[j]);
+                                let c_n = w * mdi * mdj + sxx[i * d + j] - obs[i] * mu_c[j] - mu_c[i] * obs[j]
+                                    + mu_c[i] * mu_c[j] * post;
+                                cov[i * d + j] = (cp + c_n) / den;
+                            }
+                        }
+                        make_positive_definite(cov, d, floor).ok_or(HmmError::NotPositiveDefinite { state: s })?;
+                    }
+                }
+            }
+            for j in 0..d {
+                self.means[s * d + j] = mu_c[j] + center[j];
+            }
+        }
+        Ok(())
+    }
+
+    /// First values of the parameter groups `config.initialize` names.
+    fn initialize(&mut self, seqs: &Sequences, config: &TrainConfig, floor: &[f64], data_var: &[f64]) -> Result<()> {
+        let init = config.initialize;
+        let (k, d) = (self.n_states, self.dim);
+        let mean_len = seqs.frames() as f64 / seqs.len() as f64;
+        if init.start || init.trans {
+            let (s, t) = self.topology.initial_chain(k, (mean_len / k as f64).max(1.0));
+            if init.start {
+                self.startprob = s;
+            }
+            if init.trans {
+                self.transmat = t;
+            }
+        }
+        if !(init.means || init.covars) {
+            return Ok(());
+        }
+        let strategy = match config.init {
+            InitStrategy::Auto if self.topology == Topology::Ergodic => InitStrategy::KMeans,
+            InitStrategy::Auto => InitStrategy::TimePartition,
+            other => other,
+        };
+        // Assign every frame to a state.
+        let labels: Vec<usize> = match strategy {
+            InitStrategy::KMeans => {
+                let (_, labels) = kmeans(seqs.all(), d, k, config.seed, 50);
+                if self.topology == Topology::Ergodic && (init.start || init.trans) {
+                    // Chain from the label sequences, with one pseudo-count per entry.
+                    let mut starts = vec![1.0; k];
+                    let mut counts = vec![1.0; k * k];
+                    let mut at = 0;
+                    for i in 0..seqs.len() {
+                        let len = seqs.length(i);
+                        starts[labels[at]] += 1.0;
+                        for t in at + 1..at + len {
+                            counts[labels[t - 1] * k + labels[t]] += 1.0;
+                        }
+                        at += len;
+                    }
+                    if init.start {
+                        let s: f64 = starts.iter().sum();
+                        self.startprob = starts.iter().map(|v| v / s).collect();
+                    }
+                    if init.trans {
+                        for i in 0..k {
+                            let s: f64 = counts[i * k..(i + 1) * k].iter().sum();
+                            for j in 0..k {
+                                self.transmat[i * k + j] = counts[i * k + j] / s;
+                            }
+                        }
+                    }
+                }
+                labels
+            }
+            _ => {
+                let mut labels = Vec::with_capacity(seqs.frames());
+                for i in 0..seqs.len() {
+                    let len = seqs.length(i);
+                    labels.extend((0..len).map(|t| (t * k / len).min(k - 1)));
+                }
+                labels
+            }
+        };
+        // Per-state moments; a state with no frames takes the frame nearest its share of each sequence.
+        let mut count = vec![0.0; k];
+        let mut sum = vec![0.0; k * d];
+        let mut sum2 = vec![0.0; k * d * if self.covariance == Covariance::Full { d } else { 1 }];
+        let frames = seqs.all();
+        let add = |s: usize, row: &[f64], count: &mut Vec<f64>, sum: &mut Vec<f64>, sum2: &mut Vec<f64>| {
+            count[s] += 1.0;
+            for j in 0..d {
+                sum[s * d + j] += row[j];
+            }
+            match self.covariance {
+                Covariance::Diagonal => {
+                    for j in 0..d {
+                        sum2[s * d + j] += row[j] * row[j];
+                    }
+                }
+                Covariance::Full => {
+                    for i in 0..d {
+                        for j in 0..d {
+                            sum2[s * d * d + i * d + j] += row[i] * row[j];
+                        }
+                    }
+                }
+            }
+        };
+        for (t, &s) in labels.iter().enumerate() {
+            add(s, &frames[t * d..(t + 1) * d], &mut count, &mut sum, &mut sum2);
+        }
+        for s in 0..k {
+            if count[s] == 0.0 {
+                // Sequences shorter than the number of states: borrow the proportionally placed frame.
+                let len = seqs.length(0);
+                let t = (s * len / k).min(len - 1);
+                add(s, &seqs.get(0)[t * d..(t + 1) * d], &mut count, &mut sum, &mut sum2);
+            }
+        }
+        for s in 0..k {
+            let n = count[s];
+            let mu: Vec<f64> = (0..d).map(|j| sum[s * d + j] / n).collect();
+            if init.means {
+                self.means[s * d..(s + 1) * d].copy_from_slice(&mu);
+            }
+            if init.covars {
+                // Few frames give poor variances: shrink towards the data variance.
+                let shrink = (n / (n + 2.0)).clamp(0.0, 1.0);
+                match self.covariance {
+                    Covariance::Diagonal => {
+                        for j in 0..d {
+                            let v = (sum2[s * d + j] / n - mu[j] * mu[j]).max(0.0);
+                            self.covars[s * d + j] =
+                                (shrink * v + (1.0 - shrink) * data_var[j]).max(floor[j]).max(1e-12);
+                        }
+                    }
+                    Covariance::Full => {
+                        let cov = &mut self.covars[s * d * d..(s + 1) * d * d];
+                        for i in 0..d {
+                            for j in 0..d {
+                                let v = sum2[s * d * d + i * d + j] / n - mu[i] * mu[j];
+                                cov[i * d + j] = shrink * v + if i == j { (1.0 - shrink) * data_var[i] } else { 0.0 };
+                            }
+                        }
+                        let floors: Vec<f64> = floor.iter().map(|f| f.max(1e-12)).collect();
+                        make_positive_definite(cov, d, &floors).ok_or(HmmError::NotPositiveDefinite { state: s })?;
+                    }
+                }
+            }
+        }
+        Ok(())
+    }
+
+    /// Draws `n` frames (row-major n x D) and their states from the model, seeded.
+    pub fn sample(&self, n: usize, seed: u64) -> Result<(Vec<f64>, Vec<usize>)> {
+        let (k, d) = (self.n_states, self.dim);
+        let mut rng = ChaCha8Rng::seed_from_u64(seed);
+        let chol: Vec<Option<Mat<f64>>> = match self.covariance {
+            Covariance::Diagonal => vec![None; k],
+            Covariance::Full => (0..k)
+                .map(|s| {
+                    cholesky_lower(&self.covars[s * d * d..(s + 1) * d * d], d)
+                        .map(Some)
+                        .ok_or(HmmError::NotPositiveDefinite { state: s })
+                })
+                .collect::<Result<_>>()?,
+        };
+        let draw = |p: &[f64], rng: &mut ChaCha8Rng| -> usize {
+            let u: f64 = rng.random();
+            let mut acc = 0.0;
+            for (i, &v) in p.iter().enumerate() {
+                acc += v;
+                if u < acc {
+                    return i;
+                }
+            }
+            p.iter().rposition(|&v| v > 0.0).unwrap_or(0)
+        };
+        let mut states = Vec::with_capacity(n);
+        let mut obs = Vec::with_capacity(n * d);
+        let mut z = vec![0.0; d];
+        for t in 0..n {
+            let s = if t == 0 {
+                draw(&self.startprob, &mut rng)
+            } else {
+                draw(&self.transmat[states[t - 1] * k..(states[t - 1] + 1) * k], &mut rng)
+            };
+            states.push(s);
+            for v in z.iter_mut() {
+                *v = StandardNormal.sample(&mut rng);
+            }
+            for j in 0..d {
+                let noise = match &chol[s] {
+                    None => self.covars[s * d + j].sqrt() * z[j],
+                    Some(l) => (0..=j).map(|i| l[(j, i)] * z[i]).sum(),
+                };
+                obs.push(self.means[s * d + j] + noise);
+            }
+        }
+        Ok((obs, states))
+    }
+
+    /// Deterministic generation (Inamura et al. 2004): the most probable chain of states from the
+    /// most probable start, each held for its expected duration `1/(1 − a_ii)` and emitting its mean,
+    /// then smoothed by a Catmull-Rom spline through the state means at the centre of their intervals.
+    ///
+    /// `length = None` gives the model's natural length; otherwise durations are scaled to `length`
+    /// frames. The chain stops at an absorbing state or when it would revisit a state.
+    pub fn generate(&self, length: Option<usize>) -> Result<Vec<f64>> {
+        let (k, d) = (self.n_states, self.dim);
+        let mut order = Vec::new();
+        let mut durations: Vec<f64> = Vec::new();
+        let mut visited = vec![false; k];
+        let mut s = argmax(&self.startprob);
+        loop {
+            visited[s] = true;
+            let stay = self.transmat[s * k + s];
+            order.push(s);
+            durations.push(if stay < 1.0 { 1.0 / (1.0 - stay) } else { f64::NAN });
+            let row = &self.transmat[s * k..(s + 1) * k];
+            let next =
+                (0..k).filter(|&j| j != s && row[j] > 0.0).max_by(|&a, &b| row[a].total_cmp(&row[b]).then(b.cmp(&a)));
+            match next {
+                Some(j) if !visited[j] => s = j,
+                _ => break,
+            }
+        }
+        // Absorbing states last as long as the average transient state (one frame if none is).
+        let finite: Vec<f64> = durations.iter().copied().filter(|v| v.is_finite()).collect();
+        let typical = if finite.is_empty() { 1.0 } else { finite.iter().sum::<f64>() / finite.len() as f64 };
+        for v in durations.iter_mut().filter(|v| !v.is_finite()) {
+            *v = typical;
+        }
+        let natural: f64 = durations.iter().sum();
+        let total = match length {
+            Some(0) => return Err(HmmError::InvalidConfig("generation length must be at least 1".into())),
+            Some(n) => n,
+            None => natural.round().max(1.0) as usize,
+        };
+        let scale = total as f64 / natural;
+        let mut centers = Vec::with_capacity(order.len());
+        let mut t0 = 0.0;
+        for dur in &durations {
+            centers.push(t0 + 0.5 * dur * scale);
+            t0 += dur * scale;
+        }
+        let key = |i: usize| &self.means[order[i] * d..(order[i] + 1) * d];
+        let m = order.len();
+        let mut out = Vec::with_capacity(total * d);
+        for f in 0..total {
+            let t = f as f64 + 0.5;
+            if m == 1 || t <= centers[0] {
+                out.extend_from_slice(key(0));
+                continue;
+            }
+            if t >= centers[m - 1] {
+                out.extend_from_slice(key(m - 1));
+                continue;
+            }
+            let i = centers.partition_point(|&c| c <= t) - 1;
+            let u = (t - centers[i]) / (centers[i + 1] - centers[i]);
+            let (p0, p1, p2, p3) = (key(i.saturating_sub(1)), key(i), key(i + 1), key((i + 2).min(m - 1)));
+            let (u2, u3) = (u * u, u * u * u);
+            for j in 0..d {
+                // Catmull-Rom with end tangents clamped by repeating the end key.
+                let v = 0.5
+                    * (2.0 * p1[j]
+                        + (-p0[j] + p2[j]) * u
+                        + (2.0 * p0[j] - 5.0 * p1[j] + 4.0 * p2[j] - p3[j]) * u2
+                        + (-p0[j] + 3.0 * p1[j] - 3.0 * p2[j] + p3[j]) * u3);
+                out.push(v);
+            }
+        }
+        Ok(out)
+    }
+
+    /// An incremental forward filter over this model: push frames one at a time and read the
+    /// running log-likelihood and state posterior (for on-line and early recognition).
+    pub fn filter(&self) -> Result<ForwardFilter> {
+        let (k, d) = (self.n_states, self.dim);
+        let mut konst = vec![0.0; k];
+        let mut prec = Vec::new();
+        let mut linv = Vec::new();
+        match self.covariance {
+            Covariance::Diagonal => {
+                prec = self.covars.iter().map(|v| 1.0 / v).collect();
+                for s in 0..k {
+                    konst[s] = -0.5
+                        * (d as f64 * LN_2PI + self.covars[s * d..(s + 1) * d].iter().map(|v| v.ln()).sum::<f64>());
+                }
+            }
+            Covariance::Full => {
+                for s in 0..k {
+                    let l = cholesky_lower(&self.covars[s * d * d..(s + 1) * d * d], d)
+                        .ok_or(HmmError::NotPositiveDefinite { state: s })?;
+                    let logdet: f64 = (0..d).map(|i| 2.0 * l[(i, i)].ln()).sum();
+                    let mut inv = Mat::<f64>::identity(d, d);
+                    faer::linalg::triangular_solve::solve_lower_triangular_in_place(l.as_ref(), inv.as_mut(), Par::Seq);
+                    for i in 0..d {
+                        for j in 0..d {
+                            linv.push(inv[(i, j)]);
+                        }
+                    }
+                    konst[s] = -0.5 * (d as f64 * LN_2PI + logdet);
+                }
+            }
+        }
+        Ok(ForwardFilter {
+            chain: self.chain(),
+            dim: d,
+            means: self.means.clone(),
+            prec,
+            linv,
+            konst,
+            alpha: vec![0.0; k],
+            pred: vec![0.0; k],
+            emit: vec![0.0; k],
+            logb: vec![0.0; k],
+            diff: vec![0.0; d],
+            log_likelihood: 0.0,
+            frames: 0,
+        })
+    }
+}
+
+/// Incremental forward filter of a [`GaussianHmm`] (no allocation per frame).
+#[derive(Debug, Clone)]
+pub struct ForwardFilter {
+    chain: Chain,
+    dim: usize,
+    means: Vec<f64>,
+    prec: Vec<f64>,
+    linv: Vec<f64>,
+    konst: Vec<f64>,
+    alpha: Vec<f64>,
+    pred: Vec<f64>,
+    emit: Vec<f64>,
+    logb: Vec<f64>,
+    diff: Vec<f64>,
+    log_likelihood: f64,
+    frames: usize,
+}
+
+impl ForwardFilter {
+    /// Adds one frame; returns the log-likelihood of all frames so far.
+    ///
+    /// A frame of the wrong size or with NaN/Inf is a typed error and leaves the filter unchanged.
+    pub fn push(&mut self, frame: &[f64]) -> Result<f64> {
+        let (k, d) = (self.chain.k, self.dim);
+        if frame.len() != d {
+            return Err(HmmError::Dimension { what: "frame", expected: d, got: frame.len() });
+        }
+        if let Some(i) = frame.iter().position(|v| !v.is_finite()) {
+            return Err(HmmError::NonFinite { what: "frame", index: i });
+        }
+        for s in 0..k {
+            let mu = &self.means[s * d..(s + 1) * d];
+            let q = if self.linv.is_empty() {
+                let p = &self.prec[s * d..(s + 1) * d];
+                (0..d).map(|j| (frame[j] - mu[j]).powi(2) * p[j]).sum::<f64>()
+            } else {
+                for j in 0..d {
+                    self.diff[j] = frame[j] - mu[j];
+                }
+                let l = &self.linv[s * d * d..(s + 1) * d * d];
+                let mut q = 0.0;
+                for i in 0..d {
+                    let y: f64 = (0..=i).map(|j| l[i * d + j] * self.diff[j]).sum();
+                    q += y * y;
+                }
+                q
+            };
+            self.logb[s] = self.konst[s] - 0.5 * q;
+        }
+        if self.frames == 0 {
+            self.pred.copy_from_slice(&self.chain.start);
+        } else {
+            predict(&self.chain, &self.alpha, &mut self.pred);
+        }
+        let mut alpha = std::mem::take(&mut self.alpha);
+        let step = forward_step(&self.pred, &self.logb, &mut alpha, &mut self.emit);
+        self.alpha = alpha;
+        self.log_likelihood += step;
+        self.frames += 1;
+        Ok(self.log_likelihood)
+    }
+
+    /// Log-likelihood of the frames pushed so far (0 before the first).
+    pub fn log_likelihood(&self) -> f64 {
+        self.log_likelihood
+    }
+
+    /// Log-likelihood divided by the number of frames (comparable across prefix lengths).
+    pub fn normalized_log_likelihood(&self) -> f64 {
+        if self.frames == 0 { 0.0 } else { self.log_likelihood / self.frames as f64 }
+    }
+
+    /// Frames pushed so far.
+    pub fn frames(&self) -> usize {
+        self.frames
+    }
+
+    /// Posterior of the current state given the frames so far (filtering distribution).
+    pub fn state_posterior(&self) -> &[f64] {
+        &self.alpha
+    }
+
+    /// Starts over (no frames).
+    pub fn reset(&mut self) {
+        self.frames = 0;
+        self.log_likelihood = 0.0;
+        self.alpha.fill(0.0);
+    }
+}
+
+/// Per-sequence sufficient statistics (centred).
+pub(crate) struct GaussianStats {
+    post: Vec<f64>,
+    obs: Vec<f64>,
+    obs2: Vec<f64>,
+    obs_outer: Vec<f64>,
+}
+
+impl GaussianStats {
+    fn zeros(k: usize, d: usize, full: bool) -> Self {
+        Self {
+            post: vec![0.0; k],
+            obs: vec![0.0; k * d],
+            obs2: if full { Vec::new() } else { vec![0.0; k * d] },
+            obs_outer: if full { vec![0.0; k * d * d] } else { Vec::new() },
+        }
+    }
+
+    fn add(&mut self, o: &GaussianStats) {
+        for (a, b) in self.post.iter_mut().zip(&o.post) {
+            *a += b;
+        }
+        for (a, b) in self.obs.iter_mut().zip(&o.obs) {
+            *a += b;
+        }
+        for (a, b) in self.obs2.iter_mut().zip(&o.obs2) {
+            *a += b;
+        }
+        for (a, b) in self.obs_outer.iter_mut().zip(&o.obs_outer) {
+            *a += b;
+        }
+    }
+}
+
+fn gaussian_stats(z: &[f64], gamma: &[f64], k: usize, d: usize, full: bool) -> GaussianStats {
+    let t = gamma.len() / k;
+    let mut s = GaussianStats::zeros(k, d, full);
+    for row in gamma.chunks_exact(k) {
+        for (p, g) in s.post.iter_mut().zip(row) {
+            *p += g;
+        }
+    }
+    let g = MatRef::from_row_major_slice(gamma, t, k);
+    if full {
+        let x = MatRef::from_row_major_slice(z, t, d);
+        matmul(MatMut::from_row_major_slice_mut(&mut s.obs, k, d), Accum::Replace, g.transpose(), x, 1.0, Par::Seq);
+        let mut weighted = vec![0.0; t * d];
+        for st in 0..k {
+            for r in 0..t {
+                let w = gamma[r * k + st];
+                for j in 0..d {
+                    weighted[r * d + j] = w * z[r * d + j];
+                }
+            }
+            let wm = MatRef::from_row_major_slice(&weighted, t, d);
+            let out = MatMut::from_row_major_slice_mut(&mut s.obs_outer[st * d * d..(st + 1) * d * d], d, d);
+            matmul(out, Accum::Replace, x.transpose(), wm, 1.0, Par::Seq);
+        }
+    } else {
+        let zm = MatRef::from_row_major_slice(z, t, 2 * d);
+        let mut both = vec![0.0; k * 2 * d];
+        matmul(MatMut::from_row_major_slice_mut(&mut both, k, 2 * d), Accum::Replace, g.transpose(), zm, 1.0, Par::Seq);
+        for st in 0..k {
+            s.obs2[st * d..(st + 1) * d].copy_from_slice(&both[st * 2 * d..st * 2 * d + d]);
+            s.obs[st * d..(st + 1) * d].copy_from_slice(&both[st * 2 * d + d..(st + 1) * 2 * d]);
+        }
+    }
+    s
+}
+
+/// Lower Cholesky factor of a row-major symmetric matrix, `None` if it is not positive definite.
+pub(crate) fn cholesky_lower(a: &[f64], d: usize) -> Option<Mat<f64>> {
+    let m = Mat::<f64>::from_fn(d, d, |i, j| a[i * d + j]);
+    let llt = m.llt(Side::Lower).ok()?;
+    let l = llt.L().to_owned();
+    if (0..d).all(|i| l[(i, i)].is_finite() && l[(i, i)] > 0.0) { Some(l) } else { None }
+}
+
+/// Symmetrises `cov`, raises its diagonal to `floor`, and adds a growing ridge until it factors.
+fn make_positive_definite(cov: &mut [f64], d: usize, floor: &[f64]) -> Option<()> {
+    for i in 0..d {
+        for j in 0..i {
+            let v = 0.5 * (cov[i * d + j] + cov[j * d + i]);
+            cov[i * d + j] = v;
+            cov[j * d + i] = v;
+        }
+        cov[i * d + i] = cov[i * d + i].max(floor[i]);
+    }
+    if cholesky_lower(cov, d).is_some() {
+        return Some(());
+    }
+    let trace: f64 = (0..d).map(|i| cov[i * d + i]).sum::<f64>() / d as f64;
+    let mut ridge = (trace * 1e-9).max(1e-12);
+    for _ in 0..30 {
+        for i in 0..d {
+            cov[i * d + i] += ridge;
+        }
+        if cholesky_lower(cov, d).is_some() {
+            return Some(());
+        }
+        ridge *= 10.0;
+    }
+    None
+}

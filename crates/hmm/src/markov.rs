@@ -1,0 +1,116 @@
+//! The hidden Markov chain: topologies, stochastic checks, and initial transition matrices.
+
+use serde::{Deserialize, Serialize};
+
+use crate::error::{HmmError, Result};
+
+/// Which transitions a model may use. Baum-Welch keeps forbidden transitions exactly zero.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+pub enum Topology {
+    /// Every state may follow every state; any state may start.
+    Ergodic,
+    /// Left-to-right ("front-to-back"): stay or move to the next state; start in state 0.
+    LeftToRight,
+    /// Left-to-right that may also skip one state.
+    LeftToRightSkip,
+}
+
+impl Topology {
+    /// Whether the transition `i -> j` is allowed.
+    pub fn allows(&self, i: usize, j: usize) -> bool {
+        match self {
+            Topology::Ergodic => true,
+            Topology::LeftToRight => j == i || j == i + 1,
+            Topology::LeftToRightSkip => j >= i && j <= i + 2,
+        }
+    }
+
+    /// Whether the chain may start in state `i`.
+    pub fn allows_start(&self, i: usize) -> bool {
+        matches!(self, Topology::Ergodic) || i == 0
+    }
+
+    /// Initial (start, transition) probabilities for `k` states when each state is expected to last
+    /// `duration` frames: self-transition `1 - 1/duration`, the rest spread over allowed successors
+    /// (for skips: 80 % to the next state, 20 % to the one after).
+    pub fn initial_chain(&self, k: usize, duration: f64) -> (Vec<f64>, Vec<f64>) {
+        let stay = (1.0 - 1.0 / duration.max(1.0)).clamp(0.0, 0.99);
+        let mut start = vec![0.0; k];
+        let mut trans = vec![0.0; k * k];
+        match self {
+            Topology::Ergodic => {
+                start.fill(1.0 / k as f64);
+                for i in 0..k {
+                    for j in 0..k {
+                        trans[i * k + j] = if k == 1 {
+                            1.0
+                        } else if i == j {
+                            stay
+                        } else {
+                            (1.0 - stay) / (k - 1) as f64
+                        };
+                    }
+                }
+            }
+            Topology::LeftToRight | Topology::LeftToRightSkip => {
+                start[0] = 1.0;
+                for i in 0..k {
+                    let next = i + 1 < k;
+                    let skip = matches!(self, Topology::LeftToRightSkip) && i + 2 < k;
+                    if !next {
+                        trans[i * k + i] = 1.0;
+                    } else if skip {
+                        trans[i * k + i] = stay;
+                        trans[i * k + i + 1] = 0.8 * (1.0 - stay);
+                        trans[i * k + i + 2] = 0.2 * (1.0 - stay);
+                    } else {
+                        trans[i * k + i] = stay;
+                        trans[i * k + i + 1] = 1.0 - stay;
+                    }
+                }
+            }
+        }
+        (start, trans)
+    }
+}
+
+/// Checks that `values` (rows of `width`) are finite, non-negative and sum to one per row.
+pub fn check_stochastic(values: &[f64], width: usize, what: &'static str) -> Result<()> {
+    if width == 0 || values.len() % width != 0 {
+        return Err(HmmError::Dimension { what, expected: width, got: values.len() });
+    }
+    for (r, row) in values.chunks(width).enumerate() {
+        if let Some(c) = row.iter().position(|v| !v.is_finite() || *v < 0.0) {
+            return Err(HmmError::NotStochastic { what, detail: format!("row {r} entry {c} is {}", row[c]) });
+        }
+        let s: f64 = row.iter().sum();
+        if (s - 1.0).abs() > 1e-6 {
+            return Err(HmmError::NotStochastic { what, detail: format!("row {r} sums to {s}") });
+        }
+    }
+    Ok(())
+}
+
+/// Dirichlet-MAP update of a row from expected counts, as hmmlearn does: `max(prior - 1 + counts, 0)`,
+/// entries that are zero in `current` stay zero (the topology), normalised. A row that receives no
+/// mass keeps its current values instead of becoming zero.
+pub(crate) fn update_row(current: &mut [f64], counts: &[f64], prior: f64) {
+    let mut sum = 0.0;
+    let mut next = [0.0f64; 64];
+    let mut heap;
+    let buf: &mut [f64] = if current.len() <= 64 {
+        &mut next[..current.len()]
+    } else {
+        heap = vec![0.0; current.len()];
+        &mut heap
+    };
+    for ((b, &c), &n) in buf.iter_mut().zip(current.iter()).zip(counts) {
+        *b = if c == 0.0 { 0.0 } else { (prior - 1.0 + n).max(0.0) };
+        sum += *b;
+    }
+    if sum > 0.0 && sum.is_finite() {
+        for (c, b) in current.iter_mut().zip(buf.iter()) {
+            *c = b / sum;
+        }
+    }
+}

@@ -1,0 +1,236 @@
+//! Training configuration and the model-independent half of Baum-Welch: the parallel E-step over
+//! sequences and the convergence monitor.
+
+use rayon::prelude::*;
+use serde::{Deserialize, Serialize};
+
+use crate::core::{Chain, Lattice, forward_backward};
+use crate::error::{HmmError, Result};
+
+/// Which parameter groups an operation touches (hmmlearn's `params` / `init_params` letters
+/// `s`, `t`, `m`/`e`, `c`).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+pub struct ParamSet {
+    /// Start probabilities (`s`).
+    pub start: bool,
+    /// Transition matrix (`t`).
+    pub trans: bool,
+    /// Means, or emission probabilities of a categorical model (`m` / `e`).
+    pub means: bool,
+    /// Covariances (`c`).
+    pub covars: bool,
+}
+
+impl ParamSet {
+    /// Every group.
+    pub const ALL: ParamSet = ParamSet { start: true, trans: true, means: true, covars: true };
+    /// No group.
+    pub const NONE: ParamSet = ParamSet { start: false, trans: false, means: false, covars: false };
+
+    /// Parses hmmlearn's letters (`"stmc"`, `"ste"`, `""`).
+    pub fn from_letters(letters: &str) -> Result<Self> {
+        let mut set = Self::NONE;
+        for c in letters.chars() {
+            match c {
+                's' => set.start = true,
+                't' => set.trans = true,
+                'm' | 'e' => set.means = true,
+                'c' => set.covars = true,
+                other => return Err(HmmError::InvalidConfig(format!("unknown parameter letter '{other}'"))),
+            }
+        }
+        Ok(set)
+    }
+}
+
+/// How parameters that are to be initialised get their first values.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+pub enum InitStrategy {
+    /// Uniform time partition for left-to-right models, k-means for ergodic ones.
+    Auto,
+    /// Each sequence cut into `K` equal parts; state `k` learns from part `k`.
+    TimePartition,
+    /// k-means++ on all frames (seeded).
+    KMeans,
+}
+
+/// When Baum-Welch stops.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub enum Tolerance {
+    /// Stop when the log-likelihood gain of an iteration is below this (hmmlearn's `tol`).
+    Absolute(f64),
+    /// Stop when the gain is below this fraction of |log-likelihood|.
+    Relative(f64),
+}
+
+/// Settings of Baum-Welch training shared by all emission models.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct TrainConfig {
+    /// Iteration cap (hmmlearn's `n_iter`).
+    pub max_iter: usize,
+    /// Convergence threshold.
+    pub tolerance: Tolerance,
+    /// Parameters updated by the M-step (hmmlearn's `params`).
+    pub update: ParamSet,
+    /// Parameters initialised before training (hmmlearn's `init_params`); the others start from the
+    /// model's current values.
+    pub initialize: ParamSet,
+    /// How initialised parameters are chosen.
+    pub init: InitStrategy,
+    /// Dirichlet concentration on start probabilities (1 = no prior), as hmmlearn's `startprob_prior`.
+    pub start_prior: f64,
+    /// Dirichlet concentration on each transition row (1 = no prior), as hmmlearn's `transmat_prior`.
+    pub trans_prior: f64,
+    /// Seed of k-means and any random initialisation.
+    pub seed: u64,
+    /// Run the E-step of different sequences on several threads (results do not depend on it).
+    pub parallel: bool,
+}
+
+impl Default for TrainConfig {
+    fn default() -> Self {
+        Self {
+            max_iter: 30,
+            tolerance: Tolerance::Relative(1e-6),
+            update: ParamSet::ALL,
+            initialize: ParamSet::ALL,
+            init: InitStrategy::Auto,
+            start_prior: 1.0,
+            trans_prior: 1.0,
+            seed: 0,
+            parallel: true,
+        }
+    }
+}
+
+impl TrainConfig {
+    /// hmmlearn's defaults (`n_iter=10, tol=1e-2`, everything initialised and updated).
+    pub fn hmmlearn() -> Self {
+        Self { max_iter: 10, tolerance: Tolerance::Absolute(1e-2), ..Default::default() }
+    }
+
+    pub(crate) fn validate(&self) -> Result<()> {
+        if self.max_iter == 0 {
+            return Err(HmmError::InvalidConfig("max_iter must be at least 1".into()));
+        }
+        let tol = match self.tolerance {
+            Tolerance::Absolute(t) | Tolerance::Relative(t) => t,
+        };
+        if tol.is_nan() {
+            return Err(HmmError::InvalidConfig("tolerance is NaN".into()));
+        }
+        if !(self.start_prior.is_finite() && self.trans_prior.is_finite()) {
+            return Err(HmmError::InvalidConfig("Dirichlet priors must be finite".into()));
+        }
+        Ok(())
+    }
+}
+
+/// What a training run did.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct FitReport {
+    /// Total log-likelihood of the data at each iteration, before that iteration's M-step
+    /// (hmmlearn's `monitor_.history`).
+    pub history: Vec<f64>,
+    /// Iterations run.
+    pub iterations: usize,
+    /// Whether the tolerance was met before the iteration cap.
+    pub converged: bool,
+}
+
+impl FitReport {
+    pub(crate) fn new() -> Self {
+        Self { history: Vec::new(), iterations: 0, converged: false }
+    }
+
+    /// Records an iteration's log-likelihood; returns whether training should stop.
+    pub(crate) fn record(&mut self, ll: f64, config: &TrainConfig) -> bool {
+        self.history.push(ll);
+        self.iterations += 1;
+        if let [.., prev, cur] = self.history[..] {
+            let gain = cur - prev;
+            let threshold = match config.tolerance {
+                Tolerance::Absolute(t) => t,
+                Tolerance::Relative(t) => t * prev.abs(),
+            };
+            if gain < threshold {
+                self.converged = true;
+                return true;
+            }
+        }
+        self.iterations >= config.max_iter
+    }
+}
+
+/// Per-sequence result of the E-step.
+pub(crate) struct SequenceStats<S> {
+    pub log_likelihood: f64,
+    pub start: Vec<f64>,
+    pub trans: Vec<f64>,
+    pub emission: S,
+}
+
+/// Sums of an E-step over all sequences.
+pub(crate) struct EStep<S> {
+    pub log_likelihood: f64,
+    pub start: Vec<f64>,
+    pub trans: Vec<f64>,
+    pub emission: Vec<S>,
+}
+
+/// Runs forward-backward on every sequence (in parallel if asked) and sums the chain statistics in
+/// sequence order, so the result does not depend on the number of threads.
+///
+/// `log_emissions(i, out)` fills the T_i x K log emissions of sequence `i`; `accumulate(i, gamma)`
+/// returns that sequence's emission statistics from its posteriors.
+pub(crate) fn e_step<S, L, A>(
+    n_seq: usize,
+    chain: &Chain,
+    parallel: bool,
+    log_emissions: L,
+    accumulate: A,
+) -> Result<EStep<S>>
+where
+    S: Send,
+    L: Fn(usize, &mut Vec<f64>) + Sync,
+    A: Fn(usize, &[f64]) -> S + Sync,
+{
+    let k = chain.k;
+    let one = |i: usize| -> Result<SequenceStats<S>> {
+        let mut logb = Vec::new();
+        log_emissions(i, &mut logb);
+        let mut lattice = Lattice::default();
+        let mut gamma = vec![0.0; logb.len()];
+        let mut trans = vec![0.0; k * k];
+        let ll = forward_backward(chain, &logb, &mut lattice, &mut gamma, Some(&mut trans));
+        if !ll.is_finite() {
+            return Err(HmmError::ZeroProbability { sequence: i });
+        }
+        let start = gamma[..k].to_vec();
+        let emission = accumulate(i, &gamma);
+        Ok(SequenceStats { log_likelihood: ll, start, trans, emission })
+    };
+    let results: Vec<Result<SequenceStats<S>>> = if parallel && n_seq > 1 {
+        (0..n_seq).into_par_iter().map(one).collect()
+    } else {
+        (0..n_seq).map(one).collect()
+    };
+    let mut out = EStep {
+        log_likelihood: 0.0,
+        start: vec![0.0; k],
+        trans: vec![0.0; k * k],
+        emission: Vec::with_capacity(n_seq),
+    };
+    for r in results {
+        let s = r?;
+        out.log_likelihood += s.log_likelihood;
+        for (a, b) in out.start.iter_mut().zip(&s.start) {
+            *a += b;
+        }
+        for (a, b) in out.trans.iter_mut().zip(&s.trans) {
+            *a += b;
+        }
+        out.emission.push(s.emission);
+    }
+    Ok(out)
+}
