@@ -1,0 +1,169 @@
+//! Property tests of the inference kernels and Baum-Welch.
+
+use mneme_hmm::{Covariance, GaussianHmm, GaussianPrior, ParamSet, Sequences, Tolerance, Topology, TrainConfig};
+use proptest::prelude::*;
+
+/// A random but valid model with `k` states over `d` dims, from proptest-drawn numbers.
+fn model_from(k: usize, d: usize, topology: Topology, raw: &[f64]) -> GaussianHmm {
+    let mut m = GaussianHmm::new(k, d, Covariance::Diagonal, topology).unwrap();
+    let means: Vec<f64> = (0..k * d).map(|i| 3.0 * raw[i % raw.len()]).collect();
+    let covars: Vec<f64> = (0..k * d).map(|i| 0.2 + raw[(i * 7 + 3) % raw.len()].abs()).collect();
+    m.set_means(&means).unwrap();
+    m.set_covars(&covars).unwrap();
+    m
+}
+
+fn no_prior() -> GaussianPrior {
+    GaussianPrior {
+        covars_prior: 0.0,
+        covars_weight: 1.0,
+        min_variance: 1e-6,
+        relative_variance_floor: 0.0,
+        ..GaussianPrior::default()
+    }
+}
+
+fn topology(i: u8) -> Topology {
+    [Topology::Ergodic, Topology::LeftToRight, Topology::LeftToRightSkip][i as usize % 3]
+}
+
+proptest! {
+    #![proptest_config(ProptestConfig::with_cases(48))]
+
+    #[test]
+    fn posteriors_and_parameters_stay_stochastic(
+        k in 1usize..6, d in 1usize..4, t in 1usize..40, topo in 0u8..3, seed in 0u64..1000,
+        raw in prop::collection::vec(-1.0f64..1.0, 16),
+    ) {
+        let truth = model_from(k, d, topology(topo), &raw);
+        let (x, _) = truth.sample(t, seed).unwrap();
+        let seqs = Sequences::single(&x, d).unwrap();
+        let (ll, post) = truth.score_samples(&seqs).unwrap();
+        prop_assert!(ll.is_finite());
+        for row in post.chunks(k) {
+            prop_assert!((row.iter().sum::<f64>() - 1.0).abs() < 1e-9);
+        }
+        let mut m = truth.clone();
+        m.fit(&seqs, &TrainConfig { max_iter: 5, ..TrainConfig::default() }, &GaussianPrior::default()).unwrap();
+        prop_assert!((m.startprob().iter().sum::<f64>() - 1.0).abs() < 1e-9);
+        for row in m.transmat().chunks(k) {
+            prop_assert!((row.iter().sum::<f64>() - 1.0).abs() < 1e-9);
+        }
+        prop_assert!(m.means().iter().chain(m.covars()).all(|v| v.is_finite()));
+        prop_assert!(m.covars().iter().all(|v| *v > 0.0));
+    }
+
+    #[test]
+    fn baum_welch_never_decreases_the_likelihood(
+        k in 2usize..5, d in 1usize..4, t in 20usize..80, topo in 0u8..3, seed in 0u64..1000,
+        raw in prop::collection::vec(-1.0f64..1.0, 16),
+    ) {
+        let truth = model_from(k, d, topology(topo), &raw);
+        let (x, _) = truth.sample(t, seed).unwrap();
+        let seqs = Sequences::new(&x, d, &[t / 2, t - t / 2]).unwrap();
+        let mut m = GaussianHmm::new(k, d, Covariance::Diagonal, topology(topo)).unwrap();
+        let config = TrainConfig { max_iter: 15, tolerance: Tolerance::Absolute(f64::NEG_INFINITY), seed, ..TrainConfig::default() };
+        let report = m.fit(&seqs, &config, &no_prior()).unwrap();
+        for w in report.history.windows(2) {
+            prop_assert!(w[1] >= w[0] - 1e-7 * w[0].abs().max(1.0), "log-likelihood fell from {} to {}", w[0], w[1]);
+        }
+    }
+
+    #[test]
+    fn viterbi_score_is_the_joint_probability_of_its_path(
+        k in 1usize..6, d in 1usize..3, t in 1usize..30, topo in 0u8..3, seed in 0u64..1000,
+        raw in prop::collection::vec(-1.0f64..1.0, 16),
+    ) {
+        let m = model_from(k, d, topology(topo), &raw);
+        let (x, _) = m.sample(t, seed).unwrap();
+        let seqs = Sequences::single(&x, d).unwrap();
+        let (score, path) = m.decode(&seqs).unwrap();
+        let joint = m.path_log_probability(&x, &path).unwrap();
+        prop_assert!((score - joint).abs() < 1e-9 * score.abs().max(1.0), "{score} vs {joint}");
+        // And no path scores higher than the forward total.
+        prop_assert!(score <= m.score(&seqs).unwrap() + 1e-9);
+    }
+
+    #[test]
+    fn forward_filter_agrees_with_batch_scoring(
+        k in 1usize..6, d in 1usize..4, t in 1usize..40, topo in 0u8..3, seed in 0u64..1000,
+        raw in prop::collection::vec(-1.0f64..1.0, 16),
+    ) {
+        let m = model_from(k, d, topology(topo), &raw);
+        let (x, _) = m.sample(t, seed).unwrap();
+        let mut f = m.filter().unwrap();
+        for (i, row) in x.chunks(d).enumerate() {
+            let running = f.push(row).unwrap();
+            let prefix = m.score(&Sequences::single(&x[..(i + 1) * d], d).unwrap()).unwrap();
+            prop_assert!((running - prefix).abs() < 1e-9 * prefix.abs().max(1.0));
+        }
+    }
+}
+
+#[test]
+fn forward_equals_brute_force_enumeration() {
+    let raw = [0.3, -0.7, 0.9, 0.1, -0.2, 0.5, -0.9, 0.4];
+    let m = model_from(3, 2, Topology::Ergodic, &raw);
+    let (x, _) = m.sample(5, 1).unwrap();
+    let k = 3usize;
+    let mut total = f64::NEG_INFINITY;
+    for code in 0..k.pow(5) {
+        let path: Vec<usize> = (0..5).map(|t| code / k.pow(t) % k).collect();
+        let lp = m.path_log_probability(&x, &path).unwrap();
+        let (a, b) = (total.max(lp), total.min(lp));
+        total = if b == f64::NEG_INFINITY { a } else { a + (b - a).exp().ln_1p() };
+    }
+    let score = m.score(&Sequences::single(&x, 2).unwrap()).unwrap();
+    assert!((score - total).abs() < 1e-10, "{score} vs brute force {total}");
+}
+
+#[test]
+fn training_is_deterministic_and_independent_of_threads() {
+    let raw = [0.3, -0.7, 0.9, 0.1, -0.2, 0.5, -0.9, 0.4, 0.8, -0.1];
+    let truth = model_from(4, 3, Topology::Ergodic, &raw);
+    let (x, _) = truth.sample(600, 9).unwrap();
+    let seqs = Sequences::new(&x, 3, &[100; 6]).unwrap();
+    let fit = |parallel| {
+        let mut m = GaussianHmm::new(4, 3, Covariance::Diagonal, Topology::Ergodic).unwrap();
+        let r = m
+            .fit(&seqs, &TrainConfig { parallel, seed: 5, ..TrainConfig::default() }, &GaussianPrior::default())
+            .unwrap();
+        (m, r)
+    };
+    let (a, ra) = fit(true);
+    let (b, rb) = fit(false);
+    assert_eq!(a, b, "bitwise identical parameters");
+    assert_eq!(ra, rb);
+    let (c, _) = fit(true);
+    assert_eq!(a, c);
+}
+
+#[test]
+fn training_recovers_a_known_model() {
+    let mut truth = GaussianHmm::new(3, 2, Covariance::Diagonal, Topology::Ergodic).unwrap();
+    truth.set_means(&[-4.0, 0.0, 0.0, 4.0, 4.0, -4.0]).unwrap();
+    truth.set_covars(&[0.3, 0.3, 0.5, 0.2, 0.4, 0.4]).unwrap();
+    truth.set_transmat(&[0.9, 0.05, 0.05, 0.1, 0.85, 0.05, 0.05, 0.05, 0.9]).unwrap();
+    let (x, states) = truth.sample(3000, 3).unwrap();
+    let seqs = Sequences::single(&x, 2).unwrap();
+    let mut m = GaussianHmm::new(3, 2, Covariance::Diagonal, Topology::Ergodic).unwrap();
+    m.fit(
+        &seqs,
+        &TrainConfig { max_iter: 100, initialize: ParamSet::ALL, ..TrainConfig::default() },
+        &GaussianPrior::default(),
+    )
+    .unwrap();
+    let (_, path) = m.decode(&seqs).unwrap();
+    // Map learned states to true ones by majority, then count agreement.
+    let mut agree = 0;
+    for s in 0..3 {
+        let mut counts = [0usize; 3];
+        for (p, t) in path.iter().zip(&states) {
+            if *p == s {
+                counts[*t] += 1;
+            }
+        }
+        agree += counts.iter().max().unwrap();
+    }
+    assert!(agree as f64 / 3000.0 > 0.97, "state agreement {}", agree as f64 / 3000.0);
+}
