@@ -5,6 +5,7 @@
 //! built from real clips, stream file formats, metrics).
 
 pub use mneme_eval as eval;
+pub use mneme_hmm as hmm;
 pub use mneme_kinematics as kinematics;
 
 /// Directory of the bundled fixtures (real DeepMimic clips and pybullet's humanoid) in a source

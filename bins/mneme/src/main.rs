@@ -1,10 +1,11 @@
 //! `mneme`: the command-line tool over mneme's libraries.
 //!
-//! Subcommands build evaluation streams from real clips (`stream`) and run the main job on the
-//! bundled data (`demo`). The binary owns argument parsing, logging and exit codes; all the work is
+//! Subcommands build evaluation streams from real clips (`stream`), train and score HMMs on feature
+//! files (`hmm`), and run the main job on the bundled data (`demo`). The binary owns argument parsing, logging and exit codes; all the work is
 //! done by the library crates.
 
 mod demo;
+mod hmm;
 mod inputs;
 mod stream;
 
@@ -27,6 +28,9 @@ enum Command {
     Stream(stream::StreamArgs),
     /// Run the main job on the bundled data and print what it found.
     Demo(demo::DemoArgs),
+    /// Train and score hidden Markov models on feature files.
+    #[command(subcommand)]
+    Hmm(hmm::HmmCommand),
 }
 
 fn main() -> std::process::ExitCode {
@@ -37,6 +41,7 @@ fn main() -> std::process::ExitCode {
     let result = match cli.command {
         Command::Stream(args) => stream::run(args),
         Command::Demo(args) => demo::run(args),
+        Command::Hmm(cmd) => hmm::run(cmd),
     };
     match result {
         Ok(()) => std::process::ExitCode::SUCCESS,

@@ -13,6 +13,17 @@
 //!
 //! Transitions are stored sparsely (predecessor and successor lists), so left-to-right models cost
 //! O(T·K) instead of O(T·K²).
+//!
+//! Beam pruning at [`TINY`] = 1e-150: in forward-backward a transition, a predicted state
+//! probability, an emission factor (relative to the best reachable state) or a filtered probability
+//! below 1e-150 counts as zero. Every product the recursions form then stays a normal double
+//! (subnormal arithmetic is ~100x slower on x86 and EM readily produces transitions of 1e-300), and
+//! no posterior moves by more than ~1e-140 absolute. Viterbi works in log space and prunes nothing.
+
+/// Probabilities below this are treated as zero by the scaled recursions (see the module docs).
+pub(crate) const TINY: f64 = 1e-150;
+/// ln(TINY): emission factors below exp(LN_TINY) of the best reachable state count as zero.
+const LN_TINY: f64 = -345.387_763_949_107;
 
 /// Transition matrix with its nonzero pattern, prepared for the recursions.
 #[derive(Debug, Clone)]
@@ -21,9 +32,9 @@ pub(crate) struct Chain {
     pub start: Vec<f64>,
     pub log_start: Vec<f64>,
     pub log_trans: Vec<f64>,
-    /// For each state j: (i, a_ij) for every nonzero a_ij.
+    /// For each state j: (i, a_ij) for every a_ij >= TINY.
     pub preds: Vec<Vec<(usize, f64)>>,
-    /// For each state i: (j, a_ij) for every nonzero a_ij.
+    /// For each state i: (j, a_ij) for every a_ij >= TINY.
     pub succs: Vec<Vec<(usize, f64)>>,
 }
 
@@ -35,7 +46,7 @@ impl Chain {
         for i in 0..k {
             for j in 0..k {
                 let a = trans[i * k + j];
-                if a > 0.0 {
+                if a >= TINY {
                     preds[j].push((i, a));
                     succs[i].push((j, a));
                 }
@@ -78,7 +89,7 @@ impl Lattice {
 pub(crate) fn forward_step(pred: &[f64], logb: &[f64], alpha: &mut [f64], emit: &mut [f64]) -> f64 {
     let mut shift = f64::NEG_INFINITY;
     for (p, &l) in pred.iter().zip(logb) {
-        if *p > 0.0 && l > shift {
+        if *p >= TINY && l > shift {
             shift = l;
         }
     }
@@ -89,8 +100,9 @@ pub(crate) fn forward_step(pred: &[f64], logb: &[f64], alpha: &mut [f64], emit: 
     }
     let mut sum = 0.0;
     for j in 0..pred.len() {
-        let (e, a) = if pred[j] > 0.0 {
-            let e = (logb[j] - shift).exp();
+        let x = logb[j] - shift;
+        let (e, a) = if pred[j] >= TINY && x > LN_TINY {
+            let e = x.exp();
             (e, e * pred[j])
         } else {
             (0.0, 0.0)
@@ -102,7 +114,8 @@ pub(crate) fn forward_step(pred: &[f64], logb: &[f64], alpha: &mut [f64], emit: 
     let inv = 1.0 / sum;
     for j in 0..pred.len() {
         alpha[j] *= inv;
-        if alpha[j] == 0.0 {
+        if alpha[j] < TINY {
+            alpha[j] = 0.0;
             emit[j] = 0.0;
         } else {
             emit[j] *= inv;
@@ -117,7 +130,10 @@ pub(crate) fn predict(chain: &Chain, alpha: &[f64], pred: &mut [f64]) {
     for (j, p) in pred.iter_mut().enumerate() {
         let mut s = 0.0;
         for &(i, a) in &chain.preds[j] {
-            s += alpha[i] * a;
+            // alpha is 0 or >= TINY and a >= TINY: the product is a normal number or skipped.
+            if alpha[i] != 0.0 {
+                s += alpha[i] * a;
+            }
         }
         *p = s;
     }
@@ -168,17 +184,26 @@ pub(crate) fn forward_backward(
     if ll == f64::NEG_INFINITY {
         return ll;
     }
-    // Backward: beta_t(i) = Σ_j a_ij emit_{t+1}(j) beta_{t+1}(j).
+    // Backward: beta_t(i) = Σ_j a_ij w_{t+1}(j) with w = emit · beta, flushed below TINY so that
+    // every product stays normal.
+    let mut w = vec![0.0; k];
+    let mut w_floor = vec![0.0; k];
     beta[(t_len - 1) * k..t_len * k].fill(1.0);
     for t in (0..t_len - 1).rev() {
         let (head, tail) = beta.split_at_mut((t + 1) * k);
         let next = &tail[..k];
         let e = &emit[(t + 1) * k..(t + 2) * k];
+        for j in 0..k {
+            let v = if e[j] == 0.0 || next[j] < TINY { 0.0 } else { e[j] * next[j] };
+            w[j] = if v < TINY { 0.0 } else { v };
+        }
         let cur = &mut head[t * k..];
         for i in 0..k {
             let mut s = 0.0;
             for &(j, a) in &chain.succs[i] {
-                s += a * e[j] * next[j];
+                if w[j] != 0.0 {
+                    s += a * w[j];
+                }
             }
             cur[i] = s;
         }
@@ -186,7 +211,8 @@ pub(crate) fn forward_backward(
     for t in 0..t_len {
         let mut s = 0.0;
         for i in 0..k {
-            let g = alpha[t * k + i] * beta[t * k + i];
+            let (a, b) = (alpha[t * k + i], beta[t * k + i]);
+            let g = if a == 0.0 || b < TINY { 0.0 } else { a * b };
             gamma[t * k + i] = g;
             s += g;
         }
@@ -202,12 +228,21 @@ pub(crate) fn forward_backward(
             let a_t = &alpha[t * k..(t + 1) * k];
             let e = &emit[(t + 1) * k..(t + 2) * k];
             let b = &beta[(t + 1) * k..(t + 2) * k];
+            for j in 0..k {
+                let v = if e[j] == 0.0 || b[j] < TINY { 0.0 } else { e[j] * b[j] };
+                w[j] = v;
+                // A term alpha·a·w is formed only if it is at least 1e-300 (normal and not negligible).
+                w_floor[j] = if v > 0.0 { 1e-300 / v } else { f64::INFINITY };
+            }
             for i in 0..k {
                 if a_t[i] == 0.0 {
                     continue;
                 }
                 for &(j, a) in &chain.succs[i] {
-                    xi[i * k + j] += a_t[i] * a * e[j] * b[j];
+                    let p = a_t[i] * a;
+                    if p >= w_floor[j] {
+                        xi[i * k + j] += p * w[j];
+                    }
                 }
             }
         }

@@ -27,6 +27,28 @@ use crate::kmeans::kmeans;
 use crate::markov::{Topology, check_stochastic, update_row};
 use crate::train::{FitReport, InitStrategy, TrainConfig, e_step};
 
+/// Clears the upper halves of the vector registers after a faer product.
+///
+/// faer's AVX-512 matrix kernels return with the upper register state dirty; every SSE instruction
+/// executed afterwards (our baseline-x86-64 code, libm's `exp`) then pays a state-transition
+/// penalty, which made the forward pass ~30x slower. `vzeroupper` ends that state.
+#[inline]
+fn clear_upper_simd_state() {
+    #[cfg(target_arch = "x86_64")]
+    {
+        if std::arch::is_x86_feature_detected!("avx") {
+            // SAFETY: `vzeroupper` requires only AVX, whose presence was just checked.
+            unsafe { zero_upper() }
+        }
+    }
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx")]
+unsafe fn zero_upper() {
+    std::arch::x86_64::_mm256_zeroupper();
+}
+
 const LN_2PI: f64 = 1.837_877_066_409_345_3;
 /// Version of the serialised form written by this build.
 pub const FORMAT_VERSION: u32 = 1;
@@ -387,6 +409,7 @@ impl GaussianHmm {
                 let wr = MatRef::from_row_major_slice(w, 2 * d, k);
                 let o = MatMut::from_row_major_slice_mut(out, t, k);
                 matmul(o, Accum::Replace, zr, wr, 1.0, Par::Seq);
+                clear_upper_simd_state();
                 for row in out.chunks_exact_mut(k) {
                     for (v, c) in row.iter_mut().zip(konst) {
                         *v += c;
@@ -408,6 +431,7 @@ impl GaussianHmm {
                     }
                     let dm = MatRef::from_row_major_slice(&diff, t, d);
                     matmul(y.as_mut(), Accum::Replace, dm, linv[s].as_ref().transpose(), 1.0, Par::Seq);
+                    clear_upper_simd_state();
                     for r in 0..t {
                         let mut q = 0.0;
                         for j in 0..d {
@@ -1073,6 +1097,7 @@ fn gaussian_stats(z: &[f64], gamma: &[f64], k: usize, d: usize, full: bool) -> G
     if full {
         let x = MatRef::from_row_major_slice(z, t, d);
         matmul(MatMut::from_row_major_slice_mut(&mut s.obs, k, d), Accum::Replace, g.transpose(), x, 1.0, Par::Seq);
+        clear_upper_simd_state();
         let mut weighted = vec![0.0; t * d];
         for st in 0..k {
             for r in 0..t {
@@ -1084,11 +1109,13 @@ fn gaussian_stats(z: &[f64], gamma: &[f64], k: usize, d: usize, full: bool) -> G
             let wm = MatRef::from_row_major_slice(&weighted, t, d);
             let out = MatMut::from_row_major_slice_mut(&mut s.obs_outer[st * d * d..(st + 1) * d * d], d, d);
             matmul(out, Accum::Replace, x.transpose(), wm, 1.0, Par::Seq);
+            clear_upper_simd_state();
         }
     } else {
         let zm = MatRef::from_row_major_slice(z, t, 2 * d);
         let mut both = vec![0.0; k * 2 * d];
         matmul(MatMut::from_row_major_slice_mut(&mut both, k, 2 * d), Accum::Replace, g.transpose(), zm, 1.0, Par::Seq);
+        clear_upper_simd_state();
         for st in 0..k {
             s.obs2[st * d..(st + 1) * d].copy_from_slice(&both[st * 2 * d..st * 2 * d + d]);
             s.obs[st * d..(st + 1) * d].copy_from_slice(&both[st * 2 * d + d..(st + 1) * 2 * d]);
