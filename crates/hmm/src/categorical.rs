@@ -5,7 +5,7 @@ use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
 
-use crate::core::{Chain, Lattice, forward_backward, forward_log_likelihood, viterbi};
+use crate::core::{Chain, ForwardState, Lattice, forward_backward, forward_log_likelihood, viterbi};
 use crate::data::SymbolSequences;
 use crate::error::{HmmError, Result};
 use crate::markov::{Topology, check_stochastic, update_row};
@@ -165,10 +165,10 @@ impl CategoricalHmm {
         self.check(seqs)?;
         let chain = Chain::new(&self.startprob, &self.transmat);
         let log_b = self.log_b();
-        let (mut lattice, mut logb, mut total) = (Lattice::default(), Vec::new(), 0.0);
+        let (mut state, mut logb, mut total) = (ForwardState::new(self.n_states), Vec::new(), 0.0);
         for i in 0..seqs.len() {
             self.log_emissions_into(seqs.get(i), &log_b, &mut logb);
-            total += forward_log_likelihood(&chain, &logb, &mut lattice);
+            total += forward_log_likelihood(&chain, &logb, &mut state);
         }
         Ok(total)
     }

@@ -1,40 +1,35 @@
 //! Inference kernels shared by every emission model. They work on a T x K matrix of log emission
 //! probabilities, so Gaussian and categorical models use the same code.
 //!
-//! Forward-backward runs in probability space with per-frame scaling (Rabiner's scaled recursions),
-//! not in log space: it needs no exponential per transition, which makes it several times faster.
-//! Two details make it as robust as the log form:
-//! * each frame's emissions are shifted by the largest log emission among the states the forward
-//!   pass can reach at that frame, so no factor overflows and the best reachable state never
-//!   underflows, even when an unreachable state explains the frame far better;
-//! * states the forward pass cannot reach (probability exactly zero) are excluded from the backward
-//!   pass, so no `0 · ∞` ever forms. A frame no reachable state can emit makes the sequence
-//!   impossible, which is reported as a log-likelihood of −∞, never NaN.
+//! Forward-backward is exact over the whole double range yet avoids a log-sum-exp per transition:
+//! every state carries its log forward (and backward) value, and the mixing sums
+//! `pred_j = Σ_i α_i a_ij` are computed in probability space from `exp(log α)` as a fast path.
+//! Only when a state's predicted mass underflows there (below 1e-280, so the neglected states
+//! could matter) is that state's sum redone in log space from the log values. States far below the
+//! best one (e⁻¹⁰⁰⁰ is common with narrow Gaussians in many dimensions) are therefore never lost,
+//! which a plainly scaled recursion cannot guarantee: a frame that only such a state explains would
+//! otherwise make the likelihood wrong by hundreds of nats. Per frame this costs K logarithms and
+//! K exponentials plus the sparse mixing sums, instead of hmmlearn's K² exponentials.
 //!
 //! Transitions are stored sparsely (predecessor and successor lists), so left-to-right models cost
-//! O(T·K) instead of O(T·K²).
-//!
-//! Beam pruning at [`TINY`] = 1e-150: in forward-backward a transition, a predicted state
-//! probability, an emission factor (relative to the best reachable state) or a filtered probability
-//! below 1e-150 counts as zero. Every product the recursions form then stays a normal double
-//! (subnormal arithmetic is ~100x slower on x86 and EM readily produces transitions of 1e-300), and
-//! no posterior moves by more than ~1e-140 absolute. Viterbi works in log space and prunes nothing.
+//! O(T·K) instead of O(T·K²). A frame no reachable state can emit makes the sequence impossible,
+//! reported as a log-likelihood of −∞, never NaN.
 
-/// Probabilities below this are treated as zero by the scaled recursions (see the module docs).
-pub(crate) const TINY: f64 = 1e-150;
-/// ln(TINY): emission factors below exp(LN_TINY) of the best reachable state count as zero.
-const LN_TINY: f64 = -345.387_763_949_107;
+/// Below this a probability-space sum may have lost mass to underflowed terms; redo it in log space.
+const SAFE_SUM: f64 = 1e-280;
+/// exp(x) for x below this is treated as 0 in fast paths (e^-700 ≈ 1e-304; also avoids libm's slow
+/// underflow path).
+const EXP_CUTOFF: f64 = -700.0;
 
 /// Transition matrix with its nonzero pattern, prepared for the recursions.
 #[derive(Debug, Clone)]
 pub(crate) struct Chain {
     pub k: usize,
-    pub start: Vec<f64>,
     pub log_start: Vec<f64>,
     pub log_trans: Vec<f64>,
-    /// For each state j: (i, a_ij) for every a_ij >= TINY.
+    /// For each state j: (i, a_ij) for every nonzero a_ij.
     pub preds: Vec<Vec<(usize, f64)>>,
-    /// For each state i: (j, a_ij) for every a_ij >= TINY.
+    /// For each state i: (j, a_ij) for every nonzero a_ij.
     pub succs: Vec<Vec<(usize, f64)>>,
 }
 
@@ -46,7 +41,7 @@ impl Chain {
         for i in 0..k {
             for j in 0..k {
                 let a = trans[i * k + j];
-                if a >= TINY {
+                if a > 0.0 {
                     preds[j].push((i, a));
                     succs[i].push((j, a));
                 }
@@ -54,7 +49,6 @@ impl Chain {
         }
         Self {
             k,
-            start: start.to_vec(),
             log_start: start.iter().map(|p| p.ln()).collect(),
             log_trans: trans.iter().map(|p| p.ln()).collect(),
             preds,
@@ -63,99 +57,103 @@ impl Chain {
     }
 }
 
-/// Scratch buffers for forward-backward over one sequence.
-#[derive(Debug, Default)]
-pub(crate) struct Lattice {
-    /// Normalised forward probabilities, T x K.
-    pub alpha: Vec<f64>,
-    /// Scaled backward probabilities, T x K.
-    pub beta: Vec<f64>,
-    /// Scaled emission factors exp(log b - log normaliser), zero for unreachable states, T x K.
-    pub emit: Vec<f64>,
+#[inline]
+fn exp_or_zero(x: f64) -> f64 {
+    if x > EXP_CUTOFF { x.exp() } else { 0.0 }
 }
 
-impl Lattice {
-    fn resize(&mut self, n: usize) {
-        self.alpha.resize(n, 0.0);
-        self.beta.resize(n, 0.0);
-        self.emit.resize(n, 0.0);
+/// Filtering state of one frame: normalised log forward values and their exponentials.
+#[derive(Debug, Clone)]
+pub(crate) struct ForwardState {
+    pub log_alpha: Vec<f64>,
+    pub alpha: Vec<f64>,
+    /// Scratch: log predicted probabilities, then log joint values.
+    scratch: Vec<f64>,
+}
+
+impl ForwardState {
+    pub fn new(k: usize) -> Self {
+        Self { log_alpha: vec![f64::NEG_INFINITY; k], alpha: vec![0.0; k], scratch: vec![0.0; k] }
     }
 }
 
-/// One step of the scaled forward recursion: from the predicted state probabilities `pred` and the
-/// frame's log emissions, writes the normalised forward probabilities to `alpha` and the emission
-/// factors to `emit`; returns the frame's log normaliser (−∞ if no reachable state can emit it).
+/// One forward step. `first` uses the start probabilities; otherwise `state` holds the previous
+/// frame and is advanced. Returns the frame's log normaliser ln P(o_t | o_<t) (−∞ if impossible).
 #[inline]
-pub(crate) fn forward_step(pred: &[f64], logb: &[f64], alpha: &mut [f64], emit: &mut [f64]) -> f64 {
-    let mut shift = f64::NEG_INFINITY;
-    for (p, &l) in pred.iter().zip(logb) {
-        if *p >= TINY && l > shift {
-            shift = l;
+pub(crate) fn forward_step(chain: &Chain, state: &mut ForwardState, logb: &[f64], first: bool) -> f64 {
+    let k = chain.k;
+    let v = &mut state.scratch;
+    if first {
+        for j in 0..k {
+            v[j] = chain.log_start[j] + logb[j];
+        }
+    } else {
+        for j in 0..k {
+            let mut s = 0.0;
+            for &(i, a) in &chain.preds[j] {
+                s += state.alpha[i] * a;
+            }
+            let lp = if s > SAFE_SUM {
+                s.ln()
+            } else {
+                // Exact log-sum-exp over the predecessors (some may be far below the others).
+                let mut m = f64::NEG_INFINITY;
+                for &(i, _) in &chain.preds[j] {
+                    m = m.max(state.log_alpha[i] + chain.log_trans[i * k + j]);
+                }
+                if m == f64::NEG_INFINITY {
+                    m
+                } else {
+                    let mut t = 0.0;
+                    for &(i, _) in &chain.preds[j] {
+                        t += (state.log_alpha[i] + chain.log_trans[i * k + j] - m).exp();
+                    }
+                    m + t.ln()
+                }
+            };
+            v[j] = lp + logb[j];
         }
     }
-    if shift == f64::NEG_INFINITY {
-        alpha.fill(0.0);
-        emit.fill(0.0);
+    let shift = v.iter().fold(f64::NEG_INFINITY, |m, &x| m.max(x));
+    if shift == f64::NEG_INFINITY || shift.is_nan() {
+        state.log_alpha.fill(f64::NEG_INFINITY);
+        state.alpha.fill(0.0);
         return f64::NEG_INFINITY;
     }
     let mut sum = 0.0;
-    for j in 0..pred.len() {
-        let x = logb[j] - shift;
-        let (e, a) = if pred[j] >= TINY && x > LN_TINY {
-            let e = x.exp();
-            (e, e * pred[j])
-        } else {
-            (0.0, 0.0)
-        };
-        emit[j] = e;
-        alpha[j] = a;
-        sum += a;
+    for j in 0..k {
+        let e = exp_or_zero(v[j] - shift);
+        state.alpha[j] = e;
+        sum += e;
     }
+    let log_norm = shift + sum.ln();
     let inv = 1.0 / sum;
-    for j in 0..pred.len() {
-        alpha[j] *= inv;
-        if alpha[j] < TINY {
-            alpha[j] = 0.0;
-            emit[j] = 0.0;
-        } else {
-            emit[j] *= inv;
-        }
+    for j in 0..k {
+        state.log_alpha[j] = v[j] - log_norm;
+        state.alpha[j] *= inv;
     }
-    shift + sum.ln()
-}
-
-/// Predicted state probabilities `pred_j = Σ_i alpha_i a_ij`.
-#[inline]
-pub(crate) fn predict(chain: &Chain, alpha: &[f64], pred: &mut [f64]) {
-    for (j, p) in pred.iter_mut().enumerate() {
-        let mut s = 0.0;
-        for &(i, a) in &chain.preds[j] {
-            // alpha is 0 or >= TINY and a >= TINY: the product is a normal number or skipped.
-            if alpha[i] != 0.0 {
-                s += alpha[i] * a;
-            }
-        }
-        *p = s;
-    }
+    log_norm
 }
 
 /// Forward pass only: log-likelihood of a sequence (T x K log emissions).
-pub(crate) fn forward_log_likelihood(chain: &Chain, logb: &[f64], lattice: &mut Lattice) -> f64 {
+pub(crate) fn forward_log_likelihood(chain: &Chain, logb: &[f64], state: &mut ForwardState) -> f64 {
     let k = chain.k;
-    let t_len = logb.len() / k;
-    lattice.resize(2 * k);
-    let (cur, rest) = lattice.alpha.split_at_mut(k);
-    let pred = &mut rest[..k];
-    let emit = &mut lattice.emit[..k];
-    let mut ll = forward_step(&chain.start, &logb[..k], cur, emit);
-    for t in 1..t_len {
+    let mut ll = 0.0;
+    for (t, row) in logb.chunks_exact(k).enumerate() {
+        ll += forward_step(chain, state, row, t == 0);
         if ll == f64::NEG_INFINITY {
             return ll;
         }
-        predict(chain, cur, pred);
-        ll += forward_step(pred, &logb[t * k..(t + 1) * k], cur, emit);
     }
     ll
+}
+
+/// Scratch buffers for forward-backward over one sequence.
+#[derive(Debug, Default)]
+pub(crate) struct Lattice {
+    log_alpha: Vec<f64>,
+    log_beta: Vec<f64>,
+    log_norm: Vec<f64>,
 }
 
 /// Full forward-backward: returns the log-likelihood, writes posteriors to `gamma` (T x K) and, if
@@ -169,85 +167,115 @@ pub(crate) fn forward_backward(
 ) -> f64 {
     let k = chain.k;
     let t_len = logb.len() / k;
-    lattice.resize(t_len * k);
-    let mut pred = vec![0.0; k];
-    let (alpha, emit, beta) = (&mut lattice.alpha, &mut lattice.emit, &mut lattice.beta);
-    let mut ll = forward_step(&chain.start, &logb[..k], &mut alpha[..k], &mut emit[..k]);
-    for t in 1..t_len {
+    lattice.log_alpha.resize(t_len * k, 0.0);
+    lattice.log_beta.resize(t_len * k, 0.0);
+    lattice.log_norm.resize(t_len, 0.0);
+    let mut state = ForwardState::new(k);
+    let mut ll = 0.0;
+    for t in 0..t_len {
+        let c = forward_step(chain, &mut state, &logb[t * k..(t + 1) * k], t == 0);
+        lattice.log_norm[t] = c;
+        ll += c;
         if ll == f64::NEG_INFINITY {
             return ll;
         }
-        let (done, next) = alpha.split_at_mut(t * k);
-        predict(chain, &done[(t - 1) * k..], &mut pred);
-        ll += forward_step(&pred, &logb[t * k..(t + 1) * k], &mut next[..k], &mut emit[t * k..(t + 1) * k]);
+        lattice.log_alpha[t * k..(t + 1) * k].copy_from_slice(&state.log_alpha);
     }
-    if ll == f64::NEG_INFINITY {
-        return ll;
-    }
-    // Backward: beta_t(i) = Σ_j a_ij w_{t+1}(j) with w = emit · beta, flushed below TINY so that
-    // every product stays normal.
+    let (la, lb, ln) = (&lattice.log_alpha, &mut lattice.log_beta, &lattice.log_norm);
+    // Backward in the same normalisation: log w_j = log b_{t+1}(j) − log c_{t+1} + log β_{t+1}(j),
+    // log β_t(i) = log Σ_j a_ij w_j.
+    let mut lw = vec![0.0; k];
     let mut w = vec![0.0; k];
-    let mut w_floor = vec![0.0; k];
-    beta[(t_len - 1) * k..t_len * k].fill(1.0);
+    lb[(t_len - 1) * k..].fill(0.0);
     for t in (0..t_len - 1).rev() {
-        let (head, tail) = beta.split_at_mut((t + 1) * k);
-        let next = &tail[..k];
-        let e = &emit[(t + 1) * k..(t + 2) * k];
-        for j in 0..k {
-            let v = if e[j] == 0.0 || next[j] < TINY { 0.0 } else { e[j] * next[j] };
-            w[j] = if v < TINY { 0.0 } else { v };
-        }
-        let cur = &mut head[t * k..];
+        let mw = next_weights(logb, lb, ln, t, k, &mut lw, &mut w);
         for i in 0..k {
             let mut s = 0.0;
             for &(j, a) in &chain.succs[i] {
-                if w[j] != 0.0 {
-                    s += a * w[j];
-                }
+                s += a * w[j];
             }
-            cur[i] = s;
+            lb[t * k + i] = if s > SAFE_SUM {
+                mw + s.ln()
+            } else {
+                let mut m = f64::NEG_INFINITY;
+                for &(j, _) in &chain.succs[i] {
+                    m = m.max(chain.log_trans[i * k + j] + lw[j]);
+                }
+                if m == f64::NEG_INFINITY {
+                    m
+                } else {
+                    let mut acc = 0.0;
+                    for &(j, _) in &chain.succs[i] {
+                        acc += (chain.log_trans[i * k + j] + lw[j] - m).exp();
+                    }
+                    m + acc.ln()
+                }
+            };
         }
     }
+    // Posteriors, normalised per frame as hmmlearn does.
     for t in 0..t_len {
-        let mut s = 0.0;
+        let row = &mut gamma[t * k..(t + 1) * k];
+        let mut m = f64::NEG_INFINITY;
         for i in 0..k {
-            let (a, b) = (alpha[t * k + i], beta[t * k + i]);
-            let g = if a == 0.0 || b < TINY { 0.0 } else { a * b };
-            gamma[t * k + i] = g;
-            s += g;
+            row[i] = la[t * k + i] + lb[t * k + i];
+            m = m.max(row[i]);
         }
-        if s > 0.0 {
-            let inv = 1.0 / s;
-            for g in &mut gamma[t * k..(t + 1) * k] {
-                *g *= inv;
-            }
+        let mut s = 0.0;
+        for g in row.iter_mut() {
+            *g = exp_or_zero(*g - m);
+            s += *g;
+        }
+        for g in row.iter_mut() {
+            *g /= s;
         }
     }
     if let Some(xi) = xi_sum {
+        let mut a_exp = vec![0.0; k];
         for t in 0..t_len - 1 {
-            let a_t = &alpha[t * k..(t + 1) * k];
-            let e = &emit[(t + 1) * k..(t + 2) * k];
-            let b = &beta[(t + 1) * k..(t + 2) * k];
-            for j in 0..k {
-                let v = if e[j] == 0.0 || b[j] < TINY { 0.0 } else { e[j] * b[j] };
-                w[j] = v;
-                // A term alpha·a·w is formed only if it is at least 1e-300 (normal and not negligible).
-                w_floor[j] = if v > 0.0 { 1e-300 / v } else { f64::INFINITY };
-            }
-            for i in 0..k {
-                if a_t[i] == 0.0 {
-                    continue;
+            let mw = next_weights(logb, lb, ln, t, k, &mut lw, &mut w);
+            let ma = la[t * k..(t + 1) * k].iter().fold(f64::NEG_INFINITY, |m, &x| m.max(x));
+            let f = ma + mw;
+            if f <= 600.0 {
+                // Fast path: ξ = exp(la_i − ma) a_ij w_j exp(f); any product lost to underflow is
+                // below 1e-308 e^600 ≈ 1e-47.
+                let scale = f.exp();
+                for i in 0..k {
+                    a_exp[i] = exp_or_zero(la[t * k + i] - ma);
                 }
-                for &(j, a) in &chain.succs[i] {
-                    let p = a_t[i] * a;
-                    if p >= w_floor[j] {
-                        xi[i * k + j] += p * w[j];
+                for i in 0..k {
+                    if a_exp[i] == 0.0 {
+                        continue;
+                    }
+                    for &(j, a) in &chain.succs[i] {
+                        xi[i * k + j] += a_exp[i] * a * w[j] * scale;
+                    }
+                }
+            } else {
+                for i in 0..k {
+                    for &(j, _) in &chain.succs[i] {
+                        xi[i * k + j] += exp_or_zero(la[t * k + i] + chain.log_trans[i * k + j] + lw[j]);
                     }
                 }
             }
         }
     }
     ll
+}
+
+/// Log weights of frame t+1 for the backward pass: `lw_j = log b_{t+1}(j) − log c_{t+1} + log β_{t+1}(j)`,
+/// their maximum `mw`, and `w_j = exp(lw_j − mw)`. Returns `mw`.
+#[inline]
+fn next_weights(logb: &[f64], lb: &[f64], ln: &[f64], t: usize, k: usize, lw: &mut [f64], w: &mut [f64]) -> f64 {
+    let mut mw = f64::NEG_INFINITY;
+    for j in 0..k {
+        lw[j] = logb[(t + 1) * k + j] - ln[t + 1] + lb[(t + 1) * k + j];
+        mw = mw.max(lw[j]);
+    }
+    for j in 0..k {
+        w[j] = exp_or_zero(lw[j] - mw);
+    }
+    mw
 }
 
 /// Viterbi path and its joint log-probability (log space, ties broken towards the lower state index

@@ -20,7 +20,9 @@ use rand_chacha::ChaCha8Rng;
 use rand_distr::{Distribution, StandardNormal};
 use serde::{Deserialize, Serialize};
 
-use crate::core::{Chain, Lattice, argmax, forward_backward, forward_log_likelihood, forward_step, predict, viterbi};
+use crate::core::{
+    Chain, ForwardState, Lattice, argmax, forward_backward, forward_log_likelihood, forward_step, viterbi,
+};
 use crate::data::Sequences;
 use crate::error::{HmmError, Result};
 use crate::kmeans::kmeans;
@@ -464,13 +466,13 @@ impl GaussianHmm {
         let chain = self.chain();
         let center = self.model_center();
         let terms = self.terms(&center)?;
-        let mut lattice = Lattice::default();
+        let mut state = ForwardState::new(self.n_states);
         let mut logb = Vec::new();
         let mut total = 0.0;
         for i in 0..seqs.len() {
             let z = self.prepare(seqs.get(i), &center);
             self.log_emissions_prepared(&z, &terms, &center, &mut logb);
-            total += forward_log_likelihood(&chain, &logb, &mut lattice);
+            total += forward_log_likelihood(&chain, &logb, &mut state);
         }
         Ok(total)
     }
@@ -950,9 +952,7 @@ impl GaussianHmm {
             prec,
             linv,
             konst,
-            alpha: vec![0.0; k],
-            pred: vec![0.0; k],
-            emit: vec![0.0; k],
+            state: ForwardState::new(k),
             logb: vec![0.0; k],
             diff: vec![0.0; d],
             log_likelihood: 0.0,
@@ -970,9 +970,7 @@ pub struct ForwardFilter {
     prec: Vec<f64>,
     linv: Vec<f64>,
     konst: Vec<f64>,
-    alpha: Vec<f64>,
-    pred: Vec<f64>,
-    emit: Vec<f64>,
+    state: ForwardState,
     logb: Vec<f64>,
     diff: Vec<f64>,
     log_likelihood: f64,
@@ -1010,14 +1008,7 @@ impl ForwardFilter {
             };
             self.logb[s] = self.konst[s] - 0.5 * q;
         }
-        if self.frames == 0 {
-            self.pred.copy_from_slice(&self.chain.start);
-        } else {
-            predict(&self.chain, &self.alpha, &mut self.pred);
-        }
-        let mut alpha = std::mem::take(&mut self.alpha);
-        let step = forward_step(&self.pred, &self.logb, &mut alpha, &mut self.emit);
-        self.alpha = alpha;
+        let step = forward_step(&self.chain, &mut self.state, &self.logb, self.frames == 0);
         self.log_likelihood += step;
         self.frames += 1;
         Ok(self.log_likelihood)
@@ -1040,14 +1031,14 @@ impl ForwardFilter {
 
     /// Posterior of the current state given the frames so far (filtering distribution).
     pub fn state_posterior(&self) -> &[f64] {
-        &self.alpha
+        &self.state.alpha
     }
 
     /// Starts over (no frames).
     pub fn reset(&mut self) {
         self.frames = 0;
         self.log_likelihood = 0.0;
-        self.alpha.fill(0.0);
+        self.state = ForwardState::new(self.chain.k);
     }
 }
 

@@ -167,3 +167,74 @@ fn training_recovers_a_known_model() {
     }
     assert!(agree as f64 / 3000.0 > 0.97, "state agreement {}", agree as f64 / 3000.0);
 }
+
+/// Plain log-space forward (the textbook recursion), as an independent reference.
+fn reference_log_likelihood(m: &GaussianHmm, x: &[f64]) -> f64 {
+    let logb = m.log_emissions(x).unwrap();
+    let k = m.n_states();
+    let lse = |v: &[f64]| {
+        let mx = v.iter().cloned().fold(f64::NEG_INFINITY, f64::max);
+        if mx == f64::NEG_INFINITY { mx } else { mx + v.iter().map(|x| (x - mx).exp()).sum::<f64>().ln() }
+    };
+    let mut la: Vec<f64> = (0..k).map(|j| m.startprob()[j].ln() + logb[j]).collect();
+    for t in 1..logb.len() / k {
+        la = (0..k)
+            .map(|j| {
+                let terms: Vec<f64> = (0..k).map(|i| la[i] + m.transmat()[i * k + j].ln()).collect();
+                lse(&terms) + logb[t * k + j]
+            })
+            .collect();
+    }
+    lse(&la)
+}
+
+#[test]
+fn states_far_below_the_best_are_not_lost() {
+    // Narrow emissions: at the jump from 0 to 50 state 1 is e^-125000 below state 0, and the frames
+    // at 100 can only be reached through it (left-to-right). A scaled recursion that flushes tiny
+    // states would lose the only valid path.
+    let mut m = GaussianHmm::new(3, 1, Covariance::Diagonal, Topology::LeftToRight).unwrap();
+    m.set_means(&[0.0, 50.0, 100.0]).unwrap();
+    m.set_covars(&[0.01, 0.01, 0.01]).unwrap();
+    m.set_transmat(&[0.99, 0.01, 0.0, 0.0, 0.99, 0.01, 0.0, 0.0, 1.0]).unwrap();
+    let mut x = vec![0.0; 20];
+    x.extend([100.0; 10]);
+    let seqs = Sequences::single(&x, 1).unwrap();
+    let ours = m.score(&seqs).unwrap();
+    let reference = reference_log_likelihood(&m, &x);
+    assert!(reference.is_finite());
+    assert!((ours - reference).abs() < 1e-9 * reference.abs(), "{ours} vs {reference}");
+    let (ll, post) = m.score_samples(&seqs).unwrap();
+    assert!((ll - reference).abs() < 1e-9 * reference.abs());
+    assert!(post.iter().all(|v| v.is_finite()));
+    // The path must spend one frame in state 1 at the jump; the frames after it are state 2.
+    assert!(post[21 * 3 + 2] > 0.999, "the frames at 100 belong to state 2");
+    let mut f = m.filter().unwrap();
+    for v in &x {
+        f.push(&[*v]).unwrap();
+    }
+    assert!((f.log_likelihood() - reference).abs() < 1e-9 * reference.abs());
+    // Training on such data stays finite.
+    let mut t = m.clone();
+    t.fit(&seqs, &TrainConfig { initialize: ParamSet::NONE, ..TrainConfig::default() }, &GaussianPrior::default())
+        .unwrap();
+    assert!(t.means().iter().chain(t.covars()).all(|v| v.is_finite()));
+}
+
+proptest! {
+    #![proptest_config(ProptestConfig::with_cases(32))]
+    #[test]
+    fn score_matches_textbook_log_forward(
+        k in 1usize..6, d in 1usize..5, t in 1usize..60, topo in 0u8..3, seed in 0u64..1000,
+        raw in prop::collection::vec(-1.0f64..1.0, 16), narrow in 0.001f64..1.0,
+    ) {
+        let mut m = model_from(k, d, topology(topo), &raw);
+        let covars: Vec<f64> = m.covars().iter().map(|v| v * narrow).collect();
+        m.set_covars(&covars).unwrap();
+        // Observations from a wider model than the scoring one, so states are often far apart.
+        let (x, _) = model_from(k, d, Topology::Ergodic, &raw).sample(t, seed).unwrap();
+        let ours = m.score(&Sequences::single(&x, d).unwrap()).unwrap();
+        let reference = reference_log_likelihood(&m, &x);
+        prop_assert!((ours - reference).abs() <= 1e-9 * reference.abs().max(1.0), "{} vs {}", ours, reference);
+    }
+}

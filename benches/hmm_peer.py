@@ -1,0 +1,143 @@
+#!/usr/bin/env python3
+"""Gaussian HMMs: mneme vs hmmlearn 0.3.3 on identical real data and initial parameters, in one run.
+
+Data: a 60 Hz stream of all 15 fixture clips (mneme stream: 4 shuffled passes, 1-3 cycles, ±20 %
+speed), 36 feature channels plus the frame-to-frame differences of 7 joint channels: D = 43.
+Cases (issue 3):
+  A. K=10 ergodic, one sequence of T=12000, diag, 10 EM iterations: time per iteration.
+  B. 60 sequences x 100 frames, K=8 left-to-right, diag, 20 iterations (mneme on 2 threads and 1).
+  C. Viterbi over T=12000 (hmmlearn `decode` vs `mneme hmm score`), and forward scoring.
+Both start from the same parameters (hmmlearn `init_params=""`, mneme `--init-from`), use
+hmmlearn's M-step (`--hmmlearn-priors`) and run every iteration; the log-likelihood histories
+are compared as a check that both did the same work. mneme's times are measured inside the
+process (no start-up or file I/O); hmmlearn's around `fit`/`decode`/`score`.
+
+    make peers && cargo build --release -p mneme-cli && .venv-peers/bin/python benches/hmm_peer.py
+"""
+from __future__ import annotations
+
+import json
+import pathlib
+import platform
+import subprocess
+import tempfile
+import time
+
+import hmmlearn
+import numpy as np
+from hmmlearn import hmm
+
+ROOT = pathlib.Path(__file__).resolve().parent.parent
+MNEME = ROOT / "target/release/mneme"
+
+
+def real_features(tmp: pathlib.Path) -> np.ndarray:
+    out = tmp / "stream.csv"
+    clips = sorted((ROOT / "fixtures/motions").glob("humanoid3d_*.txt"))
+    subprocess.run([str(MNEME), "stream", "--clips", *map(str, clips), "--out", str(out), "--shuffle", "--passes", "4",
+                    "--cycles", "1:3", "--warp", "0.2", "--seed", "11"], check=True, capture_output=True)
+    f = np.loadtxt(out, delimiter=",", skiprows=1)[:, 1:]
+    vel = np.diff(f[:, 8:15], axis=0, prepend=f[:1, 8:15]) * 60.0
+    return np.ascontiguousarray(np.hstack([f, vel]))
+
+
+def model_json(k, d, topology, startprob, transmat, means, covars) -> str:
+    return json.dumps({"version": 1, "n_states": k, "dim": d, "covariance": "Diagonal", "topology": topology,
+                       "startprob": list(map(float, startprob)), "transmat": list(map(float, np.ravel(transmat))),
+                       "means": list(map(float, np.ravel(means))), "covars": list(map(float, np.ravel(covars)))})
+
+
+def run_mneme(tmp, X, lengths, init, iterations, single_thread=False):
+    np.save(tmp / "x.npy", X)
+    (tmp / "init.json").write_text(init)
+    args = [str(MNEME), "hmm", "fit", "--input", str(tmp / "x.npy"), "--lengths", ",".join(map(str, lengths)),
+            "--init-from", str(tmp / "init.json"), "--init-params", "", "--iterations", str(iterations), "--tol", "-1",
+            "--hmmlearn-priors", "--out", str(tmp / "model.json"), "--json", str(tmp / "report.json")]
+    if single_thread:
+        args.append("--single-thread")
+    r = subprocess.run(args, capture_output=True, text=True)
+    if r.returncode:
+        raise SystemExit(f"mneme hmm fit failed: {r.stderr}")
+    return json.loads((tmp / "report.json").read_text())
+
+
+def hmmlearn_fit(X, lengths, k, startprob, transmat, means, covars, iterations):
+    m = hmm.GaussianHMM(k, covariance_type="diag", n_iter=iterations, tol=-np.inf, init_params="", params="stmc")
+    m.startprob_, m.transmat_, m.means_, m.covars_ = startprob, transmat, means, covars
+    t0 = time.perf_counter()
+    m.fit(X, lengths)
+    return m, (time.perf_counter() - t0) / iterations
+
+
+def agree(a, b):
+    return max(abs(x - y) / max(abs(y), 1.0) for x, y in zip(a, b))
+
+
+def main() -> None:
+    rows = []
+    with tempfile.TemporaryDirectory() as t:
+        tmp = pathlib.Path(t)
+        F = real_features(tmp)
+        d = F.shape[1]
+
+        # A: K=10 ergodic, T=12000.
+        X = F[:12000]
+        k = 10
+        start = np.full(k, 1 / k)
+        trans = np.full((k, k), 0.1 / (k - 1)) + np.eye(k) * (0.9 - 0.1 / (k - 1))
+        means = X[np.linspace(0, len(X) - 1, k).astype(int)]
+        covars = np.tile(X.var(axis=0), (k, 1))
+        ref, t_ref = hmmlearn_fit(X, [len(X)], k, start, trans, means, covars, 10)
+        rep = run_mneme(tmp, X, [len(X)], model_json(k, d, "Ergodic", start, trans, means, covars), 10)
+        rows.append(("A fit, K=10 ergodic, T=12000, per iteration", t_ref, rep["seconds_per_iteration"], agree(rep["history"], ref.monitor_.history)))
+
+        # C: Viterbi and scoring over T=12000 with the trained model.
+        (tmp / "trained.json").write_text((tmp / "model.json").read_text())
+        t0 = time.perf_counter()
+        for _ in range(3):
+            lp_ref, path_ref = ref.decode(X)
+        t_dec = (time.perf_counter() - t0) / 3
+        t0 = time.perf_counter()
+        for _ in range(3):
+            ll_ref = ref.score(X)
+        t_score = (time.perf_counter() - t0) / 3
+        np.save(tmp / "x.npy", X)
+        subprocess.run([str(MNEME), "hmm", "score", "--model", str(tmp / "trained.json"), "--input", str(tmp / "x.npy"),
+                        "--repeats", "5", "--json", str(tmp / "score.json")], check=True, capture_output=True)
+        sc = json.loads((tmp / "score.json").read_text())
+        same_path = float(np.mean(np.array(sc["viterbi_path"]) == path_ref))
+        rows.append(("C Viterbi (decode), T=12000, K=10", t_dec, sc["decode_seconds"], abs(sc["viterbi_logprob"] - lp_ref) / abs(lp_ref)))
+        rows.append(("C forward score, T=12000, K=10", t_score, sc["score_seconds"], abs(sc["log_likelihood"] - ll_ref) / abs(ll_ref)))
+
+        # B: 60 sequences x 100 frames, K=8 left-to-right, 20 iterations.
+        k = 8
+        starts = np.linspace(0, len(F) - 101, 60).astype(int)
+        XB = np.ascontiguousarray(np.vstack([F[s:s + 100] for s in starts]))
+        lengths = [100] * 60
+        start = np.zeros(k)
+        start[0] = 1.0
+        trans = np.zeros((k, k))
+        for i in range(k):
+            trans[i, i] = 0.9 if i < k - 1 else 1.0
+            if i < k - 1:
+                trans[i, i + 1] = 0.1
+        parts = np.array_split(np.arange(100), k)
+        means = np.array([XB[:100][p].mean(axis=0) for p in parts])
+        covars = np.tile(XB.var(axis=0), (k, 1))
+        ref, t_ref = hmmlearn_fit(XB, lengths, k, start, trans, means, covars, 20)
+        init = model_json(k, d, "LeftToRight", start, trans, means, covars)
+        rep2 = run_mneme(tmp, XB, lengths, init, 20)
+        rep1 = run_mneme(tmp, XB, lengths, init, 20, single_thread=True)
+        rows.append(("B fit, 60 x 100 frames, K=8 LR, per iteration (2 threads)", t_ref, rep2["seconds_per_iteration"], agree(rep2["history"], ref.monitor_.history)))
+        rows.append(("B fit, same, 1 thread", t_ref, rep1["seconds_per_iteration"], agree(rep1["history"], ref.monitor_.history)))
+
+    print(f"machine: {platform.machine()}, {platform.python_implementation()} {platform.python_version()}, hmmlearn {hmmlearn.__version__}, numpy {np.__version__}")
+    print(f"data: real features, D = {d}; identical initial parameters; every iteration run")
+    print(f"{'case':<58} {'hmmlearn':>10} {'mneme':>10} {'ratio':>8} {'rel. diff':>10}")
+    for name, a, b, diff in rows:
+        print(f"{name:<58} {a * 1e3:>8.2f}ms {b * 1e3:>8.3f}ms {a / b:>7.1f}x {diff:>10.1e}")
+    print(f"Viterbi paths identical on {100 * same_path:.2f} % of frames")
+
+
+if __name__ == "__main__":
+    main()
