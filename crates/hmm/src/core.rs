@@ -154,6 +154,10 @@ pub(crate) struct Lattice {
     log_alpha: Vec<f64>,
     log_beta: Vec<f64>,
     log_norm: Vec<f64>,
+    /// Backward weights of frame t+1 seen from frame t: log w (T x K), exp(log w − max) and the max.
+    log_w: Vec<f64>,
+    w: Vec<f64>,
+    w_max: Vec<f64>,
 }
 
 /// Full forward-backward: returns the log-likelihood, writes posteriors to `gamma` (T x K) and, if
@@ -170,6 +174,9 @@ pub(crate) fn forward_backward(
     lattice.log_alpha.resize(t_len * k, 0.0);
     lattice.log_beta.resize(t_len * k, 0.0);
     lattice.log_norm.resize(t_len, 0.0);
+    lattice.log_w.resize(t_len * k, 0.0);
+    lattice.w.resize(t_len * k, 0.0);
+    lattice.w_max.resize(t_len, 0.0);
     let mut state = ForwardState::new(k);
     let mut ll = 0.0;
     for t in 0..t_len {
@@ -181,14 +188,15 @@ pub(crate) fn forward_backward(
         }
         lattice.log_alpha[t * k..(t + 1) * k].copy_from_slice(&state.log_alpha);
     }
-    let (la, lb, ln) = (&lattice.log_alpha, &mut lattice.log_beta, &lattice.log_norm);
+    let Lattice { log_alpha: la, log_beta: lb, log_norm: ln, log_w: lw_all, w: w_all, w_max } = lattice;
     // Backward in the same normalisation: log w_j = log b_{t+1}(j) − log c_{t+1} + log β_{t+1}(j),
-    // log β_t(i) = log Σ_j a_ij w_j.
-    let mut lw = vec![0.0; k];
-    let mut w = vec![0.0; k];
+    // log β_t(i) = log Σ_j a_ij w_j. The weights are kept for the ξ sums below.
     lb[(t_len - 1) * k..].fill(0.0);
     for t in (0..t_len - 1).rev() {
-        let mw = next_weights(logb, lb, ln, t, k, &mut lw, &mut w);
+        let lw = &mut lw_all[t * k..(t + 1) * k];
+        let w = &mut w_all[t * k..(t + 1) * k];
+        let mw = next_weights(logb, lb, ln, t, k, lw, w);
+        w_max[t] = mw;
         for i in 0..k {
             let mut s = 0.0;
             for &(j, a) in &chain.succs[i] {
@@ -233,7 +241,7 @@ pub(crate) fn forward_backward(
     if let Some(xi) = xi_sum {
         let mut a_exp = vec![0.0; k];
         for t in 0..t_len - 1 {
-            let mw = next_weights(logb, lb, ln, t, k, &mut lw, &mut w);
+            let (lw, w, mw) = (&lw_all[t * k..(t + 1) * k], &w_all[t * k..(t + 1) * k], w_max[t]);
             let ma = la[t * k..(t + 1) * k].iter().fold(f64::NEG_INFINITY, |m, &x| m.max(x));
             let f = ma + mw;
             if f <= 600.0 {

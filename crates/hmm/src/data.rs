@@ -46,7 +46,7 @@ impl<'a> Sequences<'a> {
 
     /// One sequence of `data.len() / dim` frames.
     pub fn single(data: &'a [f64], dim: usize) -> Result<Self> {
-        if dim == 0 || data.len() % dim != 0 {
+        if dim == 0 || !data.len().is_multiple_of(dim) {
             return Err(HmmError::Dimension {
                 what: "observation values (multiple of dim)",
                 expected: dim,

@@ -449,7 +449,7 @@ impl GaussianHmm {
 
     /// T x K log emission densities of one raw sequence (row-major T x D).
     pub fn log_emissions(&self, x: &[f64]) -> Result<Vec<f64>> {
-        if x.len() % self.dim != 0 || x.is_empty() {
+        if !x.len().is_multiple_of(self.dim) || x.is_empty() {
             return Err(HmmError::Dimension { what: "frames (multiple of dim)", expected: self.dim, got: x.len() });
         }
         let center = self.model_center();

@@ -13,6 +13,10 @@
 //! states, impossible observations) never produces NaN or a panic; invalid input is a typed
 //! [`HmmError`].
 
+// Numerical kernels index several parallel arrays by state and channel; index loops read better
+// there than zipped iterators.
+#![allow(clippy::needless_range_loop)]
+
 pub mod categorical;
 mod core;
 pub mod data;

@@ -76,7 +76,7 @@ impl Topology {
 
 /// Checks that `values` (rows of `width`) are finite, non-negative and sum to one per row.
 pub fn check_stochastic(values: &[f64], width: usize, what: &'static str) -> Result<()> {
-    if width == 0 || values.len() % width != 0 {
+    if width == 0 || !values.len().is_multiple_of(width) {
         return Err(HmmError::Dimension { what, expected: width, got: values.len() });
     }
     for (r, row) in values.chunks(width).enumerate() {
@@ -95,22 +95,12 @@ pub fn check_stochastic(values: &[f64], width: usize, what: &'static str) -> Res
 /// entries that are zero in `current` stay zero (the topology), normalised. A row that receives no
 /// mass keeps its current values instead of becoming zero.
 pub(crate) fn update_row(current: &mut [f64], counts: &[f64], prior: f64) {
-    let mut sum = 0.0;
-    let mut next = [0.0f64; 64];
-    let mut heap;
-    let buf: &mut [f64] = if current.len() <= 64 {
-        &mut next[..current.len()]
-    } else {
-        heap = vec![0.0; current.len()];
-        &mut heap
-    };
-    for ((b, &c), &n) in buf.iter_mut().zip(current.iter()).zip(counts) {
-        *b = if c == 0.0 { 0.0 } else { (prior - 1.0 + n).max(0.0) };
-        sum += *b;
-    }
+    let next: Vec<f64> =
+        current.iter().zip(counts).map(|(&c, &n)| if c == 0.0 { 0.0 } else { (prior - 1.0 + n).max(0.0) }).collect();
+    let sum: f64 = next.iter().sum();
     if sum > 0.0 && sum.is_finite() {
-        for (c, b) in current.iter_mut().zip(buf.iter()) {
-            *c = b / sum;
+        for (c, v) in current.iter_mut().zip(&next) {
+            *c = v / sum;
         }
     }
 }

@@ -1,3 +1,4 @@
+#![allow(clippy::needless_range_loop)]
 //! Degenerate and invalid input: typed errors, never NaN or a panic; serialisation; generation.
 
 use mneme_hmm::{

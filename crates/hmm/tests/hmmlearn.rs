@@ -1,3 +1,4 @@
+#![allow(clippy::needless_range_loop)]
 //! Cross-check against hmmlearn 0.3.3 on real motion features (fixtures/reference/hmmlearn_fits.json,
 //! produced by scripts/hmmlearn_reference.py): from the same initial parameters, per-iteration
 //! log-likelihoods, final parameters, Viterbi paths and scores agree to 1e-8 relative.

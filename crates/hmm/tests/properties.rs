@@ -1,3 +1,4 @@
+#![allow(clippy::needless_range_loop)]
 //! Property tests of the inference kernels and Baum-Welch.
 
 use mneme_hmm::{Covariance, GaussianHmm, GaussianPrior, ParamSet, Sequences, Tolerance, Topology, TrainConfig};

@@ -1,0 +1,65 @@
+//! Criterion benches of the HMM paths that run per segment or per frame: scoring one 100-frame,
+//! 43-dimensional segment against one model (target < 20 µs), one incremental filter step, and a
+//! Viterbi pass over the same segment. Data: real features of the bundled clips (36 channels plus 7
+//! velocity channels).
+
+use criterion::{Criterion, criterion_group, criterion_main};
+use mneme::eval::{LabeledClip, StreamConfig, build_stream, shuffled_order};
+use mneme::hmm::{Covariance, GaussianHmm, GaussianPrior, Sequences, Topology, TrainConfig};
+use mneme::kinematics::{Clip, FeatureSpec, bundled_humanoid};
+use std::hint::black_box;
+
+fn real_frames() -> (Vec<f64>, usize) {
+    let model = bundled_humanoid().unwrap();
+    let clips: Vec<LabeledClip> = ["walk", "punch", "kick", "jump"]
+        .iter()
+        .map(|n| LabeledClip {
+            label: n.to_string(),
+            clip: Clip::load_deepmimic(&model, mneme::fixtures_dir().join(format!("motions/humanoid3d_{n}.txt")))
+                .unwrap(),
+        })
+        .collect();
+    let spec = FeatureSpec::heading_invariant(&model);
+    let s =
+        build_stream(&model, &clips, &shuffled_order(4, 2, 1), &spec, &StreamConfig { seed: 1, ..Default::default() })
+            .unwrap();
+    let mut out = Vec::new();
+    for (t, row) in s.features.iter().enumerate() {
+        out.extend_from_slice(row);
+        let prev = &s.features[t.saturating_sub(1)];
+        out.extend((8..15).map(|c| (row[c] - prev[c]) * 60.0));
+    }
+    (out, spec.dim() + 7)
+}
+
+fn segment_paths(c: &mut Criterion) {
+    let (x, d) = real_frames();
+    let seg = &x[..100 * d];
+    let other = &x[300 * d..400 * d];
+    for k in [10usize, 20] {
+        let mut m = GaussianHmm::new(k, d, Covariance::Diagonal, Topology::LeftToRight).unwrap();
+        m.fit(&Sequences::single(seg, d).unwrap(), &TrainConfig::default(), &GaussianPrior::default()).unwrap();
+        let probe = Sequences::single(other, d).unwrap();
+        c.bench_function(&format!("hmm/score_segment_100x{d}_k{k}"), |b| {
+            b.iter(|| black_box(m.score(black_box(&probe)).unwrap()))
+        });
+        c.bench_function(&format!("hmm/viterbi_segment_100x{d}_k{k}"), |b| {
+            b.iter(|| black_box(m.decode(black_box(&probe)).unwrap()))
+        });
+        let mut f = m.filter().unwrap();
+        let mut i = 0;
+        c.bench_function(&format!("hmm/filter_push_{d}_k{k}"), |b| {
+            b.iter(|| {
+                if i == 100 {
+                    f.reset();
+                    i = 0;
+                }
+                black_box(f.push(black_box(&other[i * d..(i + 1) * d])).unwrap());
+                i += 1;
+            })
+        });
+    }
+}
+
+criterion_group!(benches, segment_paths);
+criterion_main!(benches);
