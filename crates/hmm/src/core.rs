@@ -62,75 +62,126 @@ fn exp_or_zero(x: f64) -> f64 {
     if x > EXP_CUTOFF { x.exp() } else { 0.0 }
 }
 
-/// Filtering state of one frame: normalised log forward values and their exponentials.
+/// Probabilities below this are held as exact logarithms instead (see [`ForwardState`]).
+const DEEP: f64 = 1e-300;
+
+/// Filtering state of one frame: the normalised forward probabilities, with the exact logarithm
+/// kept for states too far below the others to be represented (probability below [`DEEP`]).
 #[derive(Debug, Clone)]
 pub(crate) struct ForwardState {
-    pub log_alpha: Vec<f64>,
+    /// Normalised forward probabilities; 0 for deep states.
     pub alpha: Vec<f64>,
-    /// Scratch: log predicted probabilities, then log joint values.
-    scratch: Vec<f64>,
+    /// Exact log forward value of deep states (−∞ for impossible ones); unused where `alpha > 0`.
+    deep_log: Vec<f64>,
+    sums: Vec<f64>,
+    slow: Vec<f64>,
+    fast: Vec<bool>,
+    prev_log: Vec<f64>,
 }
 
 impl ForwardState {
     pub fn new(k: usize) -> Self {
-        Self { log_alpha: vec![f64::NEG_INFINITY; k], alpha: vec![0.0; k], scratch: vec![0.0; k] }
+        Self {
+            alpha: vec![0.0; k],
+            deep_log: vec![f64::NEG_INFINITY; k],
+            sums: vec![0.0; k],
+            slow: vec![0.0; k],
+            fast: vec![false; k],
+            prev_log: vec![0.0; k],
+        }
+    }
+
+    /// Log of the normalised forward value of state `i`.
+    #[inline]
+    pub fn log_alpha(&self, i: usize) -> f64 {
+        if self.alpha[i] > 0.0 { self.alpha[i].ln() } else { self.deep_log[i] }
     }
 }
 
 /// One forward step. `first` uses the start probabilities; otherwise `state` holds the previous
 /// frame and is advanced. Returns the frame's log normaliser ln P(o_t | o_<t) (−∞ if impossible).
+///
+/// Fast path: a state whose mixing sum `s_j = Σ_i α_i a_ij` is safely representable costs one
+/// exponential, `s_j · exp(log b_j − shift)`, with the shift the largest emission among such states
+/// (or the largest exact value of a slow state); everything dropped by underflow is below e⁻⁵⁰ of the
+/// largest term. Slow states (the sum may have lost underflowed predecessors) are computed exactly in
+/// log space from the predecessors' logarithms.
 #[inline]
 pub(crate) fn forward_step(chain: &Chain, state: &mut ForwardState, logb: &[f64], first: bool) -> f64 {
     let k = chain.k;
-    let v = &mut state.scratch;
-    if first {
-        for j in 0..k {
-            v[j] = chain.log_start[j] + logb[j];
+    let mut shift = f64::NEG_INFINITY;
+    let mut any_slow = first;
+    for j in 0..k {
+        if first {
+            state.fast[j] = false;
+            state.slow[j] = chain.log_start[j] + logb[j];
+            shift = shift.max(state.slow[j]);
+            continue;
         }
-    } else {
-        for j in 0..k {
-            let mut s = 0.0;
-            for &(i, a) in &chain.preds[j] {
-                s += state.alpha[i] * a;
-            }
-            let lp = if s > SAFE_SUM {
-                s.ln()
-            } else {
-                // Exact log-sum-exp over the predecessors (some may be far below the others).
-                let mut m = f64::NEG_INFINITY;
-                for &(i, _) in &chain.preds[j] {
-                    m = m.max(state.log_alpha[i] + chain.log_trans[i * k + j]);
-                }
-                if m == f64::NEG_INFINITY {
-                    m
-                } else {
-                    let mut t = 0.0;
-                    for &(i, _) in &chain.preds[j] {
-                        t += (state.log_alpha[i] + chain.log_trans[i * k + j] - m).exp();
-                    }
-                    m + t.ln()
-                }
-            };
-            v[j] = lp + logb[j];
+        let mut s = 0.0;
+        for &(i, a) in &chain.preds[j] {
+            s += state.alpha[i] * a;
+        }
+        state.sums[j] = s;
+        state.fast[j] = s > SAFE_SUM;
+        if state.fast[j] {
+            shift = shift.max(logb[j]);
+        } else {
+            any_slow = true;
         }
     }
-    let shift = v.iter().fold(f64::NEG_INFINITY, |m, &x| m.max(x));
+    if any_slow && !first {
+        // Exact log-sum-exp for the slow states, from the previous frame's logarithms (computed once).
+        for i in 0..k {
+            state.prev_log[i] = state.log_alpha(i);
+        }
+        for j in 0..k {
+            if state.fast[j] {
+                continue;
+            }
+            let mut m = f64::NEG_INFINITY;
+            for &(i, _) in &chain.preds[j] {
+                m = m.max(state.prev_log[i] + chain.log_trans[i * k + j]);
+            }
+            let lp = if m == f64::NEG_INFINITY {
+                m
+            } else {
+                let mut t = 0.0;
+                for &(i, _) in &chain.preds[j] {
+                    t += (state.prev_log[i] + chain.log_trans[i * k + j] - m).exp();
+                }
+                m + t.ln()
+            };
+            state.slow[j] = lp + logb[j];
+            shift = shift.max(state.slow[j]);
+        }
+    }
     if shift == f64::NEG_INFINITY || shift.is_nan() {
-        state.log_alpha.fill(f64::NEG_INFINITY);
         state.alpha.fill(0.0);
+        state.deep_log.fill(f64::NEG_INFINITY);
         return f64::NEG_INFINITY;
     }
     let mut sum = 0.0;
     for j in 0..k {
-        let e = exp_or_zero(v[j] - shift);
+        let e = if state.fast[j] {
+            state.sums[j] * exp_or_zero(logb[j] - shift)
+        } else {
+            exp_or_zero(state.slow[j] - shift)
+        };
         state.alpha[j] = e;
         sum += e;
     }
     let log_norm = shift + sum.ln();
     let inv = 1.0 / sum;
     for j in 0..k {
-        state.log_alpha[j] = v[j] - log_norm;
-        state.alpha[j] *= inv;
+        let a = state.alpha[j] * inv;
+        if a < DEEP {
+            let v = if state.fast[j] { state.sums[j].ln() + logb[j] } else { state.slow[j] };
+            state.deep_log[j] = v - log_norm;
+            state.alpha[j] = 0.0;
+        } else {
+            state.alpha[j] = a;
+        }
     }
     log_norm
 }
@@ -186,7 +237,9 @@ pub(crate) fn forward_backward(
         if ll == f64::NEG_INFINITY {
             return ll;
         }
-        lattice.log_alpha[t * k..(t + 1) * k].copy_from_slice(&state.log_alpha);
+        for i in 0..k {
+            lattice.log_alpha[t * k + i] = state.log_alpha(i);
+        }
     }
     let Lattice { log_alpha: la, log_beta: lb, log_norm: ln, log_w: lw_all, w: w_all, w_max } = lattice;
     // Backward in the same normalisation: log w_j = log b_{t+1}(j) − log c_{t+1} + log β_{t+1}(j),

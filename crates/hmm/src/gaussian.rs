@@ -102,7 +102,7 @@ impl GaussianPrior {
 }
 
 /// A hidden Markov model with Gaussian emissions.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[derive(Debug, Clone, Serialize, Deserialize)]
 #[serde(try_from = "GaussianHmmRepr", into = "GaussianHmmRepr")]
 pub struct GaussianHmm {
     n_states: usize,
@@ -113,6 +113,28 @@ pub struct GaussianHmm {
     transmat: Vec<f64>,
     means: Vec<f64>,
     covars: Vec<f64>,
+    /// Emission terms and chain derived from the parameters, built on first use and dropped by
+    /// every change, so repeated scoring (the tree scores many segments against each model) does
+    /// not recompute K x D logarithms per call.
+    cache: std::sync::OnceLock<Derived>,
+}
+
+impl PartialEq for GaussianHmm {
+    fn eq(&self, o: &Self) -> bool {
+        (self.n_states, self.dim, self.covariance, self.topology) == (o.n_states, o.dim, o.covariance, o.topology)
+            && self.startprob == o.startprob
+            && self.transmat == o.transmat
+            && self.means == o.means
+            && self.covars == o.covars
+    }
+}
+
+/// What scoring needs, derived from the parameters.
+#[derive(Debug, Clone)]
+struct Derived {
+    center: Vec<f64>,
+    terms: Terms,
+    chain: Chain,
 }
 
 /// The serialised form, with a format version.
@@ -172,6 +194,7 @@ impl std::fmt::Display for GaussianHmm {
 }
 
 /// Precomputed per-model emission terms.
+#[derive(Debug, Clone)]
 enum Terms {
     Diagonal {
         /// Row-major 2D x K: rows 0..D are −½/σ², rows D..2D are μ̃/σ².
@@ -205,7 +228,17 @@ impl GaussianHmm {
                 c
             }
         };
-        Ok(Self { n_states, dim, covariance, topology, startprob, transmat, means: vec![0.0; n_states * dim], covars })
+        Ok(Self {
+            n_states,
+            dim,
+            covariance,
+            topology,
+            startprob,
+            transmat,
+            means: vec![0.0; n_states * dim],
+            covars,
+            cache: std::sync::OnceLock::new(),
+        })
     }
 
     /// Number of hidden states.
@@ -254,6 +287,7 @@ impl GaussianHmm {
             return Err(HmmError::Dimension { what: "startprob", expected: self.n_states, got: p.len() });
         }
         check_stochastic(p, self.n_states, "startprob")?;
+        self.cache = std::sync::OnceLock::new();
         self.startprob.copy_from_slice(p);
         Ok(())
     }
@@ -266,6 +300,7 @@ impl GaussianHmm {
             return Err(HmmError::Dimension { what: "transmat", expected: k * k, got: a.len() });
         }
         check_stochastic(a, k, "transmat")?;
+        self.cache = std::sync::OnceLock::new();
         self.transmat.copy_from_slice(a);
         Ok(())
     }
@@ -278,6 +313,7 @@ impl GaussianHmm {
         if let Some(i) = m.iter().position(|v| !v.is_finite()) {
             return Err(HmmError::NonFinite { what: "means", index: i });
         }
+        self.cache = std::sync::OnceLock::new();
         self.means.copy_from_slice(m);
         Ok(())
     }
@@ -315,8 +351,19 @@ impl GaussianHmm {
                 }
             }
         }
+        self.cache = std::sync::OnceLock::new();
         self.covars.copy_from_slice(c);
         Ok(())
+    }
+
+    fn derived(&self) -> Result<&Derived> {
+        if let Some(d) = self.cache.get() {
+            return Ok(d);
+        }
+        let center = self.model_center();
+        let terms = self.terms(&center)?;
+        let derived = Derived { center, terms, chain: self.chain() };
+        Ok(self.cache.get_or_init(|| derived))
     }
 
     fn chain(&self) -> Chain {
@@ -385,13 +432,10 @@ impl GaussianHmm {
         let t = x.len() / d;
         match self.covariance {
             Covariance::Diagonal => {
-                let mut z = vec![0.0; t * 2 * d];
-                for (row, zr) in x.chunks_exact(d).zip(z.chunks_exact_mut(2 * d)) {
-                    for j in 0..d {
-                        let v = row[j] - center[j];
-                        zr[j] = v * v;
-                        zr[d + j] = v;
-                    }
+                let mut z = Vec::with_capacity(t * 2 * d);
+                for row in x.chunks_exact(d) {
+                    z.extend(row.iter().zip(center).map(|(a, c)| (a - c) * (a - c)));
+                    z.extend(row.iter().zip(center).map(|(a, c)| a - c));
                 }
                 z
             }
@@ -452,27 +496,24 @@ impl GaussianHmm {
         if !x.len().is_multiple_of(self.dim) || x.is_empty() {
             return Err(HmmError::Dimension { what: "frames (multiple of dim)", expected: self.dim, got: x.len() });
         }
-        let center = self.model_center();
-        let terms = self.terms(&center)?;
-        let z = self.prepare(x, &center);
+        let Derived { center, terms, .. } = self.derived()?;
+        let z = self.prepare(x, center);
         let mut out = Vec::new();
-        self.log_emissions_prepared(&z, &terms, &center, &mut out);
+        self.log_emissions_prepared(&z, terms, center, &mut out);
         Ok(out)
     }
 
     /// Total log-likelihood of the sequences (hmmlearn `score`).
     pub fn score(&self, seqs: &Sequences) -> Result<f64> {
         self.check_dim(seqs)?;
-        let chain = self.chain();
-        let center = self.model_center();
-        let terms = self.terms(&center)?;
+        let Derived { center, terms, chain } = self.derived()?;
         let mut state = ForwardState::new(self.n_states);
         let mut logb = Vec::new();
         let mut total = 0.0;
         for i in 0..seqs.len() {
-            let z = self.prepare(seqs.get(i), &center);
-            self.log_emissions_prepared(&z, &terms, &center, &mut logb);
-            total += forward_log_likelihood(&chain, &logb, &mut state);
+            let z = self.prepare(seqs.get(i), center);
+            self.log_emissions_prepared(&z, terms, center, &mut logb);
+            total += forward_log_likelihood(chain, &logb, &mut state);
         }
         Ok(total)
     }
@@ -486,18 +527,16 @@ impl GaussianHmm {
     /// hmmlearn's `score_samples`.
     pub fn score_samples(&self, seqs: &Sequences) -> Result<(f64, Vec<f64>)> {
         self.check_dim(seqs)?;
-        let chain = self.chain();
-        let center = self.model_center();
-        let terms = self.terms(&center)?;
+        let Derived { center, terms, chain } = self.derived()?;
         let mut lattice = Lattice::default();
         let mut logb = Vec::new();
         let mut total = 0.0;
         let mut post = Vec::with_capacity(seqs.frames() * self.n_states);
         for i in 0..seqs.len() {
-            let z = self.prepare(seqs.get(i), &center);
-            self.log_emissions_prepared(&z, &terms, &center, &mut logb);
+            let z = self.prepare(seqs.get(i), center);
+            self.log_emissions_prepared(&z, terms, center, &mut logb);
             let mut gamma = vec![0.0; logb.len()];
-            total += forward_backward(&chain, &logb, &mut lattice, &mut gamma, None);
+            total += forward_backward(chain, &logb, &mut lattice, &mut gamma, None);
             post.extend_from_slice(&gamma);
         }
         Ok((total, post))
@@ -507,17 +546,15 @@ impl GaussianHmm {
     /// log-probabilities (hmmlearn `decode`).
     pub fn decode(&self, seqs: &Sequences) -> Result<(f64, Vec<usize>)> {
         self.check_dim(seqs)?;
-        let chain = self.chain();
-        let center = self.model_center();
-        let terms = self.terms(&center)?;
+        let Derived { center, terms, chain } = self.derived()?;
         let mut logb = Vec::new();
         let mut path = Vec::new();
         let mut all = Vec::with_capacity(seqs.frames());
         let mut total = 0.0;
         for i in 0..seqs.len() {
-            let z = self.prepare(seqs.get(i), &center);
-            self.log_emissions_prepared(&z, &terms, &center, &mut logb);
-            total += viterbi(&chain, &logb, &mut path);
+            let z = self.prepare(seqs.get(i), center);
+            self.log_emissions_prepared(&z, terms, center, &mut logb);
+            total += viterbi(chain, &logb, &mut path);
             all.extend_from_slice(&path);
         }
         Ok((total, all))
@@ -562,6 +599,7 @@ impl GaussianHmm {
         let floor: Vec<f64> =
             data_var.iter().map(|v| (prior.relative_variance_floor * v).max(prior.min_variance)).collect();
         self.initialize(seqs, config, &floor, &data_var)?;
+        self.cache = std::sync::OnceLock::new();
 
         let prepared: Vec<Vec<f64>> = (0..seqs.len()).map(|i| self.prepare(seqs.get(i), &center)).collect();
         let mut report = FitReport::new();
@@ -593,6 +631,7 @@ impl GaussianHmm {
                 }
             }
             self.m_step_emissions(&acc, &center, prior, &floor, config)?;
+            self.cache = std::sync::OnceLock::new();
             if report.record(stats.log_likelihood, config) {
                 break;
             }
