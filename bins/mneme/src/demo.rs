@@ -3,7 +3,8 @@
 //! Today it runs everything that exists: it loads the bundled humanoid and the 15 DeepMimic clips,
 //! builds a shuffled evaluation stream of all of them (time-warped, repeated, noisy) and writes it
 //! with its ground truth, then tracks the stream's virtual markers with the on-line IK solver and
-//! reports how well the body is recovered. It grows into the full learning demo as the pipeline lands.
+//! reports how well the body is recovered, and trains one HMM per motion on the first pass of the
+//! stream to recognise the second pass. It grows into the full learning demo as the pipeline lands.
 
 use std::path::PathBuf;
 use std::time::Instant;
@@ -125,6 +126,72 @@ pub fn run(args: DemoArgs) -> Result<()> {
         (joint_err / n_joint as f64).to_degrees(),
         1e6 * ik_time / stream.len() as f64
     );
+    recognize_segments(&stream)?;
     println!("\ndone in {:.2} s", started.elapsed().as_secs_f64());
+    Ok(())
+}
+
+/// Trains one left-to-right HMM per motion on the first pass's ground-truth segments and recognises
+/// the second pass's segments by per-frame log-likelihood (the stream presents every clip twice).
+fn recognize_segments(stream: &mneme_eval::Stream) -> Result<()> {
+    use mneme_hmm::{Covariance, GaussianHmm, GaussianPrior, ScoredModel, Sequences, Topology, TrainConfig};
+    let started = Instant::now();
+    let d = stream.channels.len();
+    let rows = |seg: &mneme_eval::SegmentTruth| -> Vec<f64> { stream.features[seg.start..seg.end].concat() };
+    let n_labels = stream.label_names.len();
+    let (first, second) = stream.segments.split_at(n_labels);
+    let mut models: Vec<Option<(GaussianHmm, Vec<f64>)>> = vec![None; n_labels];
+    for seg in first {
+        let x = rows(seg);
+        let frames = seg.end - seg.start;
+        let states = (frames / 5).clamp(5, 20);
+        let mut m = GaussianHmm::new(states, d, Covariance::Diagonal, Topology::LeftToRight)?;
+        m.fit(&Sequences::single(&x, d)?, &TrainConfig::default(), &GaussianPrior::default())?;
+        models[seg.label] = Some((m, x));
+    }
+    let models: Vec<(GaussianHmm, Vec<f64>)> =
+        models.into_iter().map(|m| m.expect("every label appears in the first pass")).collect();
+    let train_time = started.elapsed().as_secs_f64();
+    let mut correct = 0;
+    let mut confusions = Vec::new();
+    for seg in second {
+        let x = rows(seg);
+        let seqs = Sequences::single(&x, d)?;
+        let mut best = (f64::NEG_INFINITY, 0);
+        for (label, (m, _)) in models.iter().enumerate() {
+            let ll = m.score_per_frame(&seqs)?;
+            if ll > best.0 {
+                best = (ll, label);
+            }
+        }
+        if best.1 == seg.label {
+            correct += 1;
+        } else {
+            confusions.push(format!("{} -> {}", stream.label_names[seg.label], stream.label_names[best.1]));
+        }
+    }
+    let scored: Vec<ScoredModel> =
+        models.iter().map(|(m, x)| ScoredModel::new(m, Sequences::single(x, d)?)).collect::<Result<_, _>>()?;
+    let mut nearest = Vec::new();
+    for (i, a) in scored.iter().enumerate() {
+        let mut best = (f64::INFINITY, 0);
+        for (j, b) in scored.iter().enumerate() {
+            if i != j {
+                let dist = a.distance(b)?;
+                if dist < best.0 {
+                    best = (dist, j);
+                }
+            }
+        }
+        nearest.push(format!("{} ~ {} ({:.1})", stream.label_names[i], stream.label_names[best.1], best.0));
+    }
+    println!(
+        "\nHMMs: one left-to-right model per motion from the first pass ({} models, {:.2} s to train);\n      second-pass segments recognised by per-frame log-likelihood: {correct}/{} correct{}",
+        models.len(),
+        train_time,
+        second.len(),
+        if confusions.is_empty() { String::new() } else { format!(" (confused: {})", confusions.join(", ")) }
+    );
+    println!("      nearest motion by HMM distance: {}", nearest.join(", "));
     Ok(())
 }
