@@ -4,21 +4,14 @@
 //! velocity channels).
 
 use criterion::{Criterion, criterion_group, criterion_main};
-use mneme::eval::{LabeledClip, StreamConfig, build_stream, shuffled_order};
+use mneme::eval::{StreamConfig, build_stream, shuffled_order};
 use mneme::hmm::{Covariance, GaussianHmm, GaussianPrior, Sequences, Topology, TrainConfig};
-use mneme::kinematics::{Clip, FeatureSpec, bundled_humanoid};
+use mneme::kinematics::{FeatureSpec, bundled_humanoid};
 use std::hint::black_box;
 
 fn real_frames() -> (Vec<f64>, usize) {
     let model = bundled_humanoid().unwrap();
-    let clips: Vec<LabeledClip> = ["walk", "punch", "kick", "jump"]
-        .iter()
-        .map(|n| LabeledClip {
-            label: n.to_string(),
-            clip: Clip::load_deepmimic(&model, mneme::fixtures_dir().join(format!("motions/humanoid3d_{n}.txt")))
-                .unwrap(),
-        })
-        .collect();
+    let clips = mneme::fixture_clips(&model, &["walk", "punch", "kick", "jump"]).unwrap();
     let spec = FeatureSpec::heading_invariant(&model);
     let s =
         build_stream(&model, &clips, &shuffled_order(4, 2, 1), &spec, &StreamConfig { seed: 1, ..Default::default() })

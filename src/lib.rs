@@ -13,3 +13,18 @@ pub use mneme_kinematics as kinematics;
 pub fn fixtures_dir() -> std::path::PathBuf {
     std::path::PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("fixtures")
 }
+
+/// The bundled DeepMimic clips with these names (`"walk"`, `"punch"`, …), each labelled by its name,
+/// loaded for `model` (normally [`kinematics::bundled_humanoid`]).
+pub fn fixture_clips(
+    model: &kinematics::Model,
+    names: &[&str],
+) -> Result<Vec<eval::LabeledClip>, kinematics::KinematicsError> {
+    names
+        .iter()
+        .map(|n| {
+            let path = fixtures_dir().join(format!("motions/humanoid3d_{n}.txt"));
+            Ok(eval::LabeledClip { label: n.to_string(), clip: kinematics::Clip::load_deepmimic(model, path)? })
+        })
+        .collect()
+}

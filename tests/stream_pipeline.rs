@@ -1,23 +1,16 @@
 //! End to end across crates: real clips -> stream -> CSV on disk -> read back -> decode to poses ->
 //! markers -> on-line IK, checking what survives each step.
 
-use mneme::eval::{LabeledClip, StreamConfig, build_stream, read_csv, shuffled_order, write_csv};
+use mneme::eval::{StreamConfig, build_stream, read_csv, shuffled_order, write_csv};
 use mneme::kinematics::nalgebra::{Isometry3, Point3};
 use mneme::kinematics::{
-    Clip, FeatureDecoder, FeatureSpec, IkConfig, IkSolver, JointKind, MarkerSet, Pose, bundled_humanoid,
+    FeatureDecoder, FeatureSpec, IkConfig, IkSolver, JointKind, MarkerSet, Pose, bundled_humanoid,
 };
 
 #[test]
 fn stream_survives_disk_decoding_and_ik() {
     let model = bundled_humanoid().unwrap();
-    let clips: Vec<LabeledClip> = ["walk", "punch", "jump", "kick"]
-        .iter()
-        .map(|n| LabeledClip {
-            label: n.to_string(),
-            clip: Clip::load_deepmimic(&model, mneme::fixtures_dir().join(format!("motions/humanoid3d_{n}.txt")))
-                .unwrap(),
-        })
-        .collect();
+    let clips = mneme::fixture_clips(&model, &["walk", "punch", "jump", "kick"]).unwrap();
     let spec = FeatureSpec::full(&model);
     let config = StreamConfig { warp: 0.15, max_cycles: 2, seed: 21, ..Default::default() };
     let stream = build_stream(&model, &clips, &shuffled_order(clips.len(), 2, 21), &spec, &config).unwrap();

@@ -8,7 +8,7 @@ use serde::{Deserialize, Serialize};
 use crate::core::{Chain, ForwardState, Lattice, forward_backward, forward_log_likelihood, viterbi};
 use crate::data::SymbolSequences;
 use crate::error::{HmmError, Result};
-use crate::markov::{Topology, check_stochastic, update_row};
+use crate::markov::{Topology, check_startprob, check_stochastic, check_transmat, draw, update_row};
 use crate::train::{FitReport, InitStrategy, TrainConfig, e_step};
 
 /// Version of the serialised form written by this build.
@@ -110,21 +110,14 @@ impl CategoricalHmm {
 
     /// Sets the start probabilities.
     pub fn set_startprob(&mut self, p: &[f64]) -> Result<()> {
-        if p.len() != self.n_states {
-            return Err(HmmError::Dimension { what: "startprob", expected: self.n_states, got: p.len() });
-        }
-        check_stochastic(p, self.n_states, "startprob")?;
+        check_startprob(p, self.n_states)?;
         self.startprob.copy_from_slice(p);
         Ok(())
     }
 
     /// Sets the transition matrix.
     pub fn set_transmat(&mut self, a: &[f64]) -> Result<()> {
-        let k = self.n_states;
-        if a.len() != k * k {
-            return Err(HmmError::Dimension { what: "transmat", expected: k * k, got: a.len() });
-        }
-        check_stochastic(a, k, "transmat")?;
+        check_transmat(a, self.n_states)?;
         self.transmat.copy_from_slice(a);
         Ok(())
     }
@@ -319,17 +312,6 @@ impl CategoricalHmm {
     pub fn sample(&self, n: usize, seed: u64) -> (Vec<usize>, Vec<usize>) {
         let (k, m) = (self.n_states, self.n_symbols);
         let mut rng = ChaCha8Rng::seed_from_u64(seed);
-        let draw = |p: &[f64], rng: &mut ChaCha8Rng| {
-            let u: f64 = rng.random();
-            let mut acc = 0.0;
-            for (i, &v) in p.iter().enumerate() {
-                acc += v;
-                if u < acc {
-                    return i;
-                }
-            }
-            p.iter().rposition(|&v| v > 0.0).unwrap_or(0)
-        };
         let mut states = Vec::with_capacity(n);
         let mut symbols = Vec::with_capacity(n);
         for t in 0..n {

@@ -2,6 +2,20 @@
 
 use crate::error::{HmmError, Result};
 
+/// Frame ranges of consecutive sequences of the given lengths (none may be empty).
+fn bounds(lengths: &[usize]) -> Result<Vec<(usize, usize)>> {
+    let mut out = Vec::with_capacity(lengths.len());
+    let mut start = 0;
+    for (i, &len) in lengths.iter().enumerate() {
+        if len == 0 {
+            return Err(HmmError::EmptySequence { index: i });
+        }
+        out.push((start, start + len));
+        start += len;
+    }
+    Ok(out)
+}
+
 /// Several sequences of `dim`-dimensional frames, stored row-major one after the other.
 #[derive(Debug, Clone)]
 pub struct Sequences<'a> {
@@ -32,16 +46,7 @@ impl<'a> Sequences<'a> {
         if let Some(i) = data.iter().position(|v| !v.is_finite()) {
             return Err(HmmError::NonFinite { what: "observations", index: i });
         }
-        let mut bounds = Vec::with_capacity(lengths.len());
-        let mut start = 0;
-        for (i, &len) in lengths.iter().enumerate() {
-            if len == 0 {
-                return Err(HmmError::EmptySequence { index: i });
-            }
-            bounds.push((start, start + len));
-            start += len;
-        }
-        Ok(Self { data, dim, bounds })
+        Ok(Self { data, dim, bounds: bounds(lengths)? })
     }
 
     /// One sequence of `data.len() / dim` frames.
@@ -110,16 +115,7 @@ impl<'a> SymbolSequences<'a> {
         if total != data.len() {
             return Err(HmmError::Dimension { what: "symbols (sum of lengths)", expected: total, got: data.len() });
         }
-        let mut bounds = Vec::with_capacity(lengths.len());
-        let mut start = 0;
-        for (i, &len) in lengths.iter().enumerate() {
-            if len == 0 {
-                return Err(HmmError::EmptySequence { index: i });
-            }
-            bounds.push((start, start + len));
-            start += len;
-        }
-        Ok(Self { data, bounds })
+        Ok(Self { data, bounds: bounds(lengths)? })
     }
 
     /// One sequence.

@@ -15,7 +15,7 @@
 
 use faer::linalg::matmul::matmul;
 use faer::{Accum, Mat, MatMut, MatRef, Par, Side};
-use rand::{Rng, SeedableRng};
+use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 use rand_distr::{Distribution, StandardNormal};
 use serde::{Deserialize, Serialize};
@@ -26,7 +26,7 @@ use crate::core::{
 use crate::data::Sequences;
 use crate::error::{HmmError, Result};
 use crate::kmeans::kmeans;
-use crate::markov::{Topology, check_stochastic, update_row};
+use crate::markov::{Topology, check_startprob, check_transmat, draw, update_row};
 use crate::train::{FitReport, InitStrategy, TrainConfig, e_step};
 
 /// Clears the upper halves of the vector registers after a faer product.
@@ -283,10 +283,7 @@ impl GaussianHmm {
 
     /// Sets the start probabilities (must be stochastic and respect the topology).
     pub fn set_startprob(&mut self, p: &[f64]) -> Result<()> {
-        if p.len() != self.n_states {
-            return Err(HmmError::Dimension { what: "startprob", expected: self.n_states, got: p.len() });
-        }
-        check_stochastic(p, self.n_states, "startprob")?;
+        check_startprob(p, self.n_states)?;
         self.cache = std::sync::OnceLock::new();
         self.startprob.copy_from_slice(p);
         Ok(())
@@ -295,11 +292,7 @@ impl GaussianHmm {
     /// Sets the transition matrix (row-major K x K, rows stochastic). Zeros it contains stay zero
     /// through training, whatever the topology says.
     pub fn set_transmat(&mut self, a: &[f64]) -> Result<()> {
-        let k = self.n_states;
-        if a.len() != k * k {
-            return Err(HmmError::Dimension { what: "transmat", expected: k * k, got: a.len() });
-        }
-        check_stochastic(a, k, "transmat")?;
+        check_transmat(a, self.n_states)?;
         self.cache = std::sync::OnceLock::new();
         self.transmat.copy_from_slice(a);
         Ok(())
@@ -843,17 +836,6 @@ impl GaussianHmm {
                         .ok_or(HmmError::NotPositiveDefinite { state: s })
                 })
                 .collect::<Result<_>>()?,
-        };
-        let draw = |p: &[f64], rng: &mut ChaCha8Rng| -> usize {
-            let u: f64 = rng.random();
-            let mut acc = 0.0;
-            for (i, &v) in p.iter().enumerate() {
-                acc += v;
-                if u < acc {
-                    return i;
-                }
-            }
-            p.iter().rposition(|&v| v > 0.0).unwrap_or(0)
         };
         let mut states = Vec::with_capacity(n);
         let mut obs = Vec::with_capacity(n * d);

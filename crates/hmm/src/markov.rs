@@ -104,3 +104,32 @@ pub(crate) fn update_row(current: &mut [f64], counts: &[f64], prior: f64) {
         }
     }
 }
+
+/// Checks a start vector for `k` states.
+pub(crate) fn check_startprob(p: &[f64], k: usize) -> Result<()> {
+    if p.len() != k {
+        return Err(HmmError::Dimension { what: "startprob", expected: k, got: p.len() });
+    }
+    check_stochastic(p, k, "startprob")
+}
+
+/// Checks a row-major K x K transition matrix.
+pub(crate) fn check_transmat(a: &[f64], k: usize) -> Result<()> {
+    if a.len() != k * k {
+        return Err(HmmError::Dimension { what: "transmat", expected: k * k, got: a.len() });
+    }
+    check_stochastic(a, k, "transmat")
+}
+
+/// Draws an index from the distribution `p` (the last nonzero entry absorbs rounding).
+pub(crate) fn draw<R: rand::Rng>(p: &[f64], rng: &mut R) -> usize {
+    let u: f64 = rng.random();
+    let mut acc = 0.0;
+    for (i, &v) in p.iter().enumerate() {
+        acc += v;
+        if u < acc {
+            return i;
+        }
+    }
+    p.iter().rposition(|&v| v > 0.0).unwrap_or(0)
+}

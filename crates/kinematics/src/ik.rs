@@ -162,21 +162,9 @@ impl IkSolver {
             }
             self.trial.clone_from(pose);
             model.integrate(&mut self.trial, &self.velocity);
-            let predicted_err = marker_error(
-                model,
-                &self.markers,
-                &self.trial,
-                targets,
-                valid,
-                &mut self.trial_link_poses,
-                &mut self.trial_predicted,
-            )?;
             self.previous.clone_from(pose);
-            if predicted_err < err {
-                std::mem::swap(pose, &mut self.trial);
-                std::mem::swap(&mut self.link_poses, &mut self.trial_link_poses);
-                std::mem::swap(&mut self.predicted, &mut self.trial_predicted);
-                err = predicted_err;
+            if let Some(better) = self.accept_trial_if_better(model, pose, targets, valid, err)? {
+                err = better;
             }
         } else {
             self.previous.clone_from(pose);
@@ -258,20 +246,8 @@ impl IkSolver {
             }
             self.trial.clone_from(pose);
             model.integrate(&mut self.trial, self.step.as_slice());
-            let trial_err = marker_error(
-                model,
-                &self.markers,
-                &self.trial,
-                targets,
-                valid,
-                &mut self.trial_link_poses,
-                &mut self.trial_predicted,
-            )?;
-            if trial_err < err {
-                std::mem::swap(pose, &mut self.trial);
-                std::mem::swap(&mut self.link_poses, &mut self.trial_link_poses);
-                std::mem::swap(&mut self.predicted, &mut self.trial_predicted);
-                err = trial_err;
+            if let Some(better) = self.accept_trial_if_better(model, pose, targets, valid, err)? {
+                err = better;
                 self.lambda = (self.lambda * 0.1).max(1e-9);
             } else {
                 self.lambda = (self.lambda * 10.0).min(1e6);
@@ -280,6 +256,34 @@ impl IkSolver {
         self.warm = true;
         let rms = if valid_markers > 0 { (err / valid_markers as f64).sqrt() } else { 0.0 };
         Ok(IkReport { rms, iterations: budget, valid_markers })
+    }
+
+    /// Scores `self.trial`; if its marker error is below `err`, makes it the current pose (with its
+    /// link poses and marker positions) and returns the new error.
+    fn accept_trial_if_better(
+        &mut self,
+        model: &Model,
+        pose: &mut Pose,
+        targets: &[Point3<f64>],
+        valid: Option<&[bool]>,
+        err: f64,
+    ) -> Result<Option<f64>> {
+        let trial_err = marker_error(
+            model,
+            &self.markers,
+            &self.trial,
+            targets,
+            valid,
+            &mut self.trial_link_poses,
+            &mut self.trial_predicted,
+        )?;
+        if trial_err >= err {
+            return Ok(None);
+        }
+        std::mem::swap(pose, &mut self.trial);
+        std::mem::swap(&mut self.link_poses, &mut self.trial_link_poses);
+        std::mem::swap(&mut self.predicted, &mut self.trial_predicted);
+        Ok(Some(trial_err))
     }
 
     /// Sets the root pose by Kabsch alignment of the root link's markers (needs 3 valid ones).
