@@ -25,6 +25,10 @@ const EXP_CUTOFF: f64 = -700.0;
 #[derive(Debug, Clone)]
 pub(crate) struct Chain {
     pub k: usize,
+    /// Row-major transition matrix, and whether it is dense enough for row-wise vector loops.
+    pub trans: Vec<f64>,
+    pub dense: bool,
+    pub start_prob: Vec<f64>,
     pub log_start: Vec<f64>,
     pub log_trans: Vec<f64>,
     /// For each state j: (i, a_ij) for every nonzero a_ij.
@@ -47,8 +51,12 @@ impl Chain {
                 }
             }
         }
+        let nonzero = trans.iter().filter(|&&a| a > 0.0).count();
         Self {
             k,
+            trans: trans.to_vec(),
+            dense: 4 * nonzero > k * k,
+            start_prob: start.to_vec(),
             log_start: start.iter().map(|p| p.ln()).collect(),
             log_trans: trans.iter().map(|p| p.ln()).collect(),
             preds,
@@ -61,6 +69,13 @@ impl Chain {
 fn exp_or_zero(x: f64) -> f64 {
     if x > EXP_CUTOFF { x.exp() } else { 0.0 }
 }
+
+/// Scaled pass: a reachable state whose normalised forward value falls below this is dropped and
+/// marked lost.
+const LOST: f64 = 1e-290;
+/// Scaled pass: a sum fed by a lost state must exceed this, so that what was dropped (below LOST)
+/// is at most 1e-20 of it; otherwise the exact pass runs.
+const LOST_MARGIN: f64 = 1e-270;
 
 /// Probabilities below this are held as exact logarithms instead (see [`ForwardState`]).
 const DEEP: f64 = 1e-300;
@@ -209,11 +224,221 @@ pub(crate) struct Lattice {
     log_w: Vec<f64>,
     w: Vec<f64>,
     w_max: Vec<f64>,
+    /// Scaled pass: states whose forward value underflowed (T x K), and predicted probabilities.
+    lost: Vec<bool>,
+    pred: Vec<f64>,
 }
 
 /// Full forward-backward: returns the log-likelihood, writes posteriors to `gamma` (T x K) and, if
 /// given, adds expected transition counts Σ_t ξ_t(i, j) to `xi_sum` (K x K).
+///
+/// Runs the classic scaled recursion first (K exponentials per frame, nothing else transcendental)
+/// and keeps its result when it is provably exact: no state the data may still need was lost to
+/// underflow. Otherwise the sequence is redone by [`forward_backward_exact`].
 pub(crate) fn forward_backward(
+    chain: &Chain,
+    logb: &[f64],
+    lattice: &mut Lattice,
+    gamma: &mut [f64],
+    xi_sum: Option<&mut [f64]>,
+) -> f64 {
+    let k = chain.k;
+    let mut xi_local = xi_sum.as_ref().map(|_| vec![0.0; k * k]);
+    match forward_backward_scaled(chain, logb, lattice, gamma, xi_local.as_deref_mut()) {
+        Some(ll) => {
+            if let (Some(dst), Some(src)) = (xi_sum, xi_local) {
+                for (d, s) in dst.iter_mut().zip(src) {
+                    *d += s;
+                }
+            }
+            ll
+        }
+        None => forward_backward_exact(chain, logb, lattice, gamma, xi_sum),
+    }
+}
+
+/// Rabiner's scaled forward-backward in probability space, or `None` when scaling may have lost a
+/// state that matters: a state whose forward (or backward) mass is at most [`SAFE_SUM`] while one
+/// of its predecessors (successors) underflowed, or a frame whose normaliser is at most `SAFE_SUM`.
+/// Underflowed states that are not needed carry less than 1e-280 of any sum they enter.
+fn forward_backward_scaled(
+    chain: &Chain,
+    logb: &[f64],
+    lattice: &mut Lattice,
+    gamma: &mut [f64],
+    xi_sum: Option<&mut [f64]>,
+) -> Option<f64> {
+    let k = chain.k;
+    let t_len = logb.len() / k;
+    let Lattice { log_alpha: alpha, log_beta: beta, log_w: emit, lost, pred, .. } = lattice;
+    alpha.resize(t_len * k, 0.0);
+    beta.resize(t_len * k, 0.0);
+    emit.resize(t_len * k, 0.0);
+    lost.resize(t_len * k, false);
+    pred.resize(k, 0.0);
+    let mut ll = 0.0;
+    for t in 0..t_len {
+        let row = &logb[t * k..(t + 1) * k];
+        if t == 0 {
+            pred.copy_from_slice(&chain.start_prob);
+        } else {
+            let prev = &alpha[(t - 1) * k..t * k];
+            let prev_lost = &lost[(t - 1) * k..t * k];
+            if chain.dense {
+                // pred = Σ_i α_i A[i, :], row by row (contiguous, vectorisable).
+                pred.fill(0.0);
+                for (i, &ai) in prev.iter().enumerate() {
+                    if ai != 0.0 {
+                        for (p, &a) in pred.iter_mut().zip(&chain.trans[i * k..(i + 1) * k]) {
+                            *p += ai * a;
+                        }
+                    }
+                }
+            } else {
+                for j in 0..k {
+                    let mut s = 0.0;
+                    for &(i, a) in &chain.preds[j] {
+                        s += prev[i] * a;
+                    }
+                    pred[j] = s;
+                }
+            }
+            let any_lost = prev_lost.iter().any(|&l| l);
+            for j in 0..k {
+                if pred[j] > LOST_MARGIN || (pred[j] > 0.0 && !any_lost) {
+                    continue;
+                }
+                // Small or zero: was mass lost on the way in?
+                let mut needs_lost = false;
+                let mut fed = false;
+                for &(i, _) in &chain.preds[j] {
+                    needs_lost |= prev_lost[i];
+                    fed |= prev[i] > 0.0;
+                }
+                if (needs_lost && pred[j] <= LOST_MARGIN) || (pred[j] == 0.0 && fed) {
+                    return None;
+                }
+            }
+        }
+        let mut shift = f64::NEG_INFINITY;
+        for j in 0..k {
+            if pred[j] > 0.0 && row[j] > shift {
+                shift = row[j];
+            }
+        }
+        if shift == f64::NEG_INFINITY {
+            return None;
+        }
+        let (a_row, rest) = alpha[t * k..].split_at_mut(k);
+        let _ = rest;
+        let e_row = &mut emit[t * k..(t + 1) * k];
+        let l_row = &mut lost[t * k..(t + 1) * k];
+        let mut sum = 0.0;
+        for j in 0..k {
+            let e = if pred[j] > 0.0 { exp_or_zero(row[j] - shift) } else { 0.0 };
+            e_row[j] = e;
+            a_row[j] = e * pred[j];
+            sum += a_row[j];
+        }
+        if sum <= SAFE_SUM {
+            return None;
+        }
+        let inv = 1.0 / sum;
+        for j in 0..k {
+            let a = a_row[j] * inv;
+            l_row[j] = pred[j] > 0.0 && a < LOST;
+            if l_row[j] {
+                a_row[j] = 0.0;
+                e_row[j] = 0.0;
+            } else {
+                a_row[j] = a;
+                e_row[j] *= inv;
+            }
+        }
+        ll += shift + sum.ln();
+    }
+    // Backward, only for states the forward pass reached.
+    // Backward, only for states the forward pass reached; w_j = emit_{t+1}(j) β_{t+1}(j) is kept
+    // per frame for the ξ sums.
+    beta[(t_len - 1) * k..].fill(1.0);
+    let w_all = &mut lattice.w;
+    w_all.resize(t_len * k, 0.0);
+    for t in (0..t_len - 1).rev() {
+        let (head, tail) = beta.split_at_mut((t + 1) * k);
+        let next = &tail[..k];
+        let e = &emit[(t + 1) * k..(t + 2) * k];
+        let next_lost = &lost[(t + 1) * k..(t + 2) * k];
+        let w = &mut w_all[t * k..(t + 1) * k];
+        for j in 0..k {
+            w[j] = e[j] * next[j];
+        }
+        let any_lost = next_lost.iter().any(|&l| l);
+        for i in 0..k {
+            if alpha[t * k + i] == 0.0 {
+                head[t * k + i] = 0.0;
+                continue;
+            }
+            let s = if chain.dense {
+                chain.trans[i * k..(i + 1) * k].iter().zip(w.iter()).map(|(a, w)| a * w).sum::<f64>()
+            } else {
+                chain.succs[i].iter().map(|&(j, a)| a * w[j]).sum::<f64>()
+            };
+            if s <= LOST_MARGIN && (any_lost || s == 0.0) {
+                let mut needs_lost = false;
+                let mut fed = false;
+                for &(j, _) in &chain.succs[i] {
+                    needs_lost |= next_lost[j];
+                    fed |= e[j] > 0.0;
+                }
+                if needs_lost || (s == 0.0 && fed) {
+                    return None;
+                }
+            }
+            head[t * k + i] = s;
+        }
+    }
+    for t in 0..t_len {
+        let mut s = 0.0;
+        for i in 0..k {
+            let g = alpha[t * k + i] * beta[t * k + i];
+            gamma[t * k + i] = g;
+            s += g;
+        }
+        if !(s > SAFE_SUM && s.is_finite()) {
+            return None;
+        }
+        let inv = 1.0 / s;
+        for g in &mut gamma[t * k..(t + 1) * k] {
+            *g *= inv;
+        }
+    }
+    if let Some(xi) = xi_sum {
+        for t in 0..t_len - 1 {
+            let a_t = &alpha[t * k..(t + 1) * k];
+            let w = &lattice.w[t * k..(t + 1) * k];
+            for i in 0..k {
+                let ai = a_t[i];
+                if ai == 0.0 {
+                    continue;
+                }
+                if chain.dense {
+                    let row = &chain.trans[i * k..(i + 1) * k];
+                    for ((x, &a), &wj) in xi[i * k..(i + 1) * k].iter_mut().zip(row).zip(w) {
+                        *x += ai * a * wj;
+                    }
+                } else {
+                    for &(j, a) in &chain.succs[i] {
+                        xi[i * k + j] += ai * a * w[j];
+                    }
+                }
+            }
+        }
+    }
+    Some(ll)
+}
+
+/// Exact forward-backward over the whole double range (see the module docs).
+fn forward_backward_exact(
     chain: &Chain,
     logb: &[f64],
     lattice: &mut Lattice,
@@ -241,7 +466,7 @@ pub(crate) fn forward_backward(
             lattice.log_alpha[t * k + i] = state.log_alpha(i);
         }
     }
-    let Lattice { log_alpha: la, log_beta: lb, log_norm: ln, log_w: lw_all, w: w_all, w_max } = lattice;
+    let Lattice { log_alpha: la, log_beta: lb, log_norm: ln, log_w: lw_all, w: w_all, w_max, .. } = lattice;
     // Backward in the same normalisation: log w_j = log b_{t+1}(j) − log c_{t+1} + log β_{t+1}(j),
     // log β_t(i) = log Σ_j a_ij w_j. The weights are kept for the ξ sums below.
     lb[(t_len - 1) * k..].fill(0.0);
