@@ -28,6 +28,8 @@ pub(crate) struct Chain {
     /// Row-major transition matrix, and whether it is dense enough for row-wise vector loops.
     pub trans: Vec<f64>,
     pub dense: bool,
+    /// Transposed log transition matrix: `log_trans_t[j * k + i] = ln a_ij` (Viterbi reads columns).
+    pub log_trans_t: Vec<f64>,
     pub start_prob: Vec<f64>,
     pub log_start: Vec<f64>,
     pub log_trans: Vec<f64>,
@@ -56,6 +58,7 @@ impl Chain {
             k,
             trans: trans.to_vec(),
             dense: 4 * nonzero > k * k,
+            log_trans_t: (0..k * k).map(|x| trans[(x % k) * k + x / k].ln()).collect(),
             start_prob: start.to_vec(),
             log_start: start.iter().map(|p| p.ln()).collect(),
             log_trans: trans.iter().map(|p| p.ln()).collect(),
@@ -86,8 +89,10 @@ const DEEP: f64 = 1e-300;
 pub(crate) struct ForwardState {
     /// Normalised forward probabilities; 0 for deep states.
     pub alpha: Vec<f64>,
-    /// Exact log forward value of deep states (−∞ for impossible ones); unused where `alpha > 0`.
-    deep_log: Vec<f64>,
+    /// Deep states' exact log forward value as `ln(deep_sum) + deep_part`, so the logarithm is only
+    /// taken if the slow path asks for it (−∞ for impossible states); unused where `alpha > 0`.
+    deep_sum: Vec<f64>,
+    deep_part: Vec<f64>,
     sums: Vec<f64>,
     slow: Vec<f64>,
     fast: Vec<bool>,
@@ -98,7 +103,8 @@ impl ForwardState {
     pub fn new(k: usize) -> Self {
         Self {
             alpha: vec![0.0; k],
-            deep_log: vec![f64::NEG_INFINITY; k],
+            deep_sum: vec![0.0; k],
+            deep_part: vec![0.0; k],
             sums: vec![0.0; k],
             slow: vec![0.0; k],
             fast: vec![false; k],
@@ -109,7 +115,7 @@ impl ForwardState {
     /// Log of the normalised forward value of state `i`.
     #[inline]
     pub fn log_alpha(&self, i: usize) -> f64 {
-        if self.alpha[i] > 0.0 { self.alpha[i].ln() } else { self.deep_log[i] }
+        if self.alpha[i] > 0.0 { self.alpha[i].ln() } else { self.deep_sum[i].ln() + self.deep_part[i] }
     }
 }
 
@@ -126,6 +132,18 @@ pub(crate) fn forward_step(chain: &Chain, state: &mut ForwardState, logb: &[f64]
     let k = chain.k;
     let mut shift = f64::NEG_INFINITY;
     let mut any_slow = first;
+    if chain.dense && !first {
+        // Mixing sums row by row (contiguous, vectorisable): sums = Σ_i α_i A[i, :].
+        state.sums.fill(0.0);
+        for i in 0..k {
+            let ai = state.alpha[i];
+            if ai != 0.0 {
+                for (s, &a) in state.sums.iter_mut().zip(&chain.trans[i * k..(i + 1) * k]) {
+                    *s += ai * a;
+                }
+            }
+        }
+    }
     for j in 0..k {
         if first {
             state.fast[j] = false;
@@ -133,10 +151,7 @@ pub(crate) fn forward_step(chain: &Chain, state: &mut ForwardState, logb: &[f64]
             shift = shift.max(state.slow[j]);
             continue;
         }
-        let mut s = 0.0;
-        for &(i, a) in &chain.preds[j] {
-            s += state.alpha[i] * a;
-        }
+        let s = if chain.dense { state.sums[j] } else { chain.preds[j].iter().map(|&(i, a)| state.alpha[i] * a).sum() };
         state.sums[j] = s;
         state.fast[j] = s > SAFE_SUM;
         if state.fast[j] {
@@ -173,7 +188,7 @@ pub(crate) fn forward_step(chain: &Chain, state: &mut ForwardState, logb: &[f64]
     }
     if shift == f64::NEG_INFINITY || shift.is_nan() {
         state.alpha.fill(0.0);
-        state.deep_log.fill(f64::NEG_INFINITY);
+        state.deep_sum.fill(0.0);
         return f64::NEG_INFINITY;
     }
     let mut sum = 0.0;
@@ -191,8 +206,13 @@ pub(crate) fn forward_step(chain: &Chain, state: &mut ForwardState, logb: &[f64]
     for j in 0..k {
         let a = state.alpha[j] * inv;
         if a < DEEP {
-            let v = if state.fast[j] { state.sums[j].ln() + logb[j] } else { state.slow[j] };
-            state.deep_log[j] = v - log_norm;
+            if state.fast[j] {
+                state.deep_sum[j] = state.sums[j];
+                state.deep_part[j] = logb[j] - log_norm;
+            } else {
+                state.deep_sum[j] = 1.0;
+                state.deep_part[j] = state.slow[j] - log_norm;
+            }
             state.alpha[j] = 0.0;
         } else {
             state.alpha[j] = a;
@@ -578,10 +598,19 @@ pub(crate) fn viterbi(chain: &Chain, logb: &[f64], path: &mut Vec<usize>) -> f64
         let prev = &done[(t - 1) * k..];
         for j in 0..k {
             let mut best = f64::NEG_INFINITY;
-            for &(i, _) in &chain.preds[j] {
-                let v = prev[i] + chain.log_trans[i * k + j];
-                if v > best {
-                    best = v;
+            if chain.dense {
+                for (&p, &l) in prev.iter().zip(&chain.log_trans_t[j * k..(j + 1) * k]) {
+                    let v = p + l;
+                    if v > best {
+                        best = v;
+                    }
+                }
+            } else {
+                for &(i, _) in &chain.preds[j] {
+                    let v = prev[i] + chain.log_trans[i * k + j];
+                    if v > best {
+                        best = v;
+                    }
                 }
             }
             next[j] = best + logb[t * k + j];
