@@ -158,10 +158,11 @@ impl CategoricalHmm {
         self.check(seqs)?;
         let chain = Chain::new(&self.startprob, &self.transmat);
         let log_b = self.log_b();
-        let (mut state, mut logb, mut total) = (ForwardState::new(self.n_states), Vec::new(), 0.0);
+        let (mut state, mut lattice, mut logb, mut total) =
+            (ForwardState::new(self.n_states), Lattice::default(), Vec::new(), 0.0);
         for i in 0..seqs.len() {
             self.log_emissions_into(seqs.get(i), &log_b, &mut logb);
-            total += forward_log_likelihood(&chain, &logb, &mut state);
+            total += forward_log_likelihood(&chain, &logb, &mut state, &mut lattice);
         }
         Ok(total)
     }

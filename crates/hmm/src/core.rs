@@ -221,8 +221,27 @@ pub(crate) fn forward_step(chain: &Chain, state: &mut ForwardState, logb: &[f64]
     log_norm
 }
 
-/// Forward pass only: log-likelihood of a sequence (T x K log emissions).
-pub(crate) fn forward_log_likelihood(chain: &Chain, logb: &[f64], state: &mut ForwardState) -> f64 {
+/// Forward pass only: log-likelihood of a sequence (T x K log emissions). For dense chains it tries
+/// the scaled pass first and falls back to the exact one exactly when [`forward_backward`] would.
+pub(crate) fn forward_log_likelihood(
+    chain: &Chain,
+    logb: &[f64],
+    state: &mut ForwardState,
+    lattice: &mut Lattice,
+) -> f64 {
+    // Sparse (left-to-right) chains scored on other motions lose states routinely, so for them the
+    // scaled attempt would mostly be wasted work.
+    if chain.dense {
+        let Lattice { log_alpha, log_w, lost, pred, .. } = lattice;
+        if let Some(ll) = scaled_forward(chain, logb, log_alpha, log_w, lost, pred) {
+            return ll;
+        }
+    }
+    forward_log_likelihood_exact(chain, logb, state)
+}
+
+/// Exact forward pass (see the module docs).
+fn forward_log_likelihood_exact(chain: &Chain, logb: &[f64], state: &mut ForwardState) -> f64 {
     let k = chain.k;
     let mut ll = 0.0;
     for (t, row) in logb.chunks_exact(k).enumerate() {
@@ -277,22 +296,20 @@ pub(crate) fn forward_backward(
     }
 }
 
-/// Rabiner's scaled forward-backward in probability space, or `None` when scaling may have lost a
-/// state that matters: a state whose forward (or backward) mass is at most [`SAFE_SUM`] while one
-/// of its predecessors (successors) underflowed, or a frame whose normaliser is at most `SAFE_SUM`.
-/// Underflowed states that are not needed carry less than 1e-280 of any sum they enter.
-fn forward_backward_scaled(
+/// The scaled forward pass of [`forward_backward_scaled`]: fills normalised forward probabilities,
+/// emission factors (already divided by the frame normaliser) and lost flags; returns the
+/// log-likelihood, or `None` when scaling may have lost a state that matters.
+fn scaled_forward(
     chain: &Chain,
     logb: &[f64],
-    lattice: &mut Lattice,
-    gamma: &mut [f64],
-    xi_sum: Option<&mut [f64]>,
+    alpha: &mut Vec<f64>,
+    emit: &mut Vec<f64>,
+    lost: &mut Vec<bool>,
+    pred: &mut Vec<f64>,
 ) -> Option<f64> {
     let k = chain.k;
     let t_len = logb.len() / k;
-    let Lattice { log_alpha: alpha, log_beta: beta, log_w: emit, lost, pred, .. } = lattice;
     alpha.resize(t_len * k, 0.0);
-    beta.resize(t_len * k, 0.0);
     emit.resize(t_len * k, 0.0);
     lost.resize(t_len * k, false);
     pred.resize(k, 0.0);
@@ -377,6 +394,25 @@ fn forward_backward_scaled(
         }
         ll += shift + sum.ln();
     }
+    Some(ll)
+}
+
+/// Rabiner's scaled forward-backward in probability space, or `None` when scaling may have lost a
+/// state that matters: a state whose forward (or backward) mass is at most [`SAFE_SUM`] while one
+/// of its predecessors (successors) underflowed, or a frame whose normaliser is at most `SAFE_SUM`.
+/// Underflowed states that are not needed carry less than 1e-280 of any sum they enter.
+fn forward_backward_scaled(
+    chain: &Chain,
+    logb: &[f64],
+    lattice: &mut Lattice,
+    gamma: &mut [f64],
+    xi_sum: Option<&mut [f64]>,
+) -> Option<f64> {
+    let k = chain.k;
+    let t_len = logb.len() / k;
+    let Lattice { log_alpha: alpha, log_beta: beta, log_w: emit, lost, pred, .. } = lattice;
+    beta.resize(t_len * k, 0.0);
+    let ll = scaled_forward(chain, logb, alpha, emit, lost, pred)?;
     // Backward, only for states the forward pass reached.
     // Backward, only for states the forward pass reached; w_j = emit_{t+1}(j) β_{t+1}(j) is kept
     // per frame for the ξ sums.

@@ -501,12 +501,13 @@ impl GaussianHmm {
         self.check_dim(seqs)?;
         let Derived { center, terms, chain } = self.derived()?;
         let mut state = ForwardState::new(self.n_states);
+        let mut lattice = Lattice::default();
         let mut logb = Vec::new();
         let mut total = 0.0;
         for i in 0..seqs.len() {
             let z = self.prepare(seqs.get(i), center);
             self.log_emissions_prepared(&z, terms, center, &mut logb);
-            total += forward_log_likelihood(chain, &logb, &mut state);
+            total += forward_log_likelihood(chain, &logb, &mut state, &mut lattice);
         }
         Ok(total)
     }
