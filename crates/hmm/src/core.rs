@@ -221,23 +221,54 @@ pub(crate) fn forward_step(chain: &Chain, state: &mut ForwardState, logb: &[f64]
     log_norm
 }
 
-/// Forward pass only: log-likelihood of a sequence (T x K log emissions). For dense chains it tries
-/// the scaled pass first and falls back to the exact one exactly when [`forward_backward`] would.
+/// Forward pass only: log-likelihood of a sequence (T x K log emissions). Dense chains try the
+/// scaled pass first and fall back to the exact one exactly when [`forward_backward`] would; sparse
+/// chains use a plain log-space recursion.
 pub(crate) fn forward_log_likelihood(
     chain: &Chain,
     logb: &[f64],
     state: &mut ForwardState,
     lattice: &mut Lattice,
 ) -> f64 {
-    // Sparse (left-to-right) chains scored on other motions lose states routinely, so for them the
-    // scaled attempt would mostly be wasted work.
-    if chain.dense {
-        let Lattice { log_alpha, log_w, lost, pred, .. } = lattice;
-        if let Some(ll) = scaled_forward(chain, logb, log_alpha, log_w, lost, pred) {
-            return ll;
-        }
+    if !chain.dense {
+        // Sparse (left-to-right) chains scored on other motions lose states routinely: the scaled
+        // attempt would mostly be wasted, and the log-space sum over two predecessors is cheap.
+        return forward_log_sparse(chain, logb, &mut lattice.log_alpha);
+    }
+    let Lattice { log_alpha, log_w, lost, pred, .. } = lattice;
+    if let Some(ll) = scaled_forward(chain, logb, log_alpha, log_w, lost, pred) {
+        return ll;
     }
     forward_log_likelihood_exact(chain, logb, state)
+}
+
+/// Plain log-space forward for sparse chains: each state adds its few predecessors with log-add-exp,
+/// which needs no exponential at all when the terms are more than 40 nats apart (the smaller one is
+/// then below double precision), the common case when a motion is scored against another's model.
+fn forward_log_sparse(chain: &Chain, logb: &[f64], buf: &mut Vec<f64>) -> f64 {
+    let k = chain.k;
+    buf.resize(2 * k, 0.0);
+    let (mut prev, mut cur) = buf.split_at_mut(k);
+    for j in 0..k {
+        prev[j] = chain.log_start[j] + logb[j];
+    }
+    for row in logb.chunks_exact(k).skip(1) {
+        for j in 0..k {
+            let mut acc = f64::NEG_INFINITY;
+            for &(i, _) in &chain.preds[j] {
+                let v = prev[i] + chain.log_trans[i * k + j];
+                let (hi, lo) = if v > acc { (v, acc) } else { (acc, v) };
+                acc = if hi - lo > 40.0 || lo == f64::NEG_INFINITY { hi } else { hi + (lo - hi).exp().ln_1p() };
+            }
+            cur[j] = acc + row[j];
+        }
+        std::mem::swap(&mut prev, &mut cur);
+    }
+    let m = prev.iter().fold(f64::NEG_INFINITY, |a, &b| a.max(b));
+    if m == f64::NEG_INFINITY || m.is_nan() {
+        return f64::NEG_INFINITY;
+    }
+    m + prev.iter().map(|v| (v - m).exp()).sum::<f64>().ln()
 }
 
 /// Exact forward pass (see the module docs).
