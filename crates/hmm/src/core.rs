@@ -1,19 +1,23 @@
 //! Inference kernels shared by every emission model. They work on a T x K matrix of log emission
 //! probabilities, so Gaussian and categorical models use the same code.
 //!
-//! Forward-backward is exact over the whole double range yet avoids a log-sum-exp per transition:
-//! every state carries its log forward (and backward) value, and the mixing sums
-//! `pred_j = Σ_i α_i a_ij` are computed in probability space from `exp(log α)` as a fast path.
-//! Only when a state's predicted mass underflows there (below 1e-280, so the neglected states
-//! could matter) is that state's sum redone in log space from the log values. States far below the
-//! best one (e⁻¹⁰⁰⁰ is common with narrow Gaussians in many dimensions) are therefore never lost,
-//! which a plainly scaled recursion cannot guarantee: a frame that only such a state explains would
-//! otherwise make the likelihood wrong by hundreds of nats. Per frame this costs K logarithms and
-//! K exponentials plus the sparse mixing sums, instead of hmmlearn's K² exponentials.
+//! All results are exact over the whole double range; three paths get there cheaply:
+//! * forward-backward first runs Rabiner's classic scaled recursion (K exponentials per frame,
+//!   nothing else transcendental; dense chains use contiguous row loops). Its result is kept only if
+//!   no state the data may still need underflowed: a state whose mass is at most 1e-270 while a
+//!   neighbour was lost, or a frame normaliser at most 1e-280, sends the sequence to
+//! * the exact pass, in which every state carries its log forward (and backward) value and the
+//!   mixing sums use probability space only as a fast path, redone in log space for a state whose
+//!   sum may have lost underflowed terms. States far below the best one (e⁻¹⁰⁰⁰ is common with
+//!   narrow Gaussians in many dimensions) are therefore never lost; a plainly scaled recursion would
+//!   then be wrong by hundreds of nats when a later frame can only be explained through them;
+//! * forward-only scoring of sparse (left-to-right) chains runs in log space directly, adding each
+//!   state's one or two predecessors with log-add-exp, which needs no exponential when the terms are
+//!   more than 40 nats apart: the common case when one motion is scored against another's model.
 //!
-//! Transitions are stored sparsely (predecessor and successor lists), so left-to-right models cost
-//! O(T·K) instead of O(T·K²). A frame no reachable state can emit makes the sequence impossible,
-//! reported as a log-likelihood of −∞, never NaN.
+//! Transitions are also stored sparsely (predecessor and successor lists), so left-to-right models
+//! cost O(T·K) instead of O(T·K²). A frame no reachable state can emit makes the sequence
+//! impossible, reported as a log-likelihood of −∞, never NaN. Viterbi runs in log space.
 
 /// Below this a probability-space sum may have lost mass to underflowed terms; redo it in log space.
 const SAFE_SUM: f64 = 1e-280;
