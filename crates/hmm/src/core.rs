@@ -6,7 +6,8 @@
 //!   nothing else transcendental; dense chains use contiguous row loops). Its result is kept only if
 //!   no state the data may still need underflowed: a state whose mass is at most 1e-270 while a
 //!   neighbour was lost, or a frame normaliser at most 1e-280, sends the sequence to
-//! * the exact pass, in which every state carries its log forward (and backward) value and the
+//! * the exact pass (for sparse chains: a plain log-space recursion that combines each state's one
+//!   or two neighbours with log-add-exp, rarely needing an exponential), in which every state carries its log forward (and backward) value and the
 //!   mixing sums use probability space only as a fast path, redone in log space for a state whose
 //!   sum may have lost underflowed terms. States far below the best one (e⁻¹⁰⁰⁰ is common with
 //!   narrow Gaussians in many dimensions) are therefore never lost; a plainly scaled recursion would
@@ -327,8 +328,89 @@ pub(crate) fn forward_backward(
             }
             ll
         }
-        None => forward_backward_exact(chain, logb, lattice, gamma, xi_sum),
+        None if chain.dense => forward_backward_exact(chain, logb, lattice, gamma, xi_sum),
+        None => forward_backward_log_sparse(chain, logb, lattice, gamma, xi_sum),
     }
+}
+
+/// log(e^a + e^b), skipping the exponential when the terms are more than 40 nats apart.
+#[inline]
+fn log_add(a: f64, b: f64) -> f64 {
+    let (hi, lo) = if a > b { (a, b) } else { (b, a) };
+    if hi - lo > 40.0 || lo == f64::NEG_INFINITY { hi } else { hi + (lo - hi).exp().ln_1p() }
+}
+
+/// Plain log-space forward-backward for sparse chains (the fallback of the scaled pass there): each
+/// state combines its one or two neighbours with [`log_add`], so the recursions rarely need an
+/// exponential; posteriors and transition counts take one each.
+fn forward_backward_log_sparse(
+    chain: &Chain,
+    logb: &[f64],
+    lattice: &mut Lattice,
+    gamma: &mut [f64],
+    xi_sum: Option<&mut [f64]>,
+) -> f64 {
+    let k = chain.k;
+    let t_len = logb.len() / k;
+    let (la, lb) = (&mut lattice.log_alpha, &mut lattice.log_beta);
+    la.resize(t_len * k, 0.0);
+    lb.resize(t_len * k, 0.0);
+    for j in 0..k {
+        la[j] = chain.log_start[j] + logb[j];
+    }
+    for t in 1..t_len {
+        for j in 0..k {
+            let mut acc = f64::NEG_INFINITY;
+            for &(i, _) in &chain.preds[j] {
+                acc = log_add(acc, la[(t - 1) * k + i] + chain.log_trans[i * k + j]);
+            }
+            la[t * k + j] = acc + logb[t * k + j];
+        }
+    }
+    let last = &la[(t_len - 1) * k..];
+    let m = last.iter().fold(f64::NEG_INFINITY, |a, &b| a.max(b));
+    if m == f64::NEG_INFINITY || m.is_nan() {
+        return f64::NEG_INFINITY;
+    }
+    let ll = m + last.iter().map(|v| (v - m).exp()).sum::<f64>().ln();
+    lb[(t_len - 1) * k..].fill(0.0);
+    for t in (0..t_len - 1).rev() {
+        for i in 0..k {
+            let mut acc = f64::NEG_INFINITY;
+            for &(j, _) in &chain.succs[i] {
+                acc = log_add(acc, chain.log_trans[i * k + j] + logb[(t + 1) * k + j] + lb[(t + 1) * k + j]);
+            }
+            lb[t * k + i] = acc;
+        }
+    }
+    for t in 0..t_len {
+        let row = &mut gamma[t * k..(t + 1) * k];
+        let mut s = 0.0;
+        for i in 0..k {
+            row[i] = exp_or_zero(la[t * k + i] + lb[t * k + i] - ll);
+            s += row[i];
+        }
+        if s > 0.0 {
+            for g in row.iter_mut() {
+                *g /= s;
+            }
+        }
+    }
+    if let Some(xi) = xi_sum {
+        for t in 0..t_len - 1 {
+            for i in 0..k {
+                let a = la[t * k + i] - ll;
+                if a < EXP_CUTOFF {
+                    continue;
+                }
+                for &(j, _) in &chain.succs[i] {
+                    xi[i * k + j] +=
+                        exp_or_zero(a + chain.log_trans[i * k + j] + logb[(t + 1) * k + j] + lb[(t + 1) * k + j]);
+                }
+            }
+        }
+    }
+    ll
 }
 
 /// The scaled forward pass of [`forward_backward_scaled`]: fills normalised forward probabilities,
