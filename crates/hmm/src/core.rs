@@ -238,7 +238,7 @@ pub(crate) fn forward_log_likelihood(
     if !chain.dense {
         // Sparse (left-to-right) chains scored on other motions lose states routinely: the scaled
         // attempt would mostly be wasted, and the log-space sum over two predecessors is cheap.
-        return forward_log_sparse(chain, logb, &mut lattice.log_alpha);
+        return log_forward_sparse(chain, logb, &mut lattice.log_alpha);
     }
     let Lattice { log_alpha, log_w, lost, pred, .. } = lattice;
     if let Some(ll) = scaled_forward(chain, logb, log_alpha, log_w, lost, pred) {
@@ -247,33 +247,32 @@ pub(crate) fn forward_log_likelihood(
     forward_log_likelihood_exact(chain, logb, state)
 }
 
-/// Plain log-space forward for sparse chains: each state adds its few predecessors with log-add-exp,
-/// which needs no exponential at all when the terms are more than 40 nats apart (the smaller one is
-/// then below double precision), the common case when a motion is scored against another's model.
-fn forward_log_sparse(chain: &Chain, logb: &[f64], buf: &mut Vec<f64>) -> f64 {
+/// Plain log-space forward for sparse chains: fills `la` (T x K, unnormalised log forward values)
+/// and returns the log-likelihood. Each state adds its few predecessors with [`log_add`], which needs
+/// no exponential when the terms are more than 40 nats apart (the smaller one is then below double
+/// precision): the common case when a motion is scored against another's model.
+fn log_forward_sparse(chain: &Chain, logb: &[f64], la: &mut Vec<f64>) -> f64 {
     let k = chain.k;
-    buf.resize(2 * k, 0.0);
-    let (mut prev, mut cur) = buf.split_at_mut(k);
+    let t_len = logb.len() / k;
+    la.resize(t_len * k, 0.0);
     for j in 0..k {
-        prev[j] = chain.log_start[j] + logb[j];
+        la[j] = chain.log_start[j] + logb[j];
     }
-    for row in logb.chunks_exact(k).skip(1) {
+    for t in 1..t_len {
         for j in 0..k {
             let mut acc = f64::NEG_INFINITY;
             for &(i, _) in &chain.preds[j] {
-                let v = prev[i] + chain.log_trans[i * k + j];
-                let (hi, lo) = if v > acc { (v, acc) } else { (acc, v) };
-                acc = if hi - lo > 40.0 || lo == f64::NEG_INFINITY { hi } else { hi + (lo - hi).exp().ln_1p() };
+                acc = log_add(acc, la[(t - 1) * k + i] + chain.log_trans[i * k + j]);
             }
-            cur[j] = acc + row[j];
+            la[t * k + j] = acc + logb[t * k + j];
         }
-        std::mem::swap(&mut prev, &mut cur);
     }
-    let m = prev.iter().fold(f64::NEG_INFINITY, |a, &b| a.max(b));
+    let last = &la[(t_len - 1) * k..];
+    let m = last.iter().fold(f64::NEG_INFINITY, |a, &b| a.max(b));
     if m == f64::NEG_INFINITY || m.is_nan() {
         return f64::NEG_INFINITY;
     }
-    m + prev.iter().map(|v| (v - m).exp()).sum::<f64>().ln()
+    m + last.iter().map(|v| (v - m).exp()).sum::<f64>().ln()
 }
 
 /// Exact forward pass (see the module docs).
@@ -352,27 +351,12 @@ fn forward_backward_log_sparse(
 ) -> f64 {
     let k = chain.k;
     let t_len = logb.len() / k;
-    let (la, lb) = (&mut lattice.log_alpha, &mut lattice.log_beta);
-    la.resize(t_len * k, 0.0);
+    let ll = log_forward_sparse(chain, logb, &mut lattice.log_alpha);
+    if ll == f64::NEG_INFINITY {
+        return ll;
+    }
+    let (la, lb) = (&lattice.log_alpha, &mut lattice.log_beta);
     lb.resize(t_len * k, 0.0);
-    for j in 0..k {
-        la[j] = chain.log_start[j] + logb[j];
-    }
-    for t in 1..t_len {
-        for j in 0..k {
-            let mut acc = f64::NEG_INFINITY;
-            for &(i, _) in &chain.preds[j] {
-                acc = log_add(acc, la[(t - 1) * k + i] + chain.log_trans[i * k + j]);
-            }
-            la[t * k + j] = acc + logb[t * k + j];
-        }
-    }
-    let last = &la[(t_len - 1) * k..];
-    let m = last.iter().fold(f64::NEG_INFINITY, |a, &b| a.max(b));
-    if m == f64::NEG_INFINITY || m.is_nan() {
-        return f64::NEG_INFINITY;
-    }
-    let ll = m + last.iter().map(|v| (v - m).exp()).sum::<f64>().ln();
     lb[(t_len - 1) * k..].fill(0.0);
     for t in (0..t_len - 1).rev() {
         for i in 0..k {
