@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import json
+import re
 import subprocess
 
 import numpy as np
@@ -58,6 +59,8 @@ def test_bad_arguments_fail_clearly(mneme_bin, clips, tmp_path):
 
 def test_demo_runs_on_bundled_data(mneme_bin, root, tmp_path):
     r = run(mneme_bin, "demo", "--fixtures", root / "fixtures", "--out", tmp_path)
-    assert "15" in r.stdout or "stream" in r.stdout
+    assert "stream: 30 clips" in r.stdout
+    recognised = re.search(r"(\d+)/15 correct", r.stdout)
+    assert recognised, r.stdout  # the HMM stage ran and reported its recognition count
     assert (tmp_path / "stream.csv").exists() and (tmp_path / "stream.labels.json").exists()
     assert "marker RMS" in r.stdout
