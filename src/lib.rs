@@ -2,11 +2,13 @@
 //!
 //! This facade re-exports the member crates so that applications depend on one crate:
 //! [`kinematics`] (URDF models, poses, features, clips, FK and IK) and [`eval`] (evaluation streams
-//! built from real clips, stream file formats, metrics).
+//! built from real clips, stream file formats, metrics), [`hmm`] (Gaussian and categorical HMMs) and
+//! [`segment`] (on-line segmentation).
 
 pub use mneme_eval as eval;
 pub use mneme_hmm as hmm;
 pub use mneme_kinematics as kinematics;
+pub use mneme_segment as segment;
 
 /// Directory of the bundled fixtures (real DeepMimic clips and pybullet's humanoid) in a source
 /// checkout.
@@ -28,3 +30,22 @@ pub fn fixture_clips(
         })
         .collect()
 }
+
+/// Names of the 15 bundled DeepMimic clips.
+pub const FIXTURE_CLIP_NAMES: [&str; 15] = [
+    "backflip",
+    "cartwheel",
+    "crawl",
+    "dance_a",
+    "dance_b",
+    "getup_facedown",
+    "getup_faceup",
+    "jump",
+    "kick",
+    "punch",
+    "roll",
+    "run",
+    "spin",
+    "spinkick",
+    "walk",
+];

@@ -1,0 +1,1246 @@
+//! Kohlmorgen-Lemm on-line stochastic segmentation, with Kulić's scaffolding by known primitives.
+//!
+//! The stream `y_t` (standardised, see [`Standardizer`]) is delay-embedded,
+//! `x_t = (y_t, y_{t-τ}, …, y_{t-(m-1)τ})`, and every frame `t` defines a window density
+//! `p_t = (1/W) Σ_{w<W} N(x_{t-w}, σ² I)`. The distance between two window densities is their
+//! integrated squared difference; with the Gaussian constant dropped (it under/overflows in 70
+//! dimensions) it is
+//!
+//! `d(p_a, p_b) = (S(a,a) - 2 S(a,b) + S(b,b)) / W²`, `S(a,b) = Σ_{w,v<W} k(x_{a-w}, x_{b-v})`,
+//! `k(u,v) = exp(-|u-v|² / 4σ²)`,
+//!
+//! which lies in `[0, 2]` whatever the units. An HMM whose states are the windows of the last `L` frames
+//! is decoded on-line in cost form: `c_s(t) = d(p_s, p_t) + min(c_s(t-1), o(t-1) + C)`,
+//! `o(t) = min_s c_s(t)`, with one new state per frame and switching cost `C`.
+//!
+//! Cost per frame. `|x_i - x_j|²` is the sum over lags of raw squared distances, so one row of raw
+//! distances per frame (`B = L + W - 1` of them, `O(B·D)`) gives the kernel row `K(t, t-ℓ)` for every
+//! lag. The column sums `G_t(i) = Σ_{v<W} K(i, t-v)` move by one add and one subtract per entry, and
+//! `S(s,t) = Σ_{w<W} G_t(s-w)` is a running sum over `s`. A frame thus costs `O(B·D)` plus `O(B)`,
+//! and the state is `O(L·W + L·D)` (the kernel rows of the last `W` frames), independent of the stream
+//! length. Costs are renormalised by `o(t)` every frame so that they stay bounded for days.
+//!
+//! Boundaries. The best path is backtracked through per-frame records of `(argmin state, its entry
+//! time)`: the path before a switch at `e` is always the best path at `e - 1`. A switch (entry time) is
+//! final once it has stayed in the best path for `Δ` frames (`commit`), or when it is `L` frames old.
+//! The reported change frame is the entry time minus the window lag `((m-1)τ + W - 1) / 2`: a window
+//! density is half old, half new there. The detection delay is therefore at least that lag plus `Δ`
+//! plus the time the evidence needs to outweigh `C`. Committed boundaries are never retracted; a later
+//! revision of the path before the last committed boundary is ignored (the one difference to the
+//! exhaustive off-line optimum over the same cost, see [`crate::offline`]).
+//!
+//! Scaffolding (Kulić and Nakamura 2008). A [`KnownState`] is a fixed density built from the frames of a
+//! known primitive, with per-channel weights that emphasise the channels that move in it. Switching
+//! into it costs `known_switch_factor · C` (the `C - 2ς² ln K_s` of the paper), and its distance uses
+//! the weighted kernel `exp(-Δxᵀ W Δx / 4σ²)`. Known states never leave the history and can be
+//! replaced while the stream runs ([`KlSegmenter::set_known_states`]).
+//!
+//! Calibration. Unless given, the standardisation, `σ` (mean distance of an embedded point to its `d`
+//! nearest neighbours, over warm-up points thinned to about 20 Hz so that the rule does not depend on
+//! the frame rate) and `C` (a quantile of `d(p_t, p_{t-W})` over the warm-up, times `W` and a scale)
+//! are estimated from the first `warmup` seconds, which are buffered and then replayed.
+
+use serde::{Deserialize, Serialize};
+
+use crate::standardize::{Scaling, Standardizer};
+use crate::{Result, SegmentBoundary, SegmentError, SegmentState, Segmenter, check_frame};
+
+/// Parameters of [`KlSegmenter`]. Times are in seconds and converted to frames with `rate`; every
+/// scale-dependent value is calibrated unless set.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default)]
+pub struct KlConfig {
+    /// Frame rate of the stream (Hz).
+    pub rate: f64,
+    /// Embedding dimension `m` (number of delayed copies).
+    pub embedding: usize,
+    /// Embedding delay `τ` (s), at least one frame.
+    pub delay: f64,
+    /// Window length `W` (s), at least two frames.
+    pub window: f64,
+    /// History length `L` (s): window states older than this are dropped.
+    pub history: f64,
+    /// Commit delay `Δ` (s): a switch must survive this long in the best path to become final.
+    pub commit: f64,
+    /// Warm-up (s) over which the calibration is estimated (ignored when a full calibration is given).
+    pub warmup: f64,
+    /// Channel standardisation.
+    pub scaling: Scaling,
+    /// Kernel width `σ` in standardised units; calibrated when `None`.
+    pub sigma: Option<f64>,
+    /// Factor applied to the calibrated `σ`.
+    pub sigma_scale: f64,
+    /// Switching cost `C`; calibrated when `None`.
+    pub switch_cost: Option<f64>,
+    /// Quantile of the warm-up distances `d(p_t, p_{t-W})` the calibrated `C` is based on.
+    pub switch_cost_quantile: f64,
+    /// Calibrated `C` = `switch_cost_scale · W · quantile`.
+    pub switch_cost_scale: f64,
+    /// Switching into a known state costs this fraction of `C` (`1 - ln K_s / ln k`; in `(0, 1]`).
+    pub known_switch_factor: f64,
+    /// A channel is active in a known primitive when its variance there is at least this fraction of
+    /// the mean channel variance; active channels get weight 1, inactive ones `inactive_weight`, then
+    /// the weights are scaled to mean 1.
+    pub activity_threshold: f64,
+    /// Weight of inactive channels before normalisation.
+    pub inactive_weight: f64,
+    /// Frames from the switch to the reported change; `((m-1)τ + W - 1) / 2` when `None`.
+    pub boundary_lag: Option<usize>,
+    /// Shortest segment (s): switches closer than this are merged into one boundary at their midpoint
+    /// (the path passed through a window straddling the change), and a switch closer than this after
+    /// a committed boundary is taken as a revision of it. `None` = the window length; 0 reports every
+    /// switch of the path.
+    pub min_segment: Option<f64>,
+    /// Kohlmorgen and Lemm's on-line rule: a new window state's cost is computed over the whole
+    /// history (with the past optima as they were), so the path can switch into the window that
+    /// completes a change at the time the change happened. `false` lets a state start at its own
+    /// frame only, which is an exact on-line Viterbi but detects a new motion about `C / d` frames
+    /// late.
+    pub retrospective: bool,
+}
+
+impl Default for KlConfig {
+    fn default() -> Self {
+        Self {
+            rate: 60.0,
+            embedding: 2,
+            delay: 0.2,
+            window: 1.0,
+            history: 10.0,
+            commit: 0.5,
+            warmup: 10.0,
+            scaling: Scaling::default(),
+            sigma: None,
+            sigma_scale: 1.0,
+            switch_cost: None,
+            switch_cost_quantile: 0.5,
+            switch_cost_scale: 0.5,
+            known_switch_factor: 0.5,
+            activity_threshold: 0.1,
+            inactive_weight: 0.2,
+            boundary_lag: None,
+            min_segment: None,
+            retrospective: true,
+        }
+    }
+}
+
+impl KlConfig {
+    /// The default configuration at another frame rate.
+    pub fn at_rate(rate: f64) -> Self {
+        Self { rate, ..Self::default() }
+    }
+}
+
+/// The frame counts derived from a [`KlConfig`].
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+pub struct KlGeometry {
+    /// Embedding dimension `m`.
+    pub embedding: usize,
+    /// Delay `τ` (frames).
+    pub delay: usize,
+    /// Window `W` (frames).
+    pub window: usize,
+    /// History `L` (frames).
+    pub history: usize,
+    /// Commit delay `Δ` (frames).
+    pub commit: usize,
+    /// Warm-up (frames).
+    pub warmup: usize,
+    /// Reported change = switch frame minus this.
+    pub boundary_lag: usize,
+    /// Shortest segment (frames).
+    pub min_segment: usize,
+}
+
+impl KlGeometry {
+    /// Frames spanned by the delays, `(m-1)τ`: the first embedded point is this frame.
+    pub fn embedding_span(&self) -> usize {
+        (self.embedding - 1) * self.delay
+    }
+
+    /// First frame with a full window (the first frame the decoder sees).
+    pub fn first_window(&self) -> usize {
+        self.embedding_span() + self.window - 1
+    }
+
+    /// Number of kernel lags kept, `L + W - 1`.
+    pub fn band(&self) -> usize {
+        self.history + self.window - 1
+    }
+}
+
+/// Everything the segmenter estimates from the stream before it can run.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct KlCalibration {
+    /// Channel standardisation.
+    pub standardizer: Standardizer,
+    /// Kernel width `σ` (standardised units).
+    pub sigma: f64,
+    /// Switching cost `C`.
+    pub switch_cost: f64,
+}
+
+/// A known primitive to scaffold the segmenter with: frames of it (in the caller's units, in time
+/// order) and optional per-channel weights (computed from channel activity when absent).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct KnownState {
+    /// Caller's identifier; reported in [`SegmentState::Known`].
+    pub id: u64,
+    /// Frames of the primitive, one row per frame.
+    pub frames: Vec<Vec<f64>>,
+    /// Per-channel weights (non-negative, not all zero); `None` = from activity.
+    pub weights: Option<Vec<f64>>,
+}
+
+impl KnownState {
+    /// A known state from frames of the primitive, weights from channel activity.
+    pub fn new(id: u64, frames: Vec<Vec<f64>>) -> Self {
+        Self { id, frames, weights: None }
+    }
+}
+
+/// A known state ready for decoding: standardised embedded points and weights, with the running sums
+/// against the current window.
+#[derive(Debug, Clone)]
+struct KnownRuntime {
+    id: u64,
+    weights: Vec<f64>,
+    /// `weights` repeated for each delayed copy (length `m·D`).
+    embedded_weights: Vec<f64>,
+    /// `n` embedded points, `d` values each.
+    points: Vec<f64>,
+    n: usize,
+    /// `Σ_{i,j} k_w(z_i, z_j) / n²`.
+    self_term: f64,
+    /// Ring of `lag0 + 1` rows: weighted raw squared distances `|y_t - y_{t-v}|²_w`, `v < W`.
+    d2w: Vec<f64>,
+    /// Ring of `W + 1` rows: weighted kernel `K_w(t, t-v)`, `v < W`.
+    kw: Vec<f64>,
+    /// Weighted self-sum of the current window.
+    window_self: f64,
+    /// Ring of `W`: `Σ_i k_w(z_i, x_t)`.
+    cross: Vec<f64>,
+    cost: f64,
+    entry: usize,
+    active: bool,
+}
+
+/// Per-frame record of the best path's end, for backtracking.
+#[derive(Debug, Clone, Copy)]
+struct BestRecord {
+    state: SegmentState,
+    entry: usize,
+}
+
+/// A switch in the current best path that is not final yet.
+#[derive(Debug, Clone, Copy)]
+struct Candidate {
+    /// Switch frame reported (the midpoint of merged switches).
+    entry: usize,
+    /// First and last switch merged into this one.
+    merged_from: usize,
+    last_entry: usize,
+    previous: SegmentState,
+    next: SegmentState,
+    first_seen: usize,
+}
+
+/// The decoder proper, once calibrated.
+#[derive(Debug, Clone)]
+struct Core {
+    geo: KlGeometry,
+    dim: usize,
+    inv4s2: f64,
+    switch_cost: f64,
+    known_switch: f64,
+    band: usize,
+    /// Standardised frames, ring of `raw_cap`.
+    raw: Vec<f64>,
+    raw_cap: usize,
+    /// Ring of `lag0 + 1` rows of `band` raw squared distances `|y_t - y_{t-ℓ}|²`.
+    d2: Vec<f64>,
+    /// Ring of `W + 1` rows of `band` kernel values `K(t, t-ℓ)`.
+    k: Vec<f64>,
+    /// Ring of `band`: `G_t(i)`.
+    g: Vec<f64>,
+    /// Ring of `L`, per window state: `S(s,s)`, cost, entry time.
+    self_sum: Vec<f64>,
+    cost: Vec<f64>,
+    entry: Vec<usize>,
+    /// Ring of `L + 1`: the optimum `o(t)` (absolute within the history).
+    optimum: Vec<f64>,
+    /// Whether a new state's cost is computed over the history (Kohlmorgen-Lemm) or starts now.
+    retrospective: bool,
+    /// Scratch: `S(s,t)` for the states in the history.
+    cross: Vec<f64>,
+    /// Ring of `L + 2` best-path records.
+    best: Vec<BestRecord>,
+    known: Vec<KnownRuntime>,
+    candidates: Vec<Candidate>,
+    scratch_candidates: Vec<Candidate>,
+    last_commit: usize,
+    committed_any: bool,
+    /// Next frame index.
+    t: usize,
+    /// Scratch: the current embedded point.
+    xt: Vec<f64>,
+    /// Scratch for strength computations.
+    scratch_a: Vec<f64>,
+    scratch_b: Vec<f64>,
+}
+
+impl Core {
+    fn new(geo: KlGeometry, dim: usize, sigma: f64, switch_cost: f64, known_switch_factor: f64) -> Self {
+        let band = geo.band();
+        let lag0 = geo.embedding_span();
+        let raw_cap = 2 * geo.history + 2 * geo.window + lag0 + 2;
+        Self {
+            geo,
+            dim,
+            inv4s2: 1.0 / (4.0 * sigma * sigma),
+            switch_cost,
+            known_switch: known_switch_factor * switch_cost,
+            band,
+            raw: vec![0.0; raw_cap * dim],
+            raw_cap,
+            d2: vec![0.0; (lag0 + 1) * band],
+            k: vec![0.0; (geo.window + 1) * band],
+            g: vec![0.0; band],
+            self_sum: vec![0.0; geo.history],
+            cost: vec![0.0; geo.history],
+            entry: vec![0; geo.history],
+            cross: vec![0.0; geo.history],
+            optimum: vec![0.0; geo.history + 1],
+            retrospective: true,
+            best: vec![BestRecord { state: SegmentState::Unassigned, entry: 0 }; geo.history + 2],
+            known: Vec::new(),
+            candidates: Vec::with_capacity(64),
+            scratch_candidates: Vec::with_capacity(64),
+            last_commit: 0,
+            committed_any: false,
+            t: 0,
+            xt: vec![0.0; geo.embedding * dim],
+            scratch_a: Vec::new(),
+            scratch_b: Vec::new(),
+        }
+    }
+
+    fn reset_stream(&mut self) {
+        self.t = 0;
+        self.last_commit = 0;
+        self.committed_any = false;
+        self.candidates.clear();
+        for k in &mut self.known {
+            k.window_self = 0.0;
+            k.cost = 0.0;
+            k.entry = 0;
+        }
+    }
+
+    fn frame(&self, i: usize) -> &[f64] {
+        let o = (i % self.raw_cap) * self.dim;
+        &self.raw[o..o + self.dim]
+    }
+
+    /// Kernel `K(i, j)` for `i, j` within the band of the current frame, both embedded.
+    #[inline]
+    fn kernel(&self, i: usize, j: usize) -> f64 {
+        let (newer, lag) = if i >= j { (i, i - j) } else { (j, j - i) };
+        self.k[(newer % (self.geo.window + 1)) * self.band + lag]
+    }
+
+    fn best_at(&self, t: usize) -> BestRecord {
+        self.best[t % self.best.len()]
+    }
+
+    /// Processes standardised frame `z` as frame `self.t`; final boundaries go to `out`.
+    fn step(&mut self, z: &[f64], decided_at: usize, out: &mut Vec<SegmentBoundary>) {
+        let t = self.t;
+        self.t += 1;
+        let geo = self.geo;
+        let (w, l, band, dim) = (geo.window, geo.history, self.band, self.dim);
+        let lag0 = geo.embedding_span();
+        let t0 = geo.first_window();
+        let o = (t % self.raw_cap) * dim;
+        self.raw[o..o + dim].copy_from_slice(z);
+
+        // Raw squared distances to the last `band` frames.
+        let rows_d2 = lag0 + 1;
+        let drow = (t % rows_d2) * band;
+        let max_lag = t.min(band - 1);
+        for lag in 0..=max_lag {
+            self.d2[drow + lag] = sq_dist(self.frame(t), self.frame(t - lag));
+        }
+        // Known states: keep their window sums current.
+        for kidx in 0..self.known.len() {
+            self.update_known(kidx, t);
+        }
+        if t < lag0 {
+            return;
+        }
+        // Kernel row over embedded points: lags with t - lag >= lag0.
+        let krow = (t % (w + 1)) * band;
+        let max_klag = (t - lag0).min(band - 1);
+        for lag in 0..=max_klag {
+            let mut e = 0.0;
+            for j in 0..geo.embedding {
+                e += self.d2[((t - j * geo.delay) % rows_d2) * band + lag];
+            }
+            self.k[krow + lag] = (-e * self.inv4s2).exp();
+        }
+        for lag in max_klag + 1..band {
+            self.k[krow + lag] = 0.0;
+        }
+        // Column sums G_t(i) = Σ_{v<W} K(i, t-v) for i in [t-band+1, t].
+        let i_lo = (t + 1).saturating_sub(band).max(lag0);
+        for i in i_lo..t {
+            let add = self.kernel(i, t);
+            let sub = if t >= w + lag0 { self.kernel(i, t - w) } else { 0.0 };
+            self.g[i % band] += add - sub;
+        }
+        let mut g_new = 0.0;
+        for v in 0..w.min(t - lag0 + 1) {
+            g_new += self.k[krow + v];
+        }
+        self.g[t % band] = g_new;
+
+        if t < t0 {
+            return;
+        }
+
+        // S(s,t) for window states s in [s_lo, t] by a running sum over G.
+        let s_lo = (t + 1).saturating_sub(l).max(t0);
+        let n_states = t - s_lo + 1;
+        let mut run = 0.0;
+        for i in s_lo + 1 - w..=s_lo {
+            run += self.g[i % band];
+        }
+        self.cross[0] = run;
+        for (k, s) in (s_lo + 1..=t).enumerate() {
+            run += self.g[s % band] - self.g[(s - w) % band];
+            self.cross[k + 1] = run;
+        }
+        let stt = self.cross[n_states - 1];
+        let inv_w2 = 1.0 / (w * w) as f64;
+        let first = t == t0;
+        let switch = self.switch_cost;
+        let orow = l + 1;
+        let o_prev = if first { 0.0 } else { self.optimum[(t - 1) % orow] };
+        let switch_in = o_prev + switch;
+
+        let mut best_cost = f64::INFINITY;
+        let mut best = BestRecord { state: SegmentState::Window(t), entry: t };
+        for (k, s) in (s_lo..t).enumerate() {
+            let slot = s % l;
+            let d = ((self.self_sum[slot] - 2.0 * self.cross[k] + stt) * inv_w2).max(0.0);
+            let stay = self.cost[slot];
+            let c = if stay <= switch_in {
+                d + stay
+            } else {
+                self.entry[slot] = t;
+                d + switch_in
+            };
+            self.cost[slot] = c;
+            if c < best_cost {
+                best_cost = c;
+                best = BestRecord { state: SegmentState::Window(s), entry: self.entry[slot] };
+            }
+        }
+        // The new state: its cost over the history, as if it had existed (past optima kept as they were).
+        let slot = t % l;
+        self.self_sum[slot] = stt;
+        let (mut c_new, mut e_new) = (if first { 0.0 } else { switch_in }, t);
+        if self.retrospective && !first {
+            c_new = f64::INFINITY;
+            for (k, tp) in (s_lo..=t).enumerate() {
+                let d = if tp == t { 0.0 } else { ((self.self_sum[tp % l] - 2.0 * self.cross[k] + stt) * inv_w2).max(0.0) };
+                let sw = if tp == t0 { 0.0 } else { self.optimum[(tp - 1) % orow] + switch };
+                if c_new <= sw {
+                    c_new += d;
+                } else {
+                    c_new = d + sw;
+                    e_new = tp;
+                }
+            }
+        }
+        self.cost[slot] = c_new;
+        self.entry[slot] = e_new;
+        if c_new < best_cost {
+            best_cost = c_new;
+            best = BestRecord { state: SegmentState::Window(t), entry: e_new };
+        }
+        let known_in = o_prev + self.known_switch;
+        for kn in &mut self.known {
+            let d = kn.distance(w);
+            let c = if first || !kn.active {
+                kn.active = true;
+                kn.entry = t;
+                if first { d } else { d + known_in }
+            } else if kn.cost <= known_in {
+                d + kn.cost
+            } else {
+                kn.entry = t;
+                d + known_in
+            };
+            kn.cost = c;
+            if c < best_cost {
+                best_cost = c;
+                best = BestRecord { state: SegmentState::Known(kn.id), entry: kn.entry };
+            }
+        }
+        self.optimum[t % orow] = best_cost;
+        // Costs are absolute within the history; rebase them before they lose precision.
+        if best_cost > 1e6 {
+            for s in s_lo..=t {
+                self.cost[s % l] -= best_cost;
+            }
+            for kn in &mut self.known {
+                kn.cost -= best_cost;
+            }
+            for o in &mut self.optimum {
+                *o -= best_cost;
+            }
+        }
+        let hist = self.best.len();
+        self.best[t % hist] = best;
+        self.backtrack_and_commit(t, decided_at, out);
+    }
+
+    fn update_known(&mut self, kidx: usize, t: usize) {
+        let geo = self.geo;
+        let (w, dim, lag0) = (geo.window, self.dim, geo.embedding_span());
+        let rows_d2 = lag0 + 1;
+        let cap = self.raw_cap;
+        let raw = &self.raw;
+        let frame = |i: usize| &raw[(i % cap) * dim..(i % cap) * dim + dim];
+        let kn = &mut self.known[kidx];
+        // Weighted raw distances |y_t - y_{t-v}|²_w for v < W (within frames seen).
+        let row = (t % rows_d2) * w;
+        for v in 0..w.min(t + 1) {
+            kn.d2w[row + v] = weighted_sq_dist(frame(t), frame(t - v), &kn.weights);
+        }
+        if t < lag0 {
+            return;
+        }
+        let inv4s2 = self.inv4s2;
+        let krow = (t % (w + 1)) * w;
+        let max_v = (t - lag0).min(w - 1);
+        for v in 0..w {
+            kn.kw[krow + v] = if v <= max_v {
+                let mut e = 0.0;
+                for j in 0..geo.embedding {
+                    e += kn.d2w[((t - j * geo.delay) % rows_d2) * w + v];
+                }
+                (-e * inv4s2).exp()
+            } else {
+                0.0
+            };
+        }
+        // Cross term of the new point against the known points.
+        let d = geo.embedding * dim;
+        let xt = &mut self.xt;
+        for j in 0..geo.embedding {
+            xt[j * dim..(j + 1) * dim].copy_from_slice(frame(t - j * geo.delay));
+        }
+        let mut sum = 0.0;
+        for z in kn.points.chunks_exact(d) {
+            sum += (-weighted_sq_dist(z, xt, &kn.embedded_weights) * inv4s2).exp();
+        }
+        kn.cross[t % w] = sum;
+        // Weighted self-sum of the window [t-W+1, t]: exact every W frames, incremental otherwise.
+        let kw_at = |kw: &[f64], i: usize, v: usize| kw[(i % (w + 1)) * w + v];
+        if (t - lag0) % w == 0 || t < lag0 + w {
+            let lo = (t + 1).saturating_sub(w).max(lag0);
+            let mut s = 0.0;
+            for i in lo..=t {
+                s += 1.0;
+                for j in lo..i {
+                    s += 2.0 * kw_at(&kn.kw, i, i - j);
+                }
+            }
+            kn.window_self = s;
+        } else {
+            let mut add = 1.0;
+            let mut sub = 1.0;
+            for j in t + 1 - w..t {
+                add += 2.0 * kw_at(&kn.kw, t, t - j);
+                sub += 2.0 * kw_at(&kn.kw, j, j - (t - w));
+            }
+            kn.window_self += add - sub;
+        }
+    }
+
+    fn backtrack_and_commit(&mut self, t: usize, decided_at: usize, out: &mut Vec<SegmentBoundary>) {
+        let t0 = self.geo.first_window();
+        let hist = self.best.len();
+        let oldest = (t + 1).saturating_sub(hist).max(t0);
+        let mut fresh = std::mem::take(&mut self.scratch_candidates);
+        fresh.clear();
+        let rec = self.best_at(t);
+        let (mut state, mut e) = (rec.state, rec.entry);
+        // Switches closer than the shortest segment to the last committed one are revisions of it.
+        let min_seg = self.geo.min_segment;
+        let floor = if self.committed_any { self.last_commit + min_seg } else { t0 };
+        while e > floor && e > oldest {
+            let prev = self.best_at(e - 1);
+            fresh.push(Candidate { entry: e, merged_from: e, last_entry: e, previous: prev.state, next: state, first_seen: t });
+            state = prev.state;
+            e = prev.entry;
+        }
+        fresh.reverse();
+        // Switches closer than the shortest segment pass through a transitional window (one that
+        // straddles the change): they are one boundary, at their midpoint.
+        if min_seg > 0 && fresh.len() > 1 {
+            let mut merged = 0;
+            for k in 1..fresh.len() {
+                let c = fresh[k];
+                let m = &mut fresh[merged];
+                if c.entry - m.last_entry < min_seg {
+                    let span_start = m.merged_from;
+                    m.entry = (span_start + c.entry).div_ceil(2);
+                    m.next = c.next;
+                    m.last_entry = c.entry;
+                } else {
+                    merged += 1;
+                    fresh[merged] = c;
+                }
+            }
+            fresh.truncate(merged + 1);
+        }
+        // Carry over how long each switch has been in the best path; a switch that moved by less than
+        // half a window is the same switch, refined.
+        let near = self.geo.window / 2;
+        for c in fresh.iter_mut() {
+            if let Some(old) = self.candidates.iter().find(|o| o.entry.abs_diff(c.entry) <= near) {
+                c.first_seen = c.first_seen.min(old.first_seen);
+            }
+        }
+        self.scratch_candidates = std::mem::replace(&mut self.candidates, fresh);
+        let horizon = self.geo.history;
+        let mut n = 0;
+        while n < self.candidates.len() {
+            let c = self.candidates[n];
+            if t - c.first_seen >= self.geo.commit || c.entry + horizon <= t {
+                self.emit(c, decided_at, out);
+                n += 1;
+            } else {
+                break;
+            }
+        }
+        self.candidates.drain(..n);
+    }
+
+    fn emit(&mut self, c: Candidate, decided_at: usize, out: &mut Vec<SegmentBoundary>) {
+        self.last_commit = c.last_entry.max(c.entry);
+        self.committed_any = true;
+        let strength = self.state_distance(c.previous, c.next);
+        out.push(SegmentBoundary {
+            frame: c.entry.saturating_sub(self.geo.boundary_lag),
+            switch_frame: c.entry,
+            decided_at,
+            strength,
+            previous: c.previous,
+            next: c.next,
+        });
+    }
+
+    fn flush(&mut self, decided_at: usize, out: &mut Vec<SegmentBoundary>) {
+        let pending = std::mem::take(&mut self.candidates);
+        for c in &pending {
+            self.emit(*c, decided_at, out);
+        }
+        self.candidates = pending;
+        self.candidates.clear();
+        self.reset_stream();
+    }
+
+    /// Integrated squared distance between two states' normalised densities (for reporting).
+    fn state_distance(&mut self, a: SegmentState, b: SegmentState) -> f64 {
+        let d = self.geo.embedding * self.dim;
+        let weights: Vec<f64> = [b, a]
+            .iter()
+            .find_map(|s| match s {
+                SegmentState::Known(id) => self.known.iter().find(|k| k.id == *id).map(|k| k.weights.clone()),
+                _ => None,
+            })
+            .unwrap_or_else(|| vec![1.0; self.dim]);
+        let mut pa = std::mem::take(&mut self.scratch_a);
+        let mut pb = std::mem::take(&mut self.scratch_b);
+        let ok = self.points_of(a, &mut pa) && self.points_of(b, &mut pb);
+        let r = if ok && !pa.is_empty() && !pb.is_empty() {
+            let ew = |u: &[f64], v: &[f64]| {
+                let mut e = 0.0;
+                for (i, (x, y)) in u.iter().zip(v).enumerate() {
+                    let diff = x - y;
+                    e += weights[i % self.dim] * diff * diff;
+                }
+                (-e * self.inv4s2).exp()
+            };
+            let sum = |p: &[f64], q: &[f64]| {
+                let mut s = 0.0;
+                for u in p.chunks_exact(d) {
+                    for v in q.chunks_exact(d) {
+                        s += ew(u, v);
+                    }
+                }
+                s
+            };
+            let (na, nb) = ((pa.len() / d) as f64, (pb.len() / d) as f64);
+            (sum(&pa, &pa) / (na * na) - 2.0 * sum(&pa, &pb) / (na * nb) + sum(&pb, &pb) / (nb * nb)).clamp(0.0, 2.0)
+        } else {
+            0.0
+        };
+        self.scratch_a = pa;
+        self.scratch_b = pb;
+        r
+    }
+
+    /// The embedded points of a state, if still available.
+    fn points_of(&self, s: SegmentState, out: &mut Vec<f64>) -> bool {
+        out.clear();
+        match s {
+            SegmentState::Window(f) => {
+                let lag0 = self.geo.embedding_span();
+                let w = self.geo.window;
+                if self.t < 1 || f + 1 < w + lag0 || f >= self.t || self.t - 1 - (f + 1 - w - lag0) >= self.raw_cap {
+                    return false;
+                }
+                for i in f + 1 - w..=f {
+                    for j in 0..self.geo.embedding {
+                        out.extend_from_slice(self.frame(i - j * self.geo.delay));
+                    }
+                }
+                true
+            }
+            SegmentState::Known(id) => match self.known.iter().find(|k| k.id == id) {
+                Some(k) => {
+                    out.extend_from_slice(&k.points);
+                    true
+                }
+                None => false,
+            },
+            SegmentState::Unassigned => false,
+        }
+    }
+}
+
+impl KnownRuntime {
+    fn distance(&self, w: usize) -> f64 {
+        let cross: f64 = self.cross.iter().sum();
+        let wf = w as f64;
+        let n = self.n as f64;
+        (self.self_term - 2.0 * cross / (n * wf) + self.window_self / (wf * wf)).max(0.0)
+    }
+}
+
+/// Kohlmorgen-Lemm on-line segmenter with known-state scaffolding; see the module docs.
+#[derive(Debug, Clone)]
+pub struct KlSegmenter {
+    config: KlConfig,
+    geo: KlGeometry,
+    dim: usize,
+    calibration: Option<KlCalibration>,
+    /// Raw frames buffered before calibration (flat).
+    warm: Vec<f64>,
+    core: Option<Core>,
+    known: Vec<KnownState>,
+    frames: usize,
+    scratch: Vec<f64>,
+}
+
+fn frames_of(seconds: f64, rate: f64, min: usize) -> usize {
+    ((seconds * rate).round() as usize).max(min)
+}
+
+impl KlSegmenter {
+    /// A segmenter for `dim`-channel frames; calibrates itself over the warm-up.
+    pub fn new(dim: usize, config: KlConfig) -> Result<Self> {
+        let bad = |what: &str| Err(SegmentError::Config(what.to_string()));
+        if dim == 0 {
+            return bad("frames need at least one channel");
+        }
+        if !(config.rate.is_finite() && config.rate > 0.0) {
+            return bad("rate must be positive");
+        }
+        if config.embedding == 0 {
+            return bad("embedding dimension must be at least 1");
+        }
+        for (name, v) in [("delay", config.delay), ("window", config.window), ("history", config.history)] {
+            if !(v.is_finite() && v > 0.0) {
+                return Err(SegmentError::Config(format!("{name} must be positive, got {v}")));
+            }
+        }
+        for (name, v) in [("commit", config.commit), ("warmup", config.warmup), ("min_segment", config.min_segment.unwrap_or(0.0))] {
+            if !(v.is_finite() && v >= 0.0) {
+                return Err(SegmentError::Config(format!("{name} must be non-negative, got {v}")));
+            }
+        }
+        if !(config.known_switch_factor > 0.0 && config.known_switch_factor <= 1.0) {
+            return bad("known_switch_factor must be in (0, 1]");
+        }
+        if !(config.switch_cost_quantile > 0.0 && config.switch_cost_quantile <= 1.0) {
+            return bad("switch_cost_quantile must be in (0, 1]");
+        }
+        if !(config.switch_cost_scale.is_finite() && config.switch_cost_scale > 0.0) {
+            return bad("switch_cost_scale must be positive");
+        }
+        if !(config.sigma_scale.is_finite() && config.sigma_scale > 0.0) {
+            return bad("sigma_scale must be positive");
+        }
+        if let Some(s) = config.sigma
+            && !(s.is_finite() && s > 0.0)
+        {
+            return bad("sigma must be positive");
+        }
+        if let Some(c) = config.switch_cost
+            && !(c.is_finite() && c > 0.0)
+        {
+            return bad("switch_cost must be positive");
+        }
+        if !(config.inactive_weight.is_finite() && config.inactive_weight >= 0.0) {
+            return bad("inactive_weight must be non-negative");
+        }
+        let delay = frames_of(config.delay, config.rate, 1);
+        let window = frames_of(config.window, config.rate, 2);
+        let history = frames_of(config.history, config.rate, 2);
+        let span = (config.embedding - 1) * delay;
+        let geo = KlGeometry {
+            embedding: config.embedding,
+            delay,
+            window,
+            history,
+            commit: frames_of(config.commit, config.rate, 0),
+            warmup: frames_of(config.warmup, config.rate, 0).max(span + 2 * window),
+            boundary_lag: config.boundary_lag.unwrap_or((span + window - 1) / 2),
+            min_segment: config.min_segment.map_or(window, |m| (m * config.rate).round() as usize),
+        };
+        Ok(Self {
+            config,
+            geo,
+            dim,
+            calibration: None,
+            warm: Vec::with_capacity(geo.warmup * dim),
+            core: None,
+            known: Vec::new(),
+            frames: 0,
+            scratch: vec![0.0; dim],
+        })
+    }
+
+    /// A segmenter that skips the warm-up and uses `calibration` (for instance the one of an earlier
+    /// run, so that successive epochs see the same scale).
+    pub fn with_calibration(dim: usize, config: KlConfig, calibration: KlCalibration) -> Result<Self> {
+        if calibration.standardizer.dim() != dim {
+            return Err(SegmentError::Config(format!(
+                "calibration has {} channels, frames have {dim}",
+                calibration.standardizer.dim()
+            )));
+        }
+        if !(calibration.sigma.is_finite() && calibration.sigma > 0.0)
+            || !(calibration.switch_cost.is_finite() && calibration.switch_cost > 0.0)
+            || calibration.standardizer.scale.iter().any(|s| !(s.is_finite() && *s > 0.0))
+            || calibration.standardizer.mean.iter().any(|m| !m.is_finite())
+        {
+            return Err(SegmentError::Config("calibration values must be finite and positive".into()));
+        }
+        let mut s = Self::new(dim, config)?;
+        s.install(calibration)?;
+        Ok(s)
+    }
+
+    /// The configuration.
+    pub fn config(&self) -> &KlConfig {
+        &self.config
+    }
+
+    /// Frame counts derived from the configuration.
+    pub fn geometry(&self) -> KlGeometry {
+        self.geo
+    }
+
+    /// The calibration in use, once the warm-up is over (or as given).
+    pub fn calibration(&self) -> Option<&KlCalibration> {
+        self.calibration.as_ref()
+    }
+
+    /// Bytes held by the segmenter's buffers: fixed once calibrated, whatever the stream length.
+    pub fn memory_bytes(&self) -> usize {
+        let f = std::mem::size_of::<f64>();
+        let core = self.core.as_ref().map_or(0, |c| {
+            (c.raw.capacity()
+                + c.d2.capacity()
+                + c.k.capacity()
+                + c.g.capacity()
+                + c.self_sum.capacity()
+                + c.cost.capacity()
+                + c.cross.capacity()
+                + c.optimum.capacity()
+                + c.xt.capacity()
+                + c.scratch_a.capacity()
+                + c.scratch_b.capacity())
+                * f
+                + c.entry.capacity() * std::mem::size_of::<usize>()
+                + c.best.capacity() * std::mem::size_of::<BestRecord>()
+                + (c.candidates.capacity() + c.scratch_candidates.capacity()) * std::mem::size_of::<Candidate>()
+                + c.known
+                    .iter()
+                    .map(|k| {
+                        (k.weights.capacity()
+                            + k.embedded_weights.capacity()
+                            + k.points.capacity()
+                            + k.d2w.capacity()
+                            + k.kw.capacity()
+                            + k.cross.capacity())
+                            * f
+                    })
+                    .sum::<usize>()
+        });
+        core + (self.warm.capacity() + self.scratch.capacity()) * f
+    }
+
+    /// Known states as given by the caller.
+    pub fn known_states(&self) -> &[KnownState] {
+        &self.known
+    }
+
+    /// Standardised embedded points (`n × m·D`, row-major) and channel weights of each known state, in
+    /// the order given; empty before calibration.
+    pub fn known_models(&self) -> Vec<(u64, Vec<f64>, Vec<f64>)> {
+        match &self.core {
+            Some(core) => core.known.iter().map(|k| (k.id, k.points.clone(), k.weights.clone())).collect(),
+            None => Vec::new(),
+        }
+    }
+
+    /// Replaces the known states. A state whose id was known before keeps its place in the current
+    /// path (its density is rebuilt); new ones can be entered from the next frame. Checked before
+    /// anything changes: on error the old states stay.
+    pub fn set_known_states(&mut self, states: Vec<KnownState>) -> Result<()> {
+        for (i, s) in states.iter().enumerate() {
+            if states[..i].iter().any(|o| o.id == s.id) {
+                return Err(SegmentError::KnownState { id: s.id, reason: "duplicate id".into() });
+            }
+            let need = self.geo.embedding_span() + 1;
+            if s.frames.len() < need {
+                return Err(SegmentError::KnownState {
+                    id: s.id,
+                    reason: format!("{} frames, at least {need} needed for one embedded point", s.frames.len()),
+                });
+            }
+            for (j, f) in s.frames.iter().enumerate() {
+                if let Err(e) = check_frame(f, self.dim, j) {
+                    return Err(SegmentError::KnownState { id: s.id, reason: e.to_string() });
+                }
+            }
+            if let Some(w) = &s.weights
+                && (w.len() != self.dim || w.iter().any(|x| !(x.is_finite() && *x >= 0.0)) || w.iter().all(|x| *x == 0.0))
+            {
+                return Err(SegmentError::KnownState {
+                    id: s.id,
+                    reason: format!("weights must be {} finite non-negative values, not all zero", self.dim),
+                });
+            }
+        }
+        self.known = states;
+        if self.core.is_some() {
+            self.rebuild_known();
+        }
+        Ok(())
+    }
+
+    fn rebuild_known(&mut self) {
+        let Some(cal) = self.calibration.clone() else { return };
+        let core = self.core.as_mut().expect("calibrated");
+        let geo = self.geo;
+        let (dim, w, lag0) = (self.dim, geo.window, geo.embedding_span());
+        let d = geo.embedding * dim;
+        let mut fresh = Vec::with_capacity(self.known.len());
+        for ks in &self.known {
+            let z: Vec<Vec<f64>> = ks
+                .frames
+                .iter()
+                .map(|f| {
+                    let mut o = vec![0.0; dim];
+                    cal.standardizer.apply(f, &mut o);
+                    o
+                })
+                .collect();
+            let weights = match &ks.weights {
+                Some(w) => normalise_weights(w.clone()),
+                None => activity_weights(&z, self.config.activity_threshold, self.config.inactive_weight),
+            };
+            // Embedded points, evenly thinned to at most 2W.
+            let available = z.len() - lag0;
+            let n = available.min(2 * w);
+            let mut points = Vec::with_capacity(n * d);
+            for p in 0..n {
+                let i = lag0 + (p * available) / n;
+                for j in 0..geo.embedding {
+                    points.extend_from_slice(&z[i - j * geo.delay]);
+                }
+            }
+            let mut self_sum = 0.0;
+            for a in points.chunks_exact(d) {
+                for b in points.chunks_exact(d) {
+                    let mut e = 0.0;
+                    for (c, (x, y)) in a.iter().zip(b).enumerate() {
+                        e += weights[c % dim] * (x - y) * (x - y);
+                    }
+                    self_sum += (-e * core.inv4s2).exp();
+                }
+            }
+            let old = core.known.iter().find(|k| k.id == ks.id);
+            let embedded_weights: Vec<f64> = (0..d).map(|c| weights[c % dim]).collect();
+            let mut rt = KnownRuntime {
+                id: ks.id,
+                embedded_weights,
+                weights,
+                points,
+                n,
+                self_term: self_sum / (n * n) as f64,
+                d2w: vec![0.0; (lag0 + 1) * w],
+                kw: vec![0.0; (w + 1) * w],
+                window_self: 0.0,
+                cross: vec![0.0; w],
+                cost: old.map_or(0.0, |o| o.cost),
+                entry: old.map_or(0, |o| o.entry),
+                active: old.is_some_and(|o| o.active),
+            };
+            rt.active &= core.t > geo.first_window();
+            fresh.push(rt);
+        }
+        core.known = fresh;
+        // Bring the new runtimes' window sums up to date from the frames in the ring.
+        let t_end = core.t;
+        let from = t_end.saturating_sub(2 * w + lag0 + 2);
+        for kidx in 0..core.known.len() {
+            for t in from..t_end {
+                core.update_known(kidx, t);
+            }
+        }
+    }
+
+    fn install(&mut self, calibration: KlCalibration) -> Result<()> {
+        let mut core =
+            Core::new(self.geo, self.dim, calibration.sigma, calibration.switch_cost, self.config.known_switch_factor);
+        core.retrospective = self.config.retrospective;
+        self.calibration = Some(calibration);
+        self.core = Some(core);
+        self.rebuild_known();
+        Ok(())
+    }
+
+    /// Estimates the calibration from the buffered warm-up frames.
+    fn calibrate(&self) -> KlCalibration {
+        let dim = self.dim;
+        let n = self.warm.len() / dim;
+        let standardizer = Standardizer::fit(self.warm.chunks_exact(dim), dim, self.config.scaling);
+        let mut z = vec![0.0; self.warm.len()];
+        for (src, dst) in self.warm.chunks_exact(dim).zip(z.chunks_exact_mut(dim)) {
+            standardizer.apply(src, dst);
+        }
+        let geo = self.geo;
+        let lag0 = geo.embedding_span();
+        let sigma = match self.config.sigma {
+            Some(s) => s,
+            None => nearest_neighbour_sigma(&z, dim, geo, self.config.rate) * self.config.sigma_scale,
+        };
+        let switch_cost = match self.config.switch_cost {
+            Some(c) => c,
+            None => {
+                let inv4s2 = 1.0 / (4.0 * sigma * sigma);
+                let w = geo.window;
+                let first = lag0 + 2 * w - 1;
+                let mut ds = Vec::new();
+                if n > first {
+                    let stride = ((n - first) / 64).max(1);
+                    let mut t = first;
+                    while t < n {
+                        ds.push(window_distance(&z, dim, geo, t, t - w, inv4s2));
+                        t += stride;
+                    }
+                }
+                ds.sort_by(f64::total_cmp);
+                let q = if ds.is_empty() {
+                    0.0
+                } else {
+                    ds[((ds.len() - 1) as f64 * self.config.switch_cost_quantile).round() as usize]
+                };
+                (self.config.switch_cost_scale * w as f64 * q).max(1e-6 * w as f64)
+            }
+        };
+        KlCalibration { standardizer, sigma, switch_cost }
+    }
+
+    /// Calibrates from the buffer (if needed) and replays it.
+    fn finish_warmup(&mut self, decided_at: usize, out: &mut Vec<SegmentBoundary>) {
+        if self.core.is_none() {
+            let cal = self.calibrate();
+            self.install(cal).expect("calibration from data is valid");
+        }
+        let warm = std::mem::take(&mut self.warm);
+        let core = self.core.as_mut().expect("calibrated");
+        let cal = self.calibration.as_ref().expect("calibrated");
+        for f in warm.chunks_exact(self.dim) {
+            cal.standardizer.apply(f, &mut self.scratch);
+            core.step(&self.scratch, decided_at, out);
+        }
+        self.warm = warm;
+        self.warm.clear();
+    }
+}
+
+impl Segmenter for KlSegmenter {
+    fn dim(&self) -> usize {
+        self.dim
+    }
+
+    fn frames(&self) -> usize {
+        self.frames
+    }
+
+    fn push(&mut self, frame: &[f64], out: &mut Vec<SegmentBoundary>) -> Result<()> {
+        check_frame(frame, self.dim, self.frames)?;
+        let index = self.frames;
+        self.frames += 1;
+        match (&mut self.core, &self.calibration) {
+            (Some(core), Some(cal)) if self.warm.is_empty() => {
+                cal.standardizer.apply(frame, &mut self.scratch);
+                core.step(&self.scratch, index, out);
+            }
+            _ => {
+                self.warm.extend_from_slice(frame);
+                if self.warm.len() / self.dim >= self.geo.warmup {
+                    self.finish_warmup(index, out);
+                }
+            }
+        }
+        Ok(())
+    }
+
+    fn flush(&mut self, out: &mut Vec<SegmentBoundary>) {
+        let last = self.frames.saturating_sub(1);
+        if !self.warm.is_empty() {
+            self.finish_warmup(last, out);
+        }
+        if let Some(core) = &mut self.core {
+            core.flush(last, out);
+        }
+        self.frames = 0;
+    }
+}
+
+/// Weights scaled to mean 1.
+fn normalise_weights(mut w: Vec<f64>) -> Vec<f64> {
+    let mean = w.iter().sum::<f64>() / w.len() as f64;
+    if mean > 0.0 {
+        w.iter_mut().for_each(|x| *x /= mean);
+    }
+    w
+}
+
+/// Per-channel weights from activity in standardised frames: 1 for channels whose variance reaches
+/// `threshold` times the mean variance, `inactive` otherwise, scaled to mean 1.
+pub fn activity_weights(frames: &[Vec<f64>], threshold: f64, inactive: f64) -> Vec<f64> {
+    let dim = frames.first().map_or(0, |f| f.len());
+    let n = frames.len() as f64;
+    let mut var = vec![0.0; dim];
+    for c in 0..dim {
+        let mean = frames.iter().map(|f| f[c]).sum::<f64>() / n;
+        var[c] = frames.iter().map(|f| (f[c] - mean).powi(2)).sum::<f64>() / n;
+    }
+    let mean_var = var.iter().sum::<f64>() / dim.max(1) as f64;
+    if !(mean_var > 0.0) {
+        return vec![1.0; dim];
+    }
+    normalise_weights(var.iter().map(|&v| if v >= threshold * mean_var { 1.0 } else { inactive }).collect())
+}
+
+/// Squared distance between embedded points `i` and `j` of standardised flat frames `z`.
+fn embedded_sq(z: &[f64], dim: usize, geo: KlGeometry, i: usize, j: usize) -> f64 {
+    let mut e = 0.0;
+    for k in 0..geo.embedding {
+        let a = &z[(i - k * geo.delay) * dim..][..dim];
+        let b = &z[(j - k * geo.delay) * dim..][..dim];
+        for c in 0..dim {
+            e += (a[c] - b[c]) * (a[c] - b[c]);
+        }
+    }
+    e
+}
+
+/// `d(p_a, p_b)` computed directly (O(W²·d)), for calibration.
+pub(crate) fn window_distance(z: &[f64], dim: usize, geo: KlGeometry, a: usize, b: usize, inv4s2: f64) -> f64 {
+    let w = geo.window;
+    let s = |x: usize, y: usize| {
+        let mut s = 0.0;
+        for i in 0..w {
+            for j in 0..w {
+                s += (-embedded_sq(z, dim, geo, x - i, y - j) * inv4s2).exp();
+            }
+        }
+        s
+    };
+    ((s(a, a) - 2.0 * s(a, b) + s(b, b)) / (w * w) as f64).max(0.0)
+}
+
+/// Kohlmorgen and Lemm's σ: the mean distance of each embedded point to its `d` nearest neighbours,
+/// over warm-up points thinned to about 20 Hz (at most 400).
+fn nearest_neighbour_sigma(z: &[f64], dim: usize, geo: KlGeometry, rate: f64) -> f64 {
+    let n = z.len() / dim;
+    let lag0 = geo.embedding_span();
+    if n <= lag0 + 1 {
+        return 1.0;
+    }
+    let mut stride = ((rate / 20.0).round() as usize).max(1);
+    while (n - lag0) / stride > 400 {
+        stride += 1;
+    }
+    let idx: Vec<usize> = (lag0..n).step_by(stride).collect();
+    if idx.len() < 2 {
+        return 1.0;
+    }
+    let k = (geo.embedding * dim).min(idx.len() / 4).max(1);
+    let mut total = 0.0;
+    let mut dists = Vec::with_capacity(idx.len());
+    for &i in &idx {
+        dists.clear();
+        dists.extend(idx.iter().filter(|&&j| j != i).map(|&j| embedded_sq(z, dim, geo, i, j).sqrt()));
+        dists.select_nth_unstable_by(k - 1, f64::total_cmp);
+        total += dists[..k].iter().sum::<f64>() / k as f64;
+    }
+    let sigma = total / idx.len() as f64;
+    if sigma.is_finite() && sigma > 0.0 { sigma } else { 1.0 }
+}
+
+/// `|a - b|²` with four independent accumulators (so that it vectorises).
+#[inline]
+fn sq_dist(a: &[f64], b: &[f64]) -> f64 {
+    let mut acc = [0.0f64; 4];
+    let (ca, cb) = (a.chunks_exact(4), b.chunks_exact(4));
+    let tail: f64 = ca.remainder().iter().zip(cb.remainder()).map(|(x, y)| (x - y) * (x - y)).sum();
+    for (x, y) in ca.zip(cb) {
+        for k in 0..4 {
+            let d = x[k] - y[k];
+            acc[k] += d * d;
+        }
+    }
+    (acc[0] + acc[1]) + (acc[2] + acc[3]) + tail
+}
+
+/// `Σ w_c (a_c - b_c)²` with four independent accumulators.
+#[inline]
+fn weighted_sq_dist(a: &[f64], b: &[f64], w: &[f64]) -> f64 {
+    let mut acc = [0.0f64; 4];
+    let (ca, cb, cw) = (a.chunks_exact(4), b.chunks_exact(4), w.chunks_exact(4));
+    let tail: f64 =
+        ca.remainder().iter().zip(cb.remainder()).zip(cw.remainder()).map(|((x, y), w)| w * (x - y) * (x - y)).sum();
+    for ((x, y), w) in ca.zip(cb).zip(cw) {
+        for k in 0..4 {
+            let d = x[k] - y[k];
+            acc[k] += w[k] * d * d;
+        }
+    }
+    (acc[0] + acc[1]) + (acc[2] + acc[3]) + tail
+}

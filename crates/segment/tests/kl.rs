@@ -1,0 +1,403 @@
+//! The on-line Kohlmorgen-Lemm decoder against the exhaustive off-line program, on synthetic switching
+//! streams with known boundaries; bad input; scaffolding; bounded state.
+
+use mneme_segment::offline::{KnownModel, OfflineProblem, path_cost, solve};
+use mneme_segment::{
+    KlCalibration, KlConfig, KlSegmenter, KnownState, SegmentBoundary, SegmentError, SegmentState, Segmenter,
+    Standardizer, WindowChangeConfig, WindowChangeDetector, segment_all,
+};
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+use rand_distr::{Distribution, Normal};
+
+/// A switching stream: each mode is a set of sinusoids with its own frequency, amplitudes and phases
+/// plus white noise; modes follow each other abruptly. Returns frames and the true change frames.
+fn switching_stream(
+    rate: f64,
+    dim: usize,
+    modes: usize,
+    order: &[usize],
+    seconds: (f64, f64),
+    seed: u64,
+) -> (Vec<Vec<f64>>, Vec<usize>) {
+    let mut rng = ChaCha8Rng::seed_from_u64(seed);
+    let params: Vec<(f64, Vec<f64>, Vec<f64>, Vec<f64>)> = (0..modes)
+        .map(|_| {
+            let f = rng.random_range(0.5..2.0);
+            let amp = (0..dim).map(|_| rng.random_range(0.2..1.5)).collect();
+            let phase = (0..dim).map(|_| rng.random_range(0.0..std::f64::consts::TAU)).collect();
+            let offset = (0..dim).map(|_| rng.random_range(-1.5..1.5)).collect();
+            (f, amp, phase, offset)
+        })
+        .collect();
+    let noise = Normal::new(0.0, 0.05).unwrap();
+    let mut frames = Vec::new();
+    let mut truth = Vec::new();
+    for (i, &m) in order.iter().enumerate() {
+        if i > 0 {
+            truth.push(frames.len());
+        }
+        let len = (rng.random_range(seconds.0..seconds.1) * rate) as usize;
+        let (f, amp, phase, offset) = &params[m];
+        for k in 0..len {
+            let t = k as f64 / rate;
+            frames.push(
+                (0..dim)
+                    .map(|c| offset[c] + amp[c] * (std::f64::consts::TAU * f * t + phase[c]).sin() + noise.sample(&mut rng))
+                    .collect(),
+            );
+        }
+    }
+    (frames, truth)
+}
+
+fn fixed_calibration(dim: usize, sigma: f64, switch_cost: f64) -> KlCalibration {
+    KlCalibration { standardizer: Standardizer::identity(dim), sigma, switch_cost }
+}
+
+fn problem<'a>(frames: &'a [Vec<f64>], seg: &KlSegmenter, known: &'a [KnownModel]) -> OfflineProblem<'a> {
+    let cal = seg.calibration().unwrap();
+    OfflineProblem {
+        frames,
+        geometry: seg.geometry(),
+        sigma: cal.sigma,
+        switch_cost: cal.switch_cost,
+        known_switch_cost: cal.switch_cost * seg.config().known_switch_factor,
+        known,
+        retrospective: seg.config().retrospective,
+    }
+}
+
+fn known_models(seg: &KlSegmenter) -> Vec<KnownModel> {
+    seg.known_models().into_iter().map(|(id, points, weights)| KnownModel { id, points, weights }).collect()
+}
+
+fn f1_within(truth: &[usize], found: &[usize], tol: usize) -> (usize, usize, usize) {
+    let mut used = vec![false; found.len()];
+    let mut hit = 0;
+    for &t in truth {
+        if let Some(j) = (0..found.len()).find(|&j| !used[j] && found[j].abs_diff(t) <= tol) {
+            used[j] = true;
+            hit += 1;
+        }
+    }
+    (hit, truth.len(), found.len())
+}
+
+#[test]
+fn forward_only_decoder_equals_the_exhaustive_program() {
+    // Without the retrospective rule and with a history longer than the stream, the decoder is an
+    // exact Viterbi: the boundaries flushed at the end are the optimal path's switches.
+    for seed in 0..4 {
+        let rate = 20.0;
+        let (frames, _) = switching_stream(rate, 3, 3, &[0, 1, 2, 0, 1], (2.0, 3.5), seed);
+        let config = KlConfig {
+            rate,
+            window: 0.5,
+            delay: 0.1,
+            history: 1000.0,
+            commit: 1000.0,
+            min_segment: Some(0.0),
+            retrospective: false,
+            ..KlConfig::default()
+        };
+        let mut seg = KlSegmenter::with_calibration(3, config, fixed_calibration(3, 0.6, 3.0)).unwrap();
+        let online = segment_all(&mut seg, &frames).unwrap();
+        let offline = solve(&problem(&frames, &seg, &[]));
+        let got: Vec<(usize, SegmentState, SegmentState)> =
+            online.iter().map(|b| (b.switch_frame, b.previous, b.next)).collect();
+        let want: Vec<(usize, SegmentState, SegmentState)> =
+            offline.switches.iter().map(|s| (s.entry, s.previous, s.next)).collect();
+        assert!(!want.is_empty());
+        assert_eq!(got, want, "seed {seed}");
+    }
+}
+
+#[test]
+fn forward_only_decoder_with_known_states_equals_the_exhaustive_program() {
+    let rate = 20.0;
+    let (frames, _) = switching_stream(rate, 3, 3, &[0, 1, 2, 1], (2.0, 3.0), 7);
+    // Known states: clean renditions of modes 1 and 2 from another draw of the same generator.
+    let (ref_frames, ref_truth) = switching_stream(rate, 3, 3, &[1, 2], (2.0, 2.5), 7);
+    let known = vec![
+        KnownState::new(11, ref_frames[..ref_truth[0]].to_vec()),
+        KnownState::new(12, ref_frames[ref_truth[0]..].to_vec()),
+    ];
+    let config = KlConfig {
+        rate,
+        window: 0.5,
+        delay: 0.1,
+        history: 1000.0,
+        commit: 1000.0,
+        retrospective: false,
+        ..KlConfig::default()
+    };
+    let mut seg = KlSegmenter::with_calibration(3, config, fixed_calibration(3, 0.6, 3.0)).unwrap();
+    seg.set_known_states(known).unwrap();
+    let online = segment_all(&mut seg, &frames).unwrap();
+    let models = known_models(&seg);
+    let offline = solve(&problem(&frames, &seg, &models));
+    let got: Vec<_> = online.iter().map(|b| (b.switch_frame, b.previous, b.next)).collect();
+    let want: Vec<_> = offline.switches.iter().map(|s| (s.entry, s.previous, s.next)).collect();
+    assert!(want.iter().any(|w| matches!(w.2, SegmentState::Known(_))), "the optimum uses a known state");
+    assert_eq!(got, want);
+}
+
+#[test]
+fn retrospective_decoder_is_close_to_the_exhaustive_optimum() {
+    // With Kohlmorgen-Lemm's rule the past optima are not revised when a state is added, so the
+    // on-line path can cost more than the off-line optimum over the same (retrospective) state sets.
+    // Bound: within 2% of the optimum, and every optimal switch matched within W / 2.
+    for seed in 0..4 {
+        let rate = 20.0;
+        let (frames, _) = switching_stream(rate, 3, 3, &[0, 1, 2, 0, 2], (2.0, 3.5), 100 + seed);
+        let config = KlConfig {
+            rate,
+            window: 0.5,
+            delay: 0.1,
+            history: 1000.0,
+            commit: 1000.0,
+            min_segment: Some(0.0),
+            ..KlConfig::default()
+        };
+        let mut seg = KlSegmenter::with_calibration(3, config, fixed_calibration(3, 0.6, 3.0)).unwrap();
+        let online = segment_all(&mut seg, &frames).unwrap();
+        let p = problem(&frames, &seg, &[]);
+        let optimum = solve(&p);
+        let first = online.first().map_or(optimum.states[0], |b| b.previous);
+        let switches: Vec<(usize, SegmentState)> = online.iter().map(|b| (b.switch_frame, b.next)).collect();
+        let cost = path_cost(&p, first, &switches);
+        assert!(cost >= optimum.cost - 1e-9, "seed {seed}: on-line {cost} below optimum {}", optimum.cost);
+        assert!(cost <= optimum.cost * 1.02 + 1e-9, "seed {seed}: on-line {cost} vs optimum {}", optimum.cost);
+        let found: Vec<usize> = online.iter().map(|b| b.switch_frame).collect();
+        let want: Vec<usize> = optimum.switches.iter().map(|s| s.entry).collect();
+        let near = |a: &[usize], b: &[usize]| a.iter().all(|x| b.iter().any(|y| x.abs_diff(*y) <= seg.geometry().window));
+        assert!(near(&want, &found) && near(&found, &want), "seed {seed}: optimal {want:?}, on-line {found:?}");
+    }
+}
+
+#[test]
+fn on_line_commits_differ_from_the_final_path_by_at_most_a_few_revisions() {
+    // With the default commit delay, boundaries are final within about a second. They are compared
+    // with the boundaries the same decoder gives when nothing is committed before the end.
+    let rate = 30.0;
+    let order: Vec<usize> = (0..12).map(|i| (i * 7 + i / 3) % 4).collect();
+    let order: Vec<usize> =
+        order.iter().enumerate().filter(|(i, m)| *i == 0 || order[i - 1] != **m).map(|(_, m)| *m).collect();
+    let (frames, _) = switching_stream(rate, 4, 4, &order, (2.0, 4.0), 5);
+    let cal = {
+        let mut probe = KlSegmenter::new(4, KlConfig::at_rate(rate)).unwrap();
+        segment_all(&mut probe, &frames).unwrap();
+        probe.calibration().unwrap().clone()
+    };
+    let mut live = KlSegmenter::with_calibration(4, KlConfig::at_rate(rate), cal.clone()).unwrap();
+    let live_b = segment_all(&mut live, &frames).unwrap();
+    let late_config = KlConfig { commit: 1e4, history: 1e4, ..KlConfig::at_rate(rate) };
+    let mut late = KlSegmenter::with_calibration(4, late_config, cal).unwrap();
+    let late_b = segment_all(&mut late, &frames).unwrap();
+    let a: Vec<usize> = live_b.iter().map(|b| b.switch_frame).collect();
+    let b: Vec<usize> = late_b.iter().map(|b| b.switch_frame).collect();
+    let (hit, n, m) = f1_within(&b, &a, live.geometry().window / 2);
+    assert!(hit + 1 >= n && m <= n + 1, "final path {b:?}, committed on-line {a:?}");
+}
+
+#[test]
+fn finds_the_boundaries_of_a_synthetic_switching_stream() {
+    for (seed, rate) in [(1u64, 30.0), (2, 60.0), (3, 120.0)] {
+        let order = [0, 1, 2, 3, 0, 2, 1, 3, 0];
+        let (frames, truth) = switching_stream(rate, 6, 4, &order, (3.0, 5.0), seed);
+        let mut seg = KlSegmenter::new(6, KlConfig::at_rate(rate)).unwrap();
+        let b = segment_all(&mut seg, &frames).unwrap();
+        let found: Vec<usize> = b.iter().map(|x| x.frame).collect();
+        // Abrupt switches come out early by up to about half a window: the embedded points that
+        // straddle the change are far from both modes and start the switch (see docs/evaluation.md).
+        let (hit, n, m) = f1_within(&truth, &found, (0.6 * rate) as usize);
+        assert!(hit == n && m <= n + 1, "rate {rate}: truth {truth:?}, found {found:?}");
+        for x in &b {
+            assert!(x.decided_at >= x.switch_frame && x.switch_frame >= x.frame);
+            assert!((0.0..=2.0).contains(&x.strength));
+        }
+    }
+}
+
+#[test]
+fn recurring_modes_are_cut_like_new_ones() {
+    let rate = 30.0;
+    let (frames, truth) = switching_stream(rate, 4, 2, &[0, 1, 0, 1, 0], (3.0, 4.0), 9);
+    let mut seg = KlSegmenter::new(4, KlConfig::at_rate(rate)).unwrap();
+    let b = segment_all(&mut seg, &frames).unwrap();
+    let found: Vec<usize> = b.iter().map(|x| x.frame).collect();
+    let (hit, n, m) = f1_within(&truth, &found, (0.6 * rate) as usize);
+    assert!(hit == n && m == n, "truth {truth:?}, found {found:?}");
+}
+
+#[test]
+fn scale_of_the_channels_does_not_matter() {
+    let rate = 30.0;
+    let (frames, _) = switching_stream(rate, 5, 3, &[0, 1, 2, 1, 0], (3.0, 4.0), 4);
+    // One unit change for all channels plus offsets: the default (floored) standardisation is
+    // invariant.
+    let scaled: Vec<Vec<f64>> =
+        frames.iter().map(|f| f.iter().enumerate().map(|(c, v)| v * 1000.0 + c as f64 * 7.0).collect()).collect();
+    let run = |config: KlConfig, x: &[Vec<f64>]| -> Vec<usize> {
+        let mut s = KlSegmenter::new(5, config).unwrap();
+        segment_all(&mut s, x).unwrap().iter().map(|b| b.frame).collect()
+    };
+    assert_eq!(run(KlConfig::at_rate(rate), &frames), run(KlConfig::at_rate(rate), &scaled));
+    // A different unit per channel: invariant without the floor.
+    let per_channel: Vec<Vec<f64>> =
+        frames.iter().map(|f| f.iter().enumerate().map(|(c, v)| v * 10f64.powi(c as i32 - 2) + 7.0).collect()).collect();
+    let no_floor = KlConfig { scaling: mneme_segment::Scaling::PerChannel { floor: 0.0 }, ..KlConfig::at_rate(rate) };
+    assert_eq!(run(no_floor.clone(), &frames), run(no_floor, &per_channel));
+}
+
+#[test]
+fn bad_frames_are_rejected_and_leave_the_state_unchanged() {
+    let rate = 30.0;
+    let (frames, _) = switching_stream(rate, 3, 3, &[0, 1, 2], (3.0, 4.0), 2);
+    let mut clean = KlSegmenter::new(3, KlConfig::at_rate(rate)).unwrap();
+    let want = segment_all(&mut clean, &frames).unwrap();
+    let mut seg = KlSegmenter::new(3, KlConfig::at_rate(rate)).unwrap();
+    let mut got: Vec<SegmentBoundary> = Vec::new();
+    for (i, f) in frames.iter().enumerate() {
+        if i % 50 == 7 {
+            let e = seg.push(&[f[0], f64::NAN, f[2]], &mut got).unwrap_err();
+            assert!(matches!(e, SegmentError::NonFinite { frame, channel: 1, value } if frame == i && value.is_nan()));
+            assert!(matches!(seg.push(&[1.0, 2.0], &mut got), Err(SegmentError::Dimension { expected: 3, got: 2, .. })));
+            assert!(seg.push(&[f64::INFINITY, 0.0, 0.0], &mut got).is_err());
+        }
+        seg.push(f, &mut got).unwrap();
+    }
+    seg.flush(&mut got);
+    assert_eq!(got, want);
+}
+
+#[test]
+fn replacing_known_states_by_themselves_changes_nothing() {
+    let rate = 30.0;
+    let (frames, truth) = switching_stream(rate, 4, 3, &[0, 1, 2, 0, 1, 2], (3.0, 4.0), 12);
+    let known: Vec<KnownState> = vec![
+        KnownState::new(1, frames[..truth[0]].to_vec()),
+        KnownState::new(2, frames[truth[0]..truth[1]].to_vec()),
+    ];
+    let mut a = KlSegmenter::new(4, KlConfig::at_rate(rate)).unwrap();
+    a.set_known_states(known.clone()).unwrap();
+    let want = segment_all(&mut a, &frames).unwrap();
+    let mut b = KlSegmenter::new(4, KlConfig::at_rate(rate)).unwrap();
+    b.set_known_states(known.clone()).unwrap();
+    let mut got = Vec::new();
+    for (i, f) in frames.iter().enumerate() {
+        if i == 400 || i == 517 {
+            b.set_known_states(known.clone()).unwrap();
+        }
+        b.push(f, &mut got).unwrap();
+    }
+    b.flush(&mut got);
+    assert_eq!(got.len(), want.len());
+    for (g, w) in got.iter().zip(&want) {
+        assert_eq!((g.frame, g.previous, g.next), (w.frame, w.previous, w.next));
+        assert!((g.strength - w.strength).abs() < 1e-9);
+    }
+    assert!(want.iter().any(|x| x.next == SegmentState::Known(1)), "{want:?}");
+}
+
+#[test]
+fn known_states_added_mid_stream_are_used_and_bad_ones_rejected() {
+    let rate = 30.0;
+    let (frames, truth) = switching_stream(rate, 4, 3, &[0, 1, 2, 0, 1, 2], (3.0, 4.0), 13);
+    let mut seg = KlSegmenter::new(4, KlConfig::at_rate(rate)).unwrap();
+    let mut out = Vec::new();
+    for (i, f) in frames.iter().enumerate() {
+        if i == truth[2] - 10 {
+            // Too short, wrong dimension, duplicate id, bad weights: rejected, old states kept.
+            assert!(seg.set_known_states(vec![KnownState::new(5, vec![vec![0.0; 4]])]).is_err());
+            assert!(seg.set_known_states(vec![KnownState::new(5, vec![vec![0.0; 3]; 40])]).is_err());
+            let k = KnownState::new(5, frames[..truth[0]].to_vec());
+            assert!(seg.set_known_states(vec![k.clone(), k.clone()]).is_err());
+            let bad = KnownState { weights: Some(vec![0.0; 4]), ..k.clone() };
+            assert!(seg.set_known_states(vec![bad]).is_err());
+            assert!(seg.known_states().is_empty());
+            seg.set_known_states(vec![k]).unwrap();
+        }
+        seg.push(f, &mut out).unwrap();
+    }
+    seg.flush(&mut out);
+    // The fourth segment (mode 0 again, after the state was added) is decoded in the known state.
+    let w = seg.geometry().window;
+    assert!(out.iter().any(|b| b.previous == SegmentState::Known(5) && b.frame.abs_diff(truth[3]) <= w), "{out:?}");
+}
+
+#[test]
+fn state_does_not_grow_with_the_stream() {
+    let rate = 60.0;
+    let (frames, _) = switching_stream(rate, 8, 4, &[0, 1, 2, 3, 0, 1, 2, 3, 0, 1, 2, 3], (20.0, 30.0), 3);
+    let mut seg = KlSegmenter::new(8, KlConfig::at_rate(rate)).unwrap();
+    let mut out = Vec::new();
+    let mut sizes = Vec::new();
+    for (i, f) in frames.iter().enumerate() {
+        seg.push(f, &mut out).unwrap();
+        if i == 2000 || i == frames.len() - 1 {
+            sizes.push(seg.memory_bytes());
+        }
+    }
+    assert!(frames.len() > 10_000);
+    assert_eq!(sizes[0], sizes[1], "{sizes:?}");
+}
+
+#[test]
+fn flush_ends_the_stream_and_keeps_the_calibration() {
+    let rate = 30.0;
+    let (frames, _) = switching_stream(rate, 3, 3, &[0, 1, 2, 0], (3.0, 4.0), 21);
+    let mut seg = KlSegmenter::new(3, KlConfig::at_rate(rate)).unwrap();
+    let first = segment_all(&mut seg, &frames).unwrap();
+    assert_eq!(seg.frames(), 0);
+    let cal = seg.calibration().unwrap().clone();
+    let second = segment_all(&mut seg, &frames).unwrap();
+    let mut fresh = KlSegmenter::with_calibration(3, KlConfig::at_rate(rate), cal).unwrap();
+    let third = segment_all(&mut fresh, &frames).unwrap();
+    assert_eq!(second, third, "a second epoch is a fresh stream with the same calibration");
+    assert_eq!(first.iter().map(|b| b.frame).collect::<Vec<_>>(), second.iter().map(|b| b.frame).collect::<Vec<_>>());
+}
+
+#[test]
+fn short_and_degenerate_streams_do_not_fail() {
+    let mut seg = KlSegmenter::new(2, KlConfig::at_rate(30.0)).unwrap();
+    assert!(segment_all(&mut seg, &[]).unwrap().is_empty());
+    assert!(segment_all(&mut seg, &vec![vec![1.0, 2.0]; 5]).unwrap().is_empty());
+    let mut seg = KlSegmenter::new(2, KlConfig::at_rate(30.0)).unwrap();
+    assert!(segment_all(&mut seg, &vec![vec![1.0, 2.0]; 2000]).unwrap().is_empty(), "constant stream");
+    let cal = seg.calibration().unwrap();
+    assert!(cal.sigma.is_finite() && cal.sigma > 0.0 && cal.switch_cost > 0.0);
+    assert!(KlSegmenter::new(0, KlConfig::default()).is_err());
+    assert!(KlSegmenter::new(2, KlConfig { rate: f64::NAN, ..KlConfig::default() }).is_err());
+    assert!(KlSegmenter::new(2, KlConfig { known_switch_factor: 0.0, ..KlConfig::default() }).is_err());
+    assert!(
+        KlSegmenter::with_calibration(2, KlConfig::default(), fixed_calibration(3, 1.0, 1.0)).is_err(),
+        "calibration of another dimension"
+    );
+}
+
+#[test]
+fn baseline_finds_mean_shifts() {
+    let rate = 30.0;
+    let mut rng = ChaCha8Rng::seed_from_u64(3);
+    let noise = Normal::new(0.0, 0.2).unwrap();
+    let levels = [0.0, 2.0, -1.0, 1.5, 0.0];
+    let mut frames = Vec::new();
+    let mut truth = Vec::new();
+    for (i, l) in levels.iter().enumerate() {
+        if i > 0 {
+            truth.push(frames.len());
+        }
+        for _ in 0..150 {
+            frames.push(vec![l + noise.sample(&mut rng), -l + noise.sample(&mut rng)]);
+        }
+    }
+    let mut det = WindowChangeDetector::new(2, WindowChangeConfig { rate, warmup: 5.0, ..Default::default() }).unwrap();
+    let b = segment_all(&mut det, &frames).unwrap();
+    let found: Vec<usize> = b.iter().map(|x| x.frame).collect();
+    let (hit, n, m) = f1_within(&truth, &found, 3);
+    assert!(hit == n && m <= n + 1, "truth {truth:?} found {found:?}");
+    assert!(b.iter().all(|x| x.decided_at >= x.frame && x.strength > 1.0));
+    assert!(det.push(&[f64::NAN, 0.0], &mut Vec::new()).is_err());
+}
