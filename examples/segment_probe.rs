@@ -84,7 +84,12 @@ fn main() {
             }
         }
         signed.sort_by(f64::total_cmp);
-        println!("  signed offset (frames): median {:.1} mean {:.1} lag {}", signed[signed.len() / 2], signed.iter().sum::<f64>() / signed.len() as f64, seg.geometry().boundary_lag);
+        println!(
+            "  signed offset (frames): median {:.1} mean {:.1} lag {}",
+            signed[signed.len() / 2],
+            signed.iter().sum::<f64>() / signed.len() as f64,
+            seg.geometry().boundary_lag
+        );
     }
     if std::env::var("SHOW").is_ok() {
         println!("truth {:?}", stream.boundaries);

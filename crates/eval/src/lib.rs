@@ -10,6 +10,6 @@ pub mod metrics;
 pub mod stream;
 
 pub use error::{EvalError, Result};
-pub use metrics::{BoundaryCounts, BoundaryScores, Detection, TOLERANCES, count_boundaries};
 pub use io::{FeatureTable, StreamLabels, read_csv, read_npy, write_csv, write_npy};
+pub use metrics::{BoundaryCounts, BoundaryScores, Detection, TOLERANCES, count_boundaries};
 pub use stream::{LabeledClip, SegmentTruth, Stream, StreamConfig, build_stream, shuffled_order};

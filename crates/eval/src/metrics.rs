@@ -90,7 +90,13 @@ impl BoundaryCounts {
 
 /// Matches `detected` to `truth` (frame indices, any order) within `tolerance` seconds at `rate` Hz
 /// over a stream of `len` frames, and counts.
-pub fn count_boundaries(truth: &[usize], detected: &[Detection], rate: f64, tolerance: f64, len: usize) -> BoundaryCounts {
+pub fn count_boundaries(
+    truth: &[usize],
+    detected: &[Detection],
+    rate: f64,
+    tolerance: f64,
+    len: usize,
+) -> BoundaryCounts {
     let mut t: Vec<usize> = truth.to_vec();
     t.sort_unstable();
     let mut d: Vec<Detection> = detected.to_vec();

@@ -33,7 +33,14 @@ pub struct WindowChangeConfig {
 
 impl Default for WindowChangeConfig {
     fn default() -> Self {
-        Self { rate: 60.0, window: 0.5, warmup: 10.0, scaling: Scaling::default(), threshold: None, threshold_scale: 4.0 }
+        Self {
+            rate: 60.0,
+            window: 0.5,
+            warmup: 10.0,
+            scaling: Scaling::default(),
+            threshold: None,
+            threshold_scale: 4.0,
+        }
     }
 }
 

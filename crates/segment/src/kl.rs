@@ -454,7 +454,8 @@ impl Core {
         if self.retrospective && !first {
             c_new = f64::INFINITY;
             for (k, tp) in (s_lo..=t).enumerate() {
-                let d = if tp == t { 0.0 } else { ((self.self_sum[tp % l] - 2.0 * self.cross[k] + stt) * inv_w2).max(0.0) };
+                let d =
+                    if tp == t { 0.0 } else { ((self.self_sum[tp % l] - 2.0 * self.cross[k] + stt) * inv_w2).max(0.0) };
                 let sw = if tp == t0 { 0.0 } else { self.optimum[(tp - 1) % orow] + switch };
                 if c_new <= sw {
                     c_new += d;
@@ -584,7 +585,14 @@ impl Core {
         let floor = if self.committed_any { self.last_commit + min_seg } else { t0 };
         while e > floor && e > oldest {
             let prev = self.best_at(e - 1);
-            fresh.push(Candidate { entry: e, merged_from: e, last_entry: e, previous: prev.state, next: state, first_seen: t });
+            fresh.push(Candidate {
+                entry: e,
+                merged_from: e,
+                last_entry: e,
+                previous: prev.state,
+                next: state,
+                first_seen: t,
+            });
             state = prev.state;
             e = prev.entry;
         }
@@ -596,7 +604,7 @@ impl Core {
             for k in 1..fresh.len() {
                 let c = fresh[k];
                 let m = &mut fresh[merged];
-                if c.entry - m.last_entry < min_seg {
+                if c.entry - m.merged_from < min_seg {
                     let span_start = m.merged_from;
                     m.entry = (span_start + c.entry).div_ceil(2);
                     m.next = c.next;
@@ -621,7 +629,9 @@ impl Core {
         let mut n = 0;
         while n < self.candidates.len() {
             let c = self.candidates[n];
-            if t - c.first_seen >= self.geo.commit || c.entry + horizon <= t {
+            // Final once stable for Δ and no further switch within the shortest segment can join it.
+            let settled = t - c.first_seen >= self.geo.commit && t >= c.last_entry + min_seg;
+            if settled || c.entry + horizon <= t {
                 self.emit(c, decided_at, out);
                 n += 1;
             } else {
@@ -771,7 +781,9 @@ impl KlSegmenter {
                 return Err(SegmentError::Config(format!("{name} must be positive, got {v}")));
             }
         }
-        for (name, v) in [("commit", config.commit), ("warmup", config.warmup), ("min_segment", config.min_segment.unwrap_or(0.0))] {
+        for (name, v) in
+            [("commit", config.commit), ("warmup", config.warmup), ("min_segment", config.min_segment.unwrap_or(0.0))]
+        {
             if !(v.is_finite() && v >= 0.0) {
                 return Err(SegmentError::Config(format!("{name} must be non-negative, got {v}")));
             }
@@ -934,7 +946,9 @@ impl KlSegmenter {
                 }
             }
             if let Some(w) = &s.weights
-                && (w.len() != self.dim || w.iter().any(|x| !(x.is_finite() && *x >= 0.0)) || w.iter().all(|x| *x == 0.0))
+                && (w.len() != self.dim
+                    || w.iter().any(|x| !(x.is_finite() && *x >= 0.0))
+                    || w.iter().all(|x| *x == 0.0))
             {
                 return Err(SegmentError::KnownState {
                     id: s.id,

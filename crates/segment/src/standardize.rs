@@ -57,7 +57,8 @@ impl Standardizer {
                 m2[c] += delta * (f[c] - mean[c]);
             }
         }
-        let std: Vec<f64> = m2.iter().map(|&v| if n > 1 { (v / (n - 1) as f64).max(0.0).sqrt() } else { 0.0 }).collect();
+        let std: Vec<f64> =
+            m2.iter().map(|&v| if n > 1 { (v / (n - 1) as f64).max(0.0).sqrt() } else { 0.0 }).collect();
         let rms = if dim > 0 { (std.iter().map(|s| s * s).sum::<f64>() / dim as f64).sqrt() } else { 0.0 };
         let pooled = if rms > 0.0 && rms.is_finite() { rms } else { 1.0 };
         if !(rms > 0.0 && rms.is_finite()) {
