@@ -3,7 +3,8 @@
 //! Today it runs everything that exists: it loads the bundled humanoid and the 15 DeepMimic clips,
 //! builds a shuffled evaluation stream of all of them (time-warped, repeated, noisy) and writes it
 //! with its ground truth, then tracks the stream's virtual markers with the on-line IK solver and
-//! reports how well the body is recovered, and trains one HMM per motion on the first pass of the
+//! reports how well the body is recovered, segments the stream on-line (with and without the clips as
+//! known primitives) and scores the boundaries, and trains one HMM per motion on the first pass of the
 //! stream to recognise the second pass. It grows into the full learning demo as the pipeline lands.
 
 use std::path::PathBuf;
@@ -126,8 +127,63 @@ pub fn run(args: DemoArgs) -> Result<()> {
         (joint_err / n_joint as f64).to_degrees(),
         1e6 * ik_time / stream.len() as f64
     );
+    segment_stream(&stream, &clips)?;
     recognize_segments(&stream)?;
     println!("\ndone in {:.2} s", started.elapsed().as_secs_f64());
+    Ok(())
+}
+
+/// Segments the stream on-line with default parameters, without and with the 15 clips as known
+/// states, and scores the boundaries against the ground truth.
+fn segment_stream(stream: &mneme_eval::Stream, clips: &[mneme_eval::LabeledClip]) -> Result<()> {
+    use mneme_eval::{Detection, TOLERANCES, count_boundaries};
+    use mneme_segment::{KlConfig, KlSegmenter, KnownState, SegmentState, segment_all};
+    let dim = stream.channels.len();
+    let model = mneme_kinematics::bundled_humanoid()?;
+    let spec = FeatureSpec::heading_invariant(&model);
+    let known: Vec<KnownState> = (0..clips.len())
+        .map(|k| {
+            let config = StreamConfig { rate: stream.rate, seed: 1000 + k as u64, ..StreamConfig::default() };
+            Ok(KnownState::new(k as u64, build_stream(&model, clips, &[k], &spec, &config)?.features))
+        })
+        .collect::<Result<_>>()?;
+    println!(
+        "
+on-line segmentation (Kohlmorgen-Lemm, default parameters, calibrated on the first 10 s):"
+    );
+    for scaffold in [false, true] {
+        let mut seg = KlSegmenter::new(dim, KlConfig::at_rate(stream.rate))?;
+        if scaffold {
+            seg.set_known_states(known.clone())?;
+        }
+        let started = Instant::now();
+        let found = segment_all(&mut seg, &stream.features)?;
+        let secs = started.elapsed().as_secs_f64();
+        let det: Vec<Detection> =
+            found.iter().map(|b| Detection { frame: b.frame, decided_at: b.decided_at }).collect();
+        let f1: Vec<String> = TOLERANCES
+            .iter()
+            .map(|&tol| {
+                let s = count_boundaries(&stream.boundaries, &det, stream.rate, tol, stream.len()).scores(tol);
+                format!("F1 {:.2} at ±{tol} s", s.f1)
+            })
+            .collect();
+        let s = count_boundaries(&stream.boundaries, &det, stream.rate, 0.5, stream.len()).scores(0.5);
+        let recognised = found
+            .iter()
+            .filter(|b| matches!(b.next, SegmentState::Known(k) if stream.labels.get(b.frame + 10).is_some_and(|&l| stream.label_names[l] == clips[k as usize].label)))
+            .count();
+        println!(
+            "  {:<28} {} boundaries ({} true): {}; mean delay {:.2} s; {:.0}x real time{}",
+            if scaffold { "scaffolded by the 15 clips:" } else { "no known primitives:" },
+            found.len(),
+            stream.boundaries.len(),
+            f1.join(", "),
+            s.mean_delay.unwrap_or(f64::NAN),
+            (stream.len() as f64 / stream.rate) / secs.max(1e-9),
+            if scaffold { format!("; {recognised} segments entered the right known clip") } else { String::new() }
+        );
+    }
     Ok(())
 }
 

@@ -7,6 +7,7 @@
 mod demo;
 mod hmm;
 mod inputs;
+mod segment;
 mod stream;
 
 use clap::{Parser, Subcommand};
@@ -31,6 +32,11 @@ enum Command {
     /// Train and score hidden Markov models on feature files.
     #[command(subcommand)]
     Hmm(hmm::HmmCommand),
+    /// Segment a feature stream on-line (Kohlmorgen-Lemm, default parameters) and print or write the
+    /// boundaries; with --labels, score them.
+    Segment(segment::SegmentArgs),
+    /// Score boundary detections (any method's, as JSON) against ground-truth labels.
+    Score(segment::ScoreArgs),
 }
 
 fn main() -> std::process::ExitCode {
@@ -42,6 +48,8 @@ fn main() -> std::process::ExitCode {
         Command::Stream(args) => stream::run(args),
         Command::Demo(args) => demo::run(args),
         Command::Hmm(cmd) => hmm::run(cmd),
+        Command::Segment(args) => segment::run(args),
+        Command::Score(args) => segment::run_score(args),
     };
     match result {
         Ok(()) => std::process::ExitCode::SUCCESS,

@@ -5,7 +5,7 @@
 //! At split point `p` the statistic is `z(p) = |mean(y[p-W..p]) - mean(y[p..p+W])|² / D` on
 //! standardised channels. A boundary at `p` is reported when `z(p)` is the maximum of
 //! `z[p-W..=p+W]`, exceeds the threshold, and lies at least `W` after the previous boundary; it is
-//! known `2W - 1` frames after `p`. The threshold is `threshold_scale` times the median of `z` over the
+//! known `2W - 1` frames after `p`. The threshold is `threshold_scale` (default 1) times the median of `z` over the
 //! warm-up unless given.
 
 use serde::{Deserialize, Serialize};
@@ -39,7 +39,7 @@ impl Default for WindowChangeConfig {
             warmup: 10.0,
             scaling: Scaling::default(),
             threshold: None,
-            threshold_scale: 4.0,
+            threshold_scale: 1.0,
         }
     }
 }

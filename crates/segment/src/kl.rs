@@ -394,10 +394,28 @@ impl Core {
         }
         // Column sums G_t(i) = Σ_{v<W} K(i, t-v) for i in [t-band+1, t].
         let i_lo = (t + 1).saturating_sub(band).max(lag0);
-        for i in i_lo..t {
-            let add = self.kernel(i, t);
-            let sub = if t >= w + lag0 { self.kernel(i, t - w) } else { 0.0 };
-            self.g[i % band] += add - sub;
+        {
+            let k_t = &self.k[krow..krow + band];
+            let old_row = (t >= w + lag0).then(|| ((t - w) % (w + 1)) * band);
+            let split = if t >= w { (t - w).clamp(i_lo, t) } else { i_lo };
+            let mut gi = i_lo % band;
+            for i in i_lo..split {
+                // i < t - W: both kernels are in rows t and t - W.
+                let sub = old_row.map_or(0.0, |r| self.k[r + (t - w - i)]);
+                self.g[gi] += k_t[t - i] - sub;
+                gi += 1;
+                if gi == band {
+                    gi = 0;
+                }
+            }
+            for i in split..t {
+                let sub = if old_row.is_some() { self.kernel(i, t - w) } else { 0.0 };
+                self.g[gi] += k_t[t - i] - sub;
+                gi += 1;
+                if gi == band {
+                    gi = 0;
+                }
+            }
         }
         let mut g_new = 0.0;
         for v in 0..w.min(t - lag0 + 1) {
@@ -417,9 +435,18 @@ impl Core {
             run += self.g[i % band];
         }
         self.cross[0] = run;
-        for (k, s) in (s_lo + 1..=t).enumerate() {
-            run += self.g[s % band] - self.g[(s - w) % band];
-            self.cross[k + 1] = run;
+        let (mut gi, mut go) = ((s_lo + 1) % band, (s_lo + 1 - w) % band);
+        for k in 1..n_states {
+            run += self.g[gi] - self.g[go];
+            self.cross[k] = run;
+            gi += 1;
+            if gi == band {
+                gi = 0;
+            }
+            go += 1;
+            if go == band {
+                go = 0;
+            }
         }
         let stt = self.cross[n_states - 1];
         let inv_w2 = 1.0 / (w * w) as f64;
@@ -431,8 +458,14 @@ impl Core {
 
         let mut best_cost = f64::INFINITY;
         let mut best = BestRecord { state: SegmentState::Window(t), entry: t };
+        let mut slot = s_lo % l;
         for (k, s) in (s_lo..t).enumerate() {
-            let slot = s % l;
+            if k > 0 {
+                slot += 1;
+                if slot == l {
+                    slot = 0;
+                }
+            }
             let d = ((self.self_sum[slot] - 2.0 * self.cross[k] + stt) * inv_w2).max(0.0);
             let stay = self.cost[slot];
             let c = if stay <= switch_in {
@@ -551,7 +584,7 @@ impl Core {
         kn.cross[t % w] = sum;
         // Weighted self-sum of the window [t-W+1, t]: exact every W frames, incremental otherwise.
         let kw_at = |kw: &[f64], i: usize, v: usize| kw[(i % (w + 1)) * w + v];
-        if (t - lag0) % w == 0 || t < lag0 + w {
+        if (t - lag0).is_multiple_of(w) || t < lag0 + w {
             let lo = (t + 1).saturating_sub(w).max(lag0);
             let mut s = 0.0;
             for i in lo..=t {
@@ -849,8 +882,10 @@ impl KlSegmenter {
                 calibration.standardizer.dim()
             )));
         }
-        if !(calibration.sigma.is_finite() && calibration.sigma > 0.0)
-            || !(calibration.switch_cost.is_finite() && calibration.switch_cost > 0.0)
+        if !(calibration.sigma.is_finite()
+            && calibration.sigma > 0.0
+            && calibration.switch_cost.is_finite()
+            && calibration.switch_cost > 0.0)
             || calibration.standardizer.scale.iter().any(|s| !(s.is_finite() && *s > 0.0))
             || calibration.standardizer.mean.iter().any(|m| !m.is_finite())
         {
@@ -1165,7 +1200,7 @@ pub fn activity_weights(frames: &[Vec<f64>], threshold: f64, inactive: f64) -> V
         var[c] = frames.iter().map(|f| (f[c] - mean).powi(2)).sum::<f64>() / n;
     }
     let mean_var = var.iter().sum::<f64>() / dim.max(1) as f64;
-    if !(mean_var > 0.0) {
+    if mean_var.partial_cmp(&0.0) != Some(std::cmp::Ordering::Greater) {
         return vec![1.0; dim];
     }
     normalise_weights(var.iter().map(|&v| if v >= threshold * mean_var { 1.0 } else { inactive }).collect())

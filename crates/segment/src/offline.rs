@@ -196,9 +196,7 @@ fn viterbi(p: &OfflineProblem, dists: &[Vec<f64>], n: usize, t0: usize) -> Offli
         let t = t0 + f;
         let mut ptr = vec![usize::MAX; n_states];
         if t == t0 {
-            for s in 0..n_states {
-                value[s] = dist[s];
-            }
+            value.copy_from_slice(dist);
         } else {
             let (mut best, mut arg) = (f64::INFINITY, usize::MAX);
             for (s, &v) in value.iter().enumerate() {

@@ -10,6 +10,9 @@ use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use rand_distr::{Distribution, Normal};
 
+/// A mode: frequency, per-channel amplitudes, phases and offsets.
+type Mode = (f64, Vec<f64>, Vec<f64>, Vec<f64>);
+
 /// A switching stream: each mode is a set of sinusoids with its own frequency, amplitudes and phases
 /// plus white noise; modes follow each other abruptly. Returns frames and the true change frames.
 fn switching_stream(
@@ -21,7 +24,7 @@ fn switching_stream(
     seed: u64,
 ) -> (Vec<Vec<f64>>, Vec<usize>) {
     let mut rng = ChaCha8Rng::seed_from_u64(seed);
-    let params: Vec<(f64, Vec<f64>, Vec<f64>, Vec<f64>)> = (0..modes)
+    let params: Vec<Mode> = (0..modes)
         .map(|_| {
             // Cycles shorter than the 1-s default window: the method's stationarity assumption.
             let f = rng.random_range(1.2..3.0);
@@ -401,7 +404,8 @@ fn baseline_finds_mean_shifts() {
             frames.push(vec![l + noise.sample(&mut rng), -l + noise.sample(&mut rng)]);
         }
     }
-    let mut det = WindowChangeDetector::new(2, WindowChangeConfig { rate, warmup: 5.0, ..Default::default() }).unwrap();
+    let config = WindowChangeConfig { rate, warmup: 5.0, threshold_scale: 4.0, ..Default::default() };
+    let mut det = WindowChangeDetector::new(2, config).unwrap();
     let b = segment_all(&mut det, &frames).unwrap();
     let found: Vec<usize> = b.iter().map(|x| x.frame).collect();
     let (hit, n, m) = f1_within(&truth, &found, 3);
