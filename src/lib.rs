@@ -9,6 +9,7 @@ pub use mneme_eval as eval;
 pub use mneme_hmm as hmm;
 pub use mneme_kinematics as kinematics;
 pub use mneme_segment as segment;
+pub use mneme_tree as tree;
 
 /// Directory of the bundled fixtures (real DeepMimic clips and pybullet's humanoid) in a source
 /// checkout.
