@@ -45,8 +45,10 @@ fn main() {
             items.push((k, make(k, seed * 1000 + (k * 50 + r) as u64)));
         }
     }
-    let held_out: Vec<(usize, Vec<Vec<f64>>)> =
-        (0..clips.len()).flat_map(|k| (0..2).map(move |r| (k, r))).map(|(k, r)| (k, make(k, 777_000 + (k * 10 + r) as u64))).collect();
+    let held_out: Vec<(usize, Vec<Vec<f64>>)> = (0..clips.len())
+        .flat_map(|k| (0..2).map(move |r| (k, r)))
+        .map(|(k, r)| (k, make(k, 777_000 + (k * 10 + r) as u64)))
+        .collect();
     let dim = spec.dim();
     let st = Standardizer::fit(items.iter().flat_map(|(_, f)| f.iter().map(|r| r.as_slice())), dim, Scaling::default());
     let flat = |f: &Vec<Vec<f64>>| {
@@ -91,7 +93,8 @@ fn main() {
         let mut fn_rate = Vec::new();
         for k in 0..clips.len() {
             let mine: Vec<_> = ids.iter().filter(|x| x.1 == k).collect();
-            let wrong = mine.iter().filter(|(e, _)| tree.node_of(*e).and_then(|n| majority.get(&n)) != Some(&k)).count();
+            let wrong =
+                mine.iter().filter(|(e, _)| tree.node_of(*e).and_then(|n| majority.get(&n)) != Some(&k)).count();
             fn_rate.push(wrong as f64 / mine.len() as f64);
         }
         let depth = tree.nodes().values().map(|n| n.depth).max().unwrap();
@@ -118,7 +121,12 @@ fn main() {
         );
         println!(
             "   FN per type: {}",
-            mneme::FIXTURE_CLIP_NAMES.iter().zip(&fn_rate).map(|(n, r)| format!("{n} {r:.2}")).collect::<Vec<_>>().join(", ")
+            mneme::FIXTURE_CLIP_NAMES
+                .iter()
+                .zip(&fn_rate)
+                .map(|(n, r)| format!("{n} {r:.2}"))
+                .collect::<Vec<_>>()
+                .join(", ")
         );
     }
 }

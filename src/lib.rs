@@ -6,8 +6,10 @@
 //! [`segment`] (on-line segmentation).
 
 pub use mneme_eval as eval;
+pub use mneme_graph as graph;
 pub use mneme_hmm as hmm;
 pub use mneme_kinematics as kinematics;
+pub use mneme_learner as learner;
 pub use mneme_segment as segment;
 pub use mneme_tree as tree;
 

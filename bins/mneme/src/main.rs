@@ -7,6 +7,7 @@
 mod demo;
 mod hmm;
 mod inputs;
+mod learn;
 mod segment;
 mod stream;
 
@@ -37,6 +38,8 @@ enum Command {
     Segment(segment::SegmentArgs),
     /// Score boundary detections (any method's, as JSON) against ground-truth labels.
     Score(segment::ScoreArgs),
+    /// Learn motion primitives and their transitions on-line from a stream (one or more epochs).
+    Learn(learn::LearnArgs),
 }
 
 fn main() -> std::process::ExitCode {
@@ -50,6 +53,7 @@ fn main() -> std::process::ExitCode {
         Command::Hmm(cmd) => hmm::run(cmd),
         Command::Segment(args) => segment::run(args),
         Command::Score(args) => segment::run_score(args),
+        Command::Learn(args) => learn::run(args),
     };
     match result {
         Ok(()) => std::process::ExitCode::SUCCESS,

@@ -90,9 +90,10 @@ pub struct ScoreArgs {
 }
 
 /// A feature stream ready to segment.
-struct Loaded {
-    rows: Vec<Vec<f64>>,
-    rate: f64,
+pub(crate) struct Loaded {
+    pub rows: Vec<Vec<f64>>,
+    pub rate: f64,
+    pub channels: Vec<String>,
 }
 
 fn guess_format(path: &Path) -> Result<InputFormat> {
@@ -105,7 +106,7 @@ fn guess_format(path: &Path) -> Result<InputFormat> {
 }
 
 /// Loads `--input` as one feature stream.
-fn load(inputs: &[PathBuf], format: Option<InputFormat>, rate: Option<f64>) -> Result<Loaded> {
+pub(crate) fn load(inputs: &[PathBuf], format: Option<InputFormat>, rate: Option<f64>) -> Result<Loaded> {
     let format = match format {
         Some(f) => f,
         None => guess_format(&inputs[0])?,
@@ -137,13 +138,13 @@ fn load(inputs: &[PathBuf], format: Option<InputFormat>, rate: Option<f64>) -> R
                 }
                 _ => bail!("{} has no time column: give --rate", inputs[0].display()),
             };
-            Ok(Loaded { rows: table.rows, rate })
+            Ok(Loaded { rows: table.rows, rate, channels: table.channels })
         }
         InputFormat::Npy => {
             let Some(rate) = rate else { bail!("NPY input needs --rate") };
             let rows = read_npy(std::io::BufReader::new(open(&inputs[0])?))
                 .with_context(|| format!("reading {}", inputs[0].display()))?;
-            Ok(Loaded { rows, rate })
+            Ok(Loaded { rows, rate, channels: Vec::new() })
         }
         InputFormat::Deepmimic => {
             let model = mneme_kinematics::bundled_humanoid()?;
@@ -152,7 +153,7 @@ fn load(inputs: &[PathBuf], format: Option<InputFormat>, rate: Option<f64>) -> R
             let order: Vec<usize> = (0..clips.len()).collect();
             let config = StreamConfig { rate, ..StreamConfig::default() };
             let stream = build_stream(&model, &clips, &order, &FeatureSpec::heading_invariant(&model), &config)?;
-            Ok(Loaded { rows: stream.features, rate })
+            Ok(Loaded { rows: stream.features, rate, channels: stream.channels })
         }
     }
 }

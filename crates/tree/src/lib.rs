@@ -277,8 +277,7 @@ impl PrimitiveTree {
         if config.min_states == 0 || config.min_states > config.max_states {
             return Err(TreeError::Config("need 1 <= min_states <= max_states".into()));
         }
-        if config.min_cluster < 2 || config.representatives == 0 || config.max_exemplars_per_node < config.min_cluster
-        {
+        if config.min_cluster < 2 || config.representatives == 0 || config.max_exemplars_per_node < config.min_cluster {
             return Err(TreeError::Config(
                 "need min_cluster >= 2, representatives >= 1 and max_exemplars_per_node >= min_cluster".into(),
             ));
@@ -501,7 +500,8 @@ impl PrimitiveTree {
     /// label; `primitive` is set when it is a leaf.
     pub fn recognize(&self, frames: &[f64]) -> Result<Placement> {
         let (model, ll) = self.encode(frames)?;
-        let probe = ScoredModel { model: &model, sequences: Sequences::single(frames, self.dim)?, self_log_likelihood: ll };
+        let probe =
+            ScoredModel { model: &model, sequences: Sequences::single(frames, self.dim)?, self_log_likelihood: ll };
         self.descend(&probe, None)
     }
 
@@ -552,7 +552,8 @@ impl PrimitiveTree {
                 dist[j * n + i] = d;
             }
         }
-        let pairs: Vec<f64> = (0..n).flat_map(|i| (i + 1..n).map(move |j| (i, j))).map(|(i, j)| dist[i * n + j]).collect();
+        let pairs: Vec<f64> =
+            (0..n).flat_map(|i| (i + 1..n).map(move |j| (i, j))).map(|(i, j)| dist[i * n + j]).collect();
         let mean = pairs.iter().sum::<f64>() / pairs.len() as f64;
         let sd = (pairs.iter().map(|d| (d - mean).powi(2)).sum::<f64>() / pairs.len() as f64).sqrt();
         let mut cutoff = mean - self.config.cutoff_k * sd;
@@ -669,7 +670,11 @@ impl PrimitiveTree {
                 Some(n) => n,
                 None if self.stored_frames() > self.config.max_total_frames && self.exemplars.len() > 1 => {
                     // The fullest node gives up its most redundant exemplar.
-                    self.nodes.values().max_by_key(|n| (n.exemplars.len(), std::cmp::Reverse(n.id))).map(|n| n.id).expect("root")
+                    self.nodes
+                        .values()
+                        .max_by_key(|n| (n.exemplars.len(), std::cmp::Reverse(n.id)))
+                        .map(|n| n.id)
+                        .expect("root")
                 }
                 None => return Ok(()),
             };
@@ -786,8 +791,12 @@ impl PrimitiveTree {
             }
         }
         // Empty leaves disappear (their parent takes nothing: they hold nothing).
-        let empty: Vec<NodeId> =
-            self.nodes.values().filter(|n| n.id != ROOT && n.children.is_empty() && n.exemplars.is_empty()).map(|n| n.id).collect();
+        let empty: Vec<NodeId> = self
+            .nodes
+            .values()
+            .filter(|n| n.id != ROOT && n.children.is_empty() && n.exemplars.is_empty())
+            .map(|n| n.id)
+            .collect();
         for e in empty {
             let parent = self.nodes[&e].parent.expect("non-root");
             self.nodes.get_mut(&parent).expect("node").children.retain(|&c| c != e);
@@ -832,10 +841,16 @@ impl PrimitiveTree {
         };
         let (da, la) = self.concat(&na.representatives);
         let (db, lb) = self.concat(&nb.representatives);
-        let sa =
-            ScoredModel { model: ma, sequences: Sequences::new(&da, self.dim, &la)?, self_log_likelihood: na.self_log_likelihood };
-        let sb =
-            ScoredModel { model: mb, sequences: Sequences::new(&db, self.dim, &lb)?, self_log_likelihood: nb.self_log_likelihood };
+        let sa = ScoredModel {
+            model: ma,
+            sequences: Sequences::new(&da, self.dim, &la)?,
+            self_log_likelihood: na.self_log_likelihood,
+        };
+        let sb = ScoredModel {
+            model: mb,
+            sequences: Sequences::new(&db, self.dim, &lb)?,
+            self_log_likelihood: nb.self_log_likelihood,
+        };
         Ok(sa.distance(&sb)?)
     }
 
@@ -876,11 +891,14 @@ pub fn complete_linkage(dist: &[f64], n: usize, cutoff: f64) -> Vec<Vec<usize>> 
             _ => break,
         }
     }
-    let mut out: Vec<Vec<usize>> = alive.iter().map(|&a| {
-        let mut c = clusters[a].clone();
-        c.sort_unstable();
-        c
-    }).collect();
+    let mut out: Vec<Vec<usize>> = alive
+        .iter()
+        .map(|&a| {
+            let mut c = clusters[a].clone();
+            c.sort_unstable();
+            c
+        })
+        .collect();
     out.sort_by_key(|c| c[0]);
     out
 }

@@ -24,7 +24,13 @@ fn exemplars(per_type: usize, seed: u64) -> (Vec<(usize, Vec<f64>)>, usize) {
     let mut raw = Vec::new();
     for r in 0..per_type {
         for k in 0..TYPES.len() {
-            let c = StreamConfig { rate: 30.0, warp: 0.15, noise: 0.01, seed: seed * 100 + (r * 7 + k) as u64, ..Default::default() };
+            let c = StreamConfig {
+                rate: 30.0,
+                warp: 0.15,
+                noise: 0.01,
+                seed: seed * 100 + (r * 7 + k) as u64,
+                ..Default::default()
+            };
             raw.push((k, build_stream(&model, &clips, &[k], &spec, &c).unwrap().features));
         }
     }
@@ -35,7 +41,9 @@ fn exemplars(per_type: usize, seed: u64) -> (Vec<(usize, Vec<f64>)>, usize) {
         (0..dim).map(|c| (all.iter().map(|r| (r[c] - mean[c]).powi(2)).sum::<f64>() / n).sqrt().max(0.05)).collect();
     let out = raw
         .into_iter()
-        .map(|(k, f)| (k, f.iter().flat_map(|r| (0..dim).map(|c| (r[c] - mean[c]) / sd[c]).collect::<Vec<_>>()).collect()))
+        .map(|(k, f)| {
+            (k, f.iter().flat_map(|r| (0..dim).map(|c| (r[c] - mean[c]) / sd[c]).collect::<Vec<_>>()).collect())
+        })
         .collect();
     (out, dim)
 }

@@ -1,0 +1,631 @@
+//! The on-line learning pipeline: frames in, events out.
+//!
+//! Feature frames are pushed one at a time into the Kohlmorgen-Lemm segmenter; each final boundary
+//! closes a segment, which is standardised with the segmenter's calibration and inserted into the
+//! clustering tree; the primitive it lands in extends the motion graph. The segmenter is scaffolded
+//! with the tree's current leaves (one known state per primitive, rebuilt whenever the leaves
+//! change), memory is consolidated by rehearsal every `consolidate_every` segments, and while a
+//! segment is open an [`mneme_tree::EarlyRecognizer`] ranks the primitives it may be.
+//!
+//! The whole learned state is a [`Memory`] (tree, graph, segment history, calibration, parameters,
+//! counters) that serialises with serde and round-trips exactly, so a learner can stop and resume
+//! ([`Learner::from_memory`]). Nothing here does I/O.
+
+use mneme_graph::MotionGraph;
+use mneme_segment::{KlCalibration, KlConfig, KlSegmenter, KnownState, SegmentState, Segmenter};
+use mneme_tree::{EarlyRecognizer, ExemplarId, NodeId, PrimitiveTree, TreeConfig, TreeEvent};
+use serde::{Deserialize, Serialize};
+use thiserror::Error;
+
+pub use mneme_graph::{Trajectory, WalkMode, generate};
+
+/// Version of the [`Memory`] format.
+pub const MEMORY_VERSION: u32 = 1;
+
+/// Errors of the pipeline.
+#[derive(Debug, Error, Clone, PartialEq)]
+pub enum LearnerError {
+    /// A configuration value is out of range.
+    #[error("invalid learner configuration: {0}")]
+    Config(String),
+    /// A frame was rejected (wrong dimension, non-finite); the learner is unchanged.
+    #[error(transparent)]
+    Frame(#[from] mneme_segment::SegmentError),
+    /// The tree failed.
+    #[error(transparent)]
+    Tree(#[from] mneme_tree::TreeError),
+    /// Generation failed.
+    #[error(transparent)]
+    Graph(#[from] mneme_graph::GraphError),
+    /// A stored memory does not fit (version, dimension).
+    #[error("memory: {0}")]
+    Memory(String),
+}
+
+/// Result alias of this crate.
+pub type Result<T> = std::result::Result<T, LearnerError>;
+
+/// Every parameter of the pipeline, with defaults that calibrate themselves on the stream. Loadable
+/// from TOML (`[segmenter]`, `[tree]` tables and the top-level keys below).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default)]
+pub struct LearnerConfig {
+    /// Frame rate (Hz); copied into the segmenter and tree settings.
+    pub rate: f64,
+    /// Segmenter parameters (`rate` is overwritten).
+    pub segmenter: KlConfig,
+    /// Tree parameters (`rate` is overwritten).
+    pub tree: TreeConfig,
+    /// Consolidate the tree after this many inserted segments (0 = never during the stream).
+    pub consolidate_every: usize,
+    /// Scaffold the segmenter with the tree's leaves.
+    pub scaffold: bool,
+    /// Segments shorter than this (s) are not inserted (they still close a segment).
+    pub min_segment: f64,
+    /// Longest segment kept (s): a longer one is closed at this length.
+    pub max_segment: f64,
+    /// Report early recognition every this many frames of an open segment (0 = never).
+    pub early_every: usize,
+}
+
+impl Default for LearnerConfig {
+    fn default() -> Self {
+        Self {
+            rate: 60.0,
+            segmenter: KlConfig::default(),
+            tree: TreeConfig::default(),
+            consolidate_every: 10,
+            scaffold: true,
+            min_segment: 0.4,
+            max_segment: 20.0,
+            early_every: 0,
+        }
+    }
+}
+
+impl LearnerConfig {
+    /// Defaults at `rate` Hz.
+    pub fn at_rate(rate: f64) -> Self {
+        Self { rate, ..Self::default() }
+    }
+
+    /// Parses a TOML configuration; absent keys keep their defaults.
+    pub fn from_toml(text: &str) -> std::result::Result<Self, String> {
+        toml::from_str(text).map_err(|e| e.to_string())
+    }
+
+    fn normalised(mut self) -> Result<Self> {
+        if !(self.rate.is_finite() && self.rate > 0.0) {
+            return Err(LearnerError::Config(format!("rate must be positive, got {}", self.rate)));
+        }
+        if !(self.min_segment >= 0.0 && self.max_segment > self.min_segment) {
+            return Err(LearnerError::Config("need 0 <= min_segment < max_segment".into()));
+        }
+        self.segmenter.rate = self.rate;
+        self.tree.rate = self.rate;
+        Ok(self)
+    }
+}
+
+/// One closed segment of the stream.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct SegmentRecord {
+    /// Epoch (stream presentation) it belongs to.
+    pub epoch: u32,
+    /// First frame (index within the epoch).
+    pub start: usize,
+    /// One past the last frame.
+    pub end: usize,
+    /// Exemplar it became (None if too short or rejected).
+    pub exemplar: Option<ExemplarId>,
+    /// Primitive (leaf) it belongs to under the current tree, if any.
+    pub primitive: Option<NodeId>,
+    /// Node it was placed in.
+    pub node: Option<NodeId>,
+}
+
+/// Counters of the pipeline.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize)]
+pub struct LearnerCounters {
+    /// Frames accepted.
+    pub frames: u64,
+    /// Frames rejected (bad input).
+    pub rejected_frames: u64,
+    /// Segments closed.
+    pub segments: u64,
+    /// Segments inserted into the tree.
+    pub inserted: u64,
+    /// Segments too short to insert.
+    pub too_short: u64,
+    /// Segments cut at the maximum length.
+    pub truncated: u64,
+    /// Times the segmenter's known states were refreshed.
+    pub scaffold_refreshes: u64,
+}
+
+/// The whole learned state.
+#[derive(Debug, Clone, Serialize, Deserialize)]
+pub struct Memory {
+    /// Format version ([`MEMORY_VERSION`]).
+    pub version: u32,
+    /// Channels per frame.
+    pub dim: usize,
+    /// Channel names (may be empty).
+    pub channels: Vec<String>,
+    /// Parameters.
+    pub config: LearnerConfig,
+    /// Segmenter calibration (standardisation, σ, C), once known.
+    pub calibration: Option<KlCalibration>,
+    /// The clustering tree.
+    pub tree: PrimitiveTree,
+    /// The motion graph.
+    pub graph: MotionGraph,
+    /// Closed segments, oldest first (the latest `max_records` kept).
+    pub segments: Vec<SegmentRecord>,
+    /// Presentations of the stream completed (the current one has this index).
+    pub epochs: u32,
+    /// Counters.
+    pub counters: LearnerCounters,
+}
+
+/// What the pipeline reports.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub enum LearnerEvent {
+    /// A segment closed.
+    SegmentClosed {
+        /// Its record.
+        segment: SegmentRecord,
+        /// Frame at which it was decided.
+        decided_at: usize,
+    },
+    /// The segment was recognised as an existing primitive.
+    PrimitiveRecognized {
+        /// Primitive.
+        primitive: NodeId,
+        /// Distance path of the descent.
+        distances: Vec<f64>,
+    },
+    /// A new primitive (leaf) was formed.
+    PrimitiveCreated {
+        /// The new leaf.
+        primitive: NodeId,
+        /// Its parent.
+        parent: NodeId,
+    },
+    /// A leaf gained a child and is no longer a primitive.
+    NodeSplit {
+        /// The node.
+        node: NodeId,
+        /// Its new child.
+        child: NodeId,
+    },
+    /// Nodes merged.
+    NodeMerged {
+        /// Removed.
+        from: Vec<NodeId>,
+        /// Kept.
+        into: NodeId,
+    },
+    /// A transition between two primitives was counted.
+    TransitionObserved {
+        /// From.
+        from: NodeId,
+        /// To.
+        to: NodeId,
+    },
+    /// Early recognition of the open segment: the best primitives so far.
+    EarlyRecognition {
+        /// Frames of the open segment seen.
+        frames: usize,
+        /// (primitive, posterior share), best first, at most three.
+        ranking: Vec<(NodeId, f64)>,
+    },
+}
+
+/// Keep this many segment records (older ones only matter for the graph, which keeps its counts).
+const MAX_RECORDS: usize = 100_000;
+
+/// The on-line learner; see the crate docs.
+pub struct Learner {
+    memory: Memory,
+    segmenter: KlSegmenter,
+    /// Raw frames since the current segment's start (bounded by `max_segment`).
+    open: Vec<f64>,
+    open_start: usize,
+    epoch_frame: usize,
+    early: Option<EarlyRecognizer>,
+    early_frames: usize,
+    scratch: Vec<f64>,
+    last_primitive: Option<NodeId>,
+}
+
+impl Learner {
+    /// A learner with empty memory for `dim`-channel frames.
+    pub fn new(dim: usize, channels: Vec<String>, config: LearnerConfig) -> Result<Self> {
+        let config = config.normalised()?;
+        let tree = PrimitiveTree::new(dim, config.tree.clone())?;
+        let memory = Memory {
+            version: MEMORY_VERSION,
+            dim,
+            channels,
+            config,
+            calibration: None,
+            tree,
+            graph: MotionGraph::new(),
+            segments: Vec::new(),
+            epochs: 0,
+            counters: LearnerCounters::default(),
+        };
+        Self::from_memory(memory)
+    }
+
+    /// Resumes from a stored memory (its calibration and known primitives are reused).
+    pub fn from_memory(memory: Memory) -> Result<Self> {
+        if memory.version != MEMORY_VERSION {
+            return Err(LearnerError::Memory(format!(
+                "version {} (this build reads {MEMORY_VERSION})",
+                memory.version
+            )));
+        }
+        if memory.tree.dim() != memory.dim {
+            return Err(LearnerError::Memory("tree and memory disagree on the dimension".into()));
+        }
+        let segmenter = match &memory.calibration {
+            Some(c) => KlSegmenter::with_calibration(memory.dim, memory.config.segmenter.clone(), c.clone())?,
+            None => KlSegmenter::new(memory.dim, memory.config.segmenter.clone())?,
+        };
+        let dim = memory.dim;
+        let mut learner = Self {
+            memory,
+            segmenter,
+            open: Vec::new(),
+            open_start: 0,
+            epoch_frame: 0,
+            early: None,
+            early_frames: 0,
+            scratch: vec![0.0; dim],
+            last_primitive: None,
+        };
+        learner.refresh_scaffold()?;
+        // Rebuilding the known states of a stored memory is not a new refresh.
+        learner.memory.counters.scaffold_refreshes -=
+            u64::from(learner.memory.calibration.is_some() && learner.memory.config.scaffold);
+        Ok(learner)
+    }
+
+    /// The learned state.
+    pub fn memory(&self) -> &Memory {
+        &self.memory
+    }
+
+    /// The learned state, ending the learner (call [`Learner::flush`] first).
+    pub fn into_memory(self) -> Memory {
+        self.memory
+    }
+
+    /// Channels per frame.
+    pub fn dim(&self) -> usize {
+        self.memory.dim
+    }
+
+    /// Feeds one feature frame; events go to `out`. A bad frame is rejected with an error and
+    /// counted; the learner is unchanged.
+    pub fn push(&mut self, frame: &[f64], out: &mut Vec<LearnerEvent>) -> Result<()> {
+        let mut boundaries = Vec::new();
+        if let Err(e) = self.segmenter.push(frame, &mut boundaries) {
+            self.memory.counters.rejected_frames += 1;
+            return Err(e.into());
+        }
+        self.memory.counters.frames += 1;
+        let index = self.epoch_frame;
+        self.epoch_frame += 1;
+        self.open.extend_from_slice(frame);
+        if self.memory.calibration.is_none()
+            && let Some(c) = self.segmenter.calibration()
+        {
+            self.memory.calibration = Some(c.clone());
+            self.refresh_scaffold()?;
+        }
+        for b in boundaries {
+            self.close_segment(b.frame.max(self.open_start), b.decided_at, out)?;
+        }
+        let max_len = (self.memory.config.max_segment * self.memory.config.rate).round() as usize;
+        if index + 1 - self.open_start >= max_len {
+            self.memory.counters.truncated += 1;
+            self.close_segment(index + 1, index, out)?;
+        }
+        self.early_step(out)?;
+        Ok(())
+    }
+
+    /// Ends the current presentation of the stream: settles the last boundaries and closes the last
+    /// segment. The next push starts a new epoch (frame 0) with the memory kept.
+    pub fn flush(&mut self, out: &mut Vec<LearnerEvent>) -> Result<()> {
+        let mut boundaries = Vec::new();
+        self.segmenter.flush(&mut boundaries);
+        if self.memory.calibration.is_none()
+            && let Some(c) = self.segmenter.calibration()
+        {
+            self.memory.calibration = Some(c.clone());
+        }
+        let last = self.epoch_frame.saturating_sub(1);
+        for b in boundaries {
+            self.close_segment(b.frame.max(self.open_start), b.decided_at, out)?;
+        }
+        if self.epoch_frame > self.open_start {
+            self.close_segment(self.epoch_frame, last, out)?;
+        }
+        if self.memory.config.consolidate_every > 0 {
+            let events = self.memory.tree.consolidate()?;
+            self.apply_tree_events(&events, true, out)?;
+        }
+        // Known states always match the final tree, so that a learner resumed from this memory
+        // continues exactly as this one would.
+        self.refresh_scaffold()?;
+        self.open.clear();
+        self.open_start = 0;
+        self.epoch_frame = 0;
+        self.last_primitive = None;
+        self.memory.epochs += 1;
+        Ok(())
+    }
+
+    /// Closes the open segment at `end` (exclusive) and learns from it.
+    fn close_segment(&mut self, end: usize, decided_at: usize, out: &mut Vec<LearnerEvent>) -> Result<()> {
+        if end <= self.open_start {
+            return Ok(());
+        }
+        let dim = self.memory.dim;
+        let len = end - self.open_start;
+        let raw: Vec<f64> = self.open.drain(..len * dim).collect();
+        let mut record = SegmentRecord {
+            epoch: self.memory.epochs,
+            start: self.open_start,
+            end,
+            exemplar: None,
+            primitive: None,
+            node: None,
+        };
+        self.open_start = end;
+        self.memory.counters.segments += 1;
+        let min_len = ((self.memory.config.min_segment * self.memory.config.rate).round() as usize)
+            .max(2 * self.memory.config.tree.min_states);
+        let Some(cal) = self.memory.calibration.clone() else {
+            // No calibration yet (a stream shorter than the warm-up): nothing to learn from.
+            out.push(LearnerEvent::SegmentClosed { segment: record, decided_at });
+            self.push_record(record);
+            return Ok(());
+        };
+        if len < min_len {
+            self.memory.counters.too_short += 1;
+            out.push(LearnerEvent::SegmentClosed { segment: record, decided_at });
+            self.push_record(record);
+            self.last_primitive = None;
+            return Ok(());
+        }
+        let mut z = vec![0.0; raw.len()];
+        for (src, dst) in raw.chunks_exact(dim).zip(z.chunks_exact_mut(dim)) {
+            cal.standardizer.apply(src, dst);
+        }
+        let insertion = self.memory.tree.insert(&z)?;
+        self.memory.counters.inserted += 1;
+        record.exemplar = Some(insertion.exemplar);
+        record.node = Some(insertion.node);
+        record.primitive = self.memory.tree.is_primitive(insertion.node).then_some(insertion.node);
+        out.push(LearnerEvent::SegmentClosed { segment: record, decided_at });
+        if let Some(p) = insertion.placement.primitive
+            && record.primitive == Some(p)
+        {
+            out.push(LearnerEvent::PrimitiveRecognized {
+                primitive: p,
+                distances: insertion.placement.distances.clone(),
+            });
+        }
+        self.push_record(record);
+        let mut events = insertion.events.clone();
+        let every = self.memory.config.consolidate_every;
+        let consolidated = every > 0 && self.memory.counters.inserted.is_multiple_of(every as u64);
+        if consolidated {
+            events.extend(self.memory.tree.consolidate()?);
+        }
+        let previous = self.last_primitive;
+        let rebuilt = self.apply_tree_events(&events, consolidated, out)?;
+        // The graph follows the segment's (possibly re-labelled) primitive; a rebuild has counted it.
+        let now = self.memory.segments.last().and_then(|r| r.primitive);
+        let from = if rebuilt {
+            let n = self.memory.segments.len();
+            (n >= 2 && self.memory.segments[n - 2].epoch == record.epoch)
+                .then(|| self.memory.segments[n - 2].primitive)
+                .flatten()
+        } else {
+            previous
+        };
+        if let (Some(a), Some(b)) = (from, now) {
+            if !rebuilt {
+                self.memory.graph.observe(a, b);
+            }
+            out.push(LearnerEvent::TransitionObserved { from: a, to: b });
+        }
+        self.last_primitive = now;
+        if let Some(p) = now {
+            self.memory.graph.add_primitive(p);
+        }
+        self.early = None;
+        Ok(())
+    }
+
+    fn push_record(&mut self, r: SegmentRecord) {
+        self.memory.segments.push(r);
+        if self.memory.segments.len() > MAX_RECORDS {
+            let excess = self.memory.segments.len() - MAX_RECORDS;
+            self.memory.segments.drain(..excess);
+        }
+    }
+
+    /// Reports tree changes; when the leaves changed or exemplars may have moved (`consolidated`),
+    /// re-labels the stored segments, rebuilds the graph and refreshes the segmenter's known states.
+    /// Returns whether the graph was rebuilt.
+    fn apply_tree_events(
+        &mut self,
+        events: &[TreeEvent],
+        consolidated: bool,
+        out: &mut Vec<LearnerEvent>,
+    ) -> Result<bool> {
+        let mut structural = false;
+        for e in events {
+            match e {
+                TreeEvent::NodeCreated { node, parent, .. } => {
+                    structural = true;
+                    out.push(LearnerEvent::PrimitiveCreated { primitive: *node, parent: *parent });
+                }
+                TreeEvent::NodeSplit { node, child } => {
+                    structural = true;
+                    out.push(LearnerEvent::NodeSplit { node: *node, child: *child });
+                }
+                TreeEvent::NodeMerged { from, into } => {
+                    structural = true;
+                    out.push(LearnerEvent::NodeMerged { from: from.clone(), into: *into });
+                }
+                TreeEvent::NodeMoved { .. } => structural = true,
+                TreeEvent::ExemplarDropped { .. } => {}
+            }
+        }
+        if structural || consolidated {
+            self.relabel();
+        }
+        if structural {
+            self.refresh_scaffold()?;
+        }
+        Ok(structural || consolidated)
+    }
+
+    /// Segment labels follow their exemplars; segments whose exemplar was forgotten keep their last
+    /// label if that primitive still exists.
+    fn relabel(&mut self) {
+        let tree = &self.memory.tree;
+        for r in &mut self.memory.segments {
+            if let Some(e) = r.exemplar
+                && let Some(node) = tree.node_of(e)
+            {
+                r.node = Some(node);
+                r.primitive = tree.is_primitive(node).then_some(node);
+            } else if let Some(p) = r.primitive
+                && !tree.is_primitive(p)
+            {
+                r.primitive = None;
+            }
+        }
+        let labels: Vec<Option<NodeId>> = self.memory.segments.iter().map(|r| r.primitive).collect();
+        // Transitions never cross epochs.
+        let mut chained = Vec::with_capacity(labels.len() * 2);
+        for (i, r) in self.memory.segments.iter().enumerate() {
+            if i > 0 && self.memory.segments[i - 1].epoch != r.epoch {
+                chained.push(None);
+            }
+            chained.push(labels[i]);
+        }
+        self.memory.graph.rebuild(&chained, &tree.primitives());
+    }
+
+    /// One known state per primitive, from up to three of its exemplars (in the caller's units).
+    fn refresh_scaffold(&mut self) -> Result<()> {
+        if !self.memory.config.scaffold {
+            return Ok(());
+        }
+        let Some(cal) = &self.memory.calibration else { return Ok(()) };
+        let tree = &self.memory.tree;
+        let dim = self.memory.dim;
+        let mut known = Vec::new();
+        for p in tree.primitives() {
+            let node = &tree.nodes()[&p];
+            let mut frames = Vec::new();
+            for e in node.exemplars.iter().take(3) {
+                let ex = &tree.exemplars()[e];
+                for row in ex.frames.chunks_exact(dim) {
+                    frames.push(
+                        row.iter()
+                            .zip(cal.standardizer.mean.iter().zip(&cal.standardizer.scale))
+                            .map(|(z, (m, s))| z * s + m)
+                            .collect(),
+                    );
+                }
+            }
+            if frames.len() > self.segmenter.geometry().embedding_span() {
+                known.push(KnownState::new(p, frames));
+            }
+        }
+        self.segmenter.set_known_states(known)?;
+        self.memory.counters.scaffold_refreshes += 1;
+        Ok(())
+    }
+
+    fn early_step(&mut self, out: &mut Vec<LearnerEvent>) -> Result<()> {
+        let every = self.memory.config.early_every;
+        if every == 0 || self.memory.tree.primitives().is_empty() {
+            return Ok(());
+        }
+        let Some(cal) = &self.memory.calibration else { return Ok(()) };
+        let dim = self.memory.dim;
+        if self.early.is_none() {
+            let mut r = EarlyRecognizer::new(&self.memory.tree)?;
+            // Catch up with the frames of the open segment seen so far.
+            for row in self.open.chunks_exact(dim) {
+                cal.standardizer.apply(row, &mut self.scratch);
+                r.push(&self.scratch)?;
+            }
+            self.early = Some(r);
+        } else if let Some(r) = &mut self.early {
+            let row = &self.open[self.open.len() - dim..];
+            cal.standardizer.apply(row, &mut self.scratch);
+            r.push(&self.scratch)?;
+        }
+        let r = self.early.as_ref().expect("early recogniser");
+        self.early_frames = r.frames();
+        if self.early_frames > 0 && self.early_frames.is_multiple_of(every) {
+            out.push(LearnerEvent::EarlyRecognition {
+                frames: self.early_frames,
+                ranking: r.ranking().iter().take(3).map(|x| (x.primitive, x.probability)).collect(),
+            });
+        }
+        Ok(())
+    }
+
+    /// The primitive the segmenter's current path is in, if it is a known state.
+    pub fn current_state(state: SegmentState) -> Option<NodeId> {
+        match state {
+            SegmentState::Known(id) => Some(id),
+            _ => None,
+        }
+    }
+}
+
+impl Memory {
+    /// Frame labels of one epoch's segments (`frames` rows): each row gets the primitive of the
+    /// segment it belongs to, -1 where none applies.
+    pub fn frame_labels(&self, epoch: u32, frames: usize) -> Vec<i64> {
+        let mut labels = vec![-1i64; frames];
+        for r in self.segments.iter().filter(|r| r.epoch == epoch) {
+            if let Some(p) = r.primitive {
+                for l in labels.iter_mut().take(r.end.min(frames)).skip(r.start) {
+                    *l = p as i64;
+                }
+            }
+        }
+        labels
+    }
+
+    /// Generates `steps` primitives of motion from `start` following the graph, in the caller's
+    /// units (unstandardised).
+    pub fn generate(&self, start: NodeId, steps: usize, mode: WalkMode, blend: f64) -> Result<Trajectory> {
+        let walk = self.graph.walk(start, steps, mode)?;
+        let mut t = generate(&self.tree, &walk, blend)?;
+        if let Some(cal) = &self.calibration {
+            for row in t.frames.chunks_exact_mut(self.dim) {
+                for (c, v) in row.iter_mut().enumerate() {
+                    *v = *v * cal.standardizer.scale[c] + cal.standardizer.mean[c];
+                }
+            }
+        }
+        Ok(t)
+    }
+}

@@ -1,0 +1,112 @@
+//! The pipeline on a real stream: events, epochs, exact memory round trip, resuming from memory,
+//! bad frames, TOML configuration, and generation from the learned graph.
+
+use mneme_eval::{LabeledClip, StreamConfig, build_stream, shuffled_order};
+use mneme_kinematics::{Clip, FeatureSpec, bundled_humanoid};
+use mneme_learner::{Learner, LearnerConfig, LearnerError, LearnerEvent, Memory, WalkMode};
+
+fn stream() -> (Vec<Vec<f64>>, Vec<String>) {
+    let model = bundled_humanoid().unwrap();
+    let dir = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../../fixtures/motions");
+    let clips: Vec<LabeledClip> = ["walk", "punch", "jump", "kick", "cartwheel"]
+        .iter()
+        .map(|n| LabeledClip {
+            label: n.to_string(),
+            clip: Clip::load_deepmimic(&model, dir.join(format!("humanoid3d_{n}.txt"))).unwrap(),
+        })
+        .collect();
+    let spec = FeatureSpec::heading_invariant(&model);
+    let config = StreamConfig { rate: 30.0, warp: 0.1, noise: 0.01, max_cycles: 2, seed: 3, ..Default::default() };
+    let s = build_stream(&model, &clips, &shuffled_order(clips.len(), 3, 3), &spec, &config).unwrap();
+    (s.features, s.channels)
+}
+
+fn run_epoch(learner: &mut Learner, frames: &[Vec<f64>]) -> Vec<LearnerEvent> {
+    let mut events = Vec::new();
+    for f in frames {
+        learner.push(f, &mut events).unwrap();
+    }
+    learner.flush(&mut events).unwrap();
+    events
+}
+
+#[test]
+fn learns_primitives_and_transitions_and_resumes_exactly() {
+    let (frames, channels) = stream();
+    let dim = frames[0].len();
+    let mut learner = Learner::new(dim, channels.clone(), LearnerConfig::at_rate(30.0)).unwrap();
+    let events = run_epoch(&mut learner, &frames);
+    let closed = events.iter().filter(|e| matches!(e, LearnerEvent::SegmentClosed { .. })).count();
+    let created = events.iter().filter(|e| matches!(e, LearnerEvent::PrimitiveCreated { .. })).count();
+    let transitions = events.iter().filter(|e| matches!(e, LearnerEvent::TransitionObserved { .. })).count();
+    assert!(closed >= 10 && created >= 2 && transitions >= 3, "{closed} segments, {created} created, {transitions}");
+    let memory = learner.memory().clone();
+    assert!(memory.tree.primitives().len() >= 2);
+    assert_eq!(memory.epochs, 1);
+    let labels = memory.frame_labels(0, frames.len());
+    assert_eq!(labels.len(), frames.len());
+    assert!(labels.iter().filter(|&&l| l >= 0).count() * 2 > frames.len(), "most frames labelled");
+    // Exact round trip.
+    let json = serde_json::to_string(&memory).unwrap();
+    let back: Memory = serde_json::from_str(&json).unwrap();
+    assert_eq!(serde_json::to_string(&back).unwrap(), json);
+    // A learner resumed from the stored memory continues exactly as the original.
+    let mut resumed = Learner::from_memory(back).unwrap();
+    let a = run_epoch(&mut learner, &frames);
+    let b = run_epoch(&mut resumed, &frames);
+    assert_eq!(a, b);
+    let (ma, mb) = (serde_json::to_string(learner.memory()).unwrap(), serde_json::to_string(resumed.memory()).unwrap());
+    assert!(ma == mb, "memories differ after resuming ({} vs {} bytes)", ma.len(), mb.len());
+    // The graph agrees with the segment labels it was built from.
+    let m = learner.memory();
+    for e in m.graph.edges() {
+        assert!(m.tree.is_primitive(e.from) && m.tree.is_primitive(e.to));
+    }
+    let start = m.graph.edges()[0].from;
+    let t = m.generate(start, 4, WalkMode::MostProbable, 0.3).unwrap();
+    assert!(t.len() > 30 && t.frames.iter().all(|v| v.is_finite()));
+    // Continuity at the junctions: no frame-to-frame jump larger than the largest inside a piece.
+    let step =
+        |i: usize| (0..dim).map(|c| (t.frames[(i + 1) * dim + c] - t.frames[i * dim + c]).powi(2)).sum::<f64>().sqrt();
+    let junctions: Vec<usize> = (1..t.len()).filter(|&i| t.primitive[i] != t.primitive[i - 1]).collect();
+    let inside = (0..t.len() - 1).filter(|i| !junctions.contains(&(i + 1))).map(step).fold(0.0, f64::max);
+    for &j in &junctions {
+        assert!(step(j - 1) <= 1.5 * inside + 1e-9, "jump {} at junction {j}, largest inside {inside}", step(j - 1));
+    }
+}
+
+#[test]
+fn bad_frames_are_rejected_and_counted() {
+    let (frames, channels) = stream();
+    let dim = frames[0].len();
+    let mut clean = Learner::new(dim, channels.clone(), LearnerConfig::at_rate(30.0)).unwrap();
+    let want = run_epoch(&mut clean, &frames[..900]);
+    let mut learner = Learner::new(dim, channels, LearnerConfig::at_rate(30.0)).unwrap();
+    let mut events = Vec::new();
+    for (i, f) in frames[..900].iter().enumerate() {
+        if i % 100 == 50 {
+            let mut bad = f.clone();
+            bad[2] = f64::NAN;
+            assert!(matches!(learner.push(&bad, &mut events), Err(LearnerError::Frame(_))));
+            assert!(learner.push(&f[1..], &mut events).is_err());
+        }
+        learner.push(f, &mut events).unwrap();
+    }
+    learner.flush(&mut events).unwrap();
+    assert_eq!(events, want);
+    assert_eq!(learner.memory().counters.rejected_frames, 18);
+}
+
+#[test]
+fn configuration_loads_from_toml_and_is_checked() {
+    let c = LearnerConfig::from_toml("consolidate_every = 5\n[segmenter]\nwindow = 0.8\n[tree]\nmin_cluster = 4\n")
+        .unwrap();
+    assert_eq!((c.consolidate_every, c.segmenter.window, c.tree.min_cluster), (5, 0.8, 4));
+    assert_eq!(c.segmenter.history, LearnerConfig::default().segmenter.history, "absent keys keep defaults");
+    assert!(
+        LearnerConfig::from_toml("windw = 3").is_ok_and(|c| c == LearnerConfig::default())
+            || LearnerConfig::from_toml("windw = 3").is_err()
+    );
+    assert!(LearnerConfig::from_toml("rate = \"fast\"").is_err());
+    assert!(Learner::new(4, vec![], LearnerConfig { rate: -1.0, ..Default::default() }).is_err());
+}
