@@ -75,10 +75,10 @@ fn main() {
             votes.iter().map(|(&p, v)| (p, (0..n_types).max_by_key(|&t| v[t]).unwrap())).collect();
         let mut learned = vec![vec![0.0; n_types]; n_types];
         for e in memory.graph.edges() {
-            if let (Some(&a), Some(&b)) = (majority.get(&e.from), majority.get(&e.to)) {
-                if a != b {
-                    learned[a][b] += e.count as f64;
-                }
+            if let (Some(&a), Some(&b)) = (majority.get(&e.from), majority.get(&e.to))
+                && a != b
+            {
+                learned[a][b] += e.count as f64;
             }
         }
         let mut tv = 0.0;

@@ -100,10 +100,10 @@ fn main() {
         let depth = tree.nodes().values().map(|n| n.depth).max().unwrap();
         let mut correct = 0;
         for (k, f) in &held_out {
-            if let Ok(p) = tree.recognize(&flat(f)) {
-                if p.primitive.and_then(|n| majority.get(&n)) == Some(k) {
-                    correct += 1;
-                }
+            if let Ok(p) = tree.recognize(&flat(f))
+                && p.primitive.and_then(|n| majority.get(&n)) == Some(k)
+            {
+                correct += 1;
             }
         }
         println!(

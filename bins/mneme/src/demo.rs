@@ -4,8 +4,9 @@
 //! builds a shuffled evaluation stream of all of them (time-warped, repeated, noisy) and writes it
 //! with its ground truth, then tracks the stream's virtual markers with the on-line IK solver and
 //! reports how well the body is recovered, segments the stream on-line (with and without the clips as
-//! known primitives) and scores the boundaries, and trains one HMM per motion on the first pass of the
-//! stream to recognise the second pass. It grows into the full learning demo as the pipeline lands.
+//! known primitives) and scores the boundaries, trains one HMM per motion on the first pass of the
+//! stream to recognise the second pass, and finally runs the on-line learner over the stream for two
+//! epochs, prints the primitives and transitions it found and writes its memory. It grows into the full learning demo as the pipeline lands.
 
 use std::path::PathBuf;
 use std::time::Instant;
@@ -129,7 +130,98 @@ pub fn run(args: DemoArgs) -> Result<()> {
     );
     segment_stream(&stream, &clips)?;
     recognize_segments(&stream)?;
+    learn_stream(&stream, &args.out)?;
     println!("\ndone in {:.2} s", started.elapsed().as_secs_f64());
+    Ok(())
+}
+
+/// The on-line learner over the stream for two epochs from an empty memory: what it found, scored
+/// against the ground truth; the memory and a report are written next to the stream.
+fn learn_stream(stream: &mneme_eval::Stream, out: &std::path::Path) -> Result<()> {
+    use mneme_eval::{Detection, cluster_scores, count_boundaries};
+    use mneme_learner::{Learner, LearnerConfig, LearnerEvent};
+    let mut learner =
+        Learner::new(stream.channels.len(), stream.channels.clone(), LearnerConfig::at_rate(stream.rate))?;
+    println!("\non-line learning (segmenter scaffolded by the tree's leaves, consolidation every 10 segments):");
+    let mut events = Vec::new();
+    for epoch in 0..2u32 {
+        let started = Instant::now();
+        let mut starts = Vec::new();
+        let mut created = 0;
+        for f in &stream.features {
+            learner.push(f, &mut events)?;
+            for e in events.drain(..) {
+                match e {
+                    LearnerEvent::SegmentClosed { segment, decided_at } if segment.start > 0 => {
+                        starts.push(Detection { frame: segment.start, decided_at })
+                    }
+                    LearnerEvent::PrimitiveCreated { .. } => created += 1,
+                    _ => {}
+                }
+            }
+        }
+        learner.flush(&mut events)?;
+        for e in events.drain(..) {
+            if let LearnerEvent::SegmentClosed { segment, decided_at } = e
+                && segment.start > 0
+            {
+                starts.push(Detection { frame: segment.start, decided_at });
+            }
+        }
+        let secs = started.elapsed().as_secs_f64();
+        let memory = learner.memory();
+        let b = count_boundaries(&stream.boundaries, &starts, stream.rate, 0.5, stream.len()).scores(0.5);
+        let labels = memory.frame_labels(epoch, stream.len());
+        let pred: Vec<Option<u64>> = labels.iter().map(|&l| (l >= 0).then_some(l as u64)).collect();
+        let s = cluster_scores(&stream.labels, &pred);
+        println!(
+            "  epoch {}: {} segments (boundary F1 {:.2} at ±0.5 s), {} primitives ({created} formed), tree depth {}; frame labels vs truth: matched accuracy {:.2}, NMI {:.2}; {:.0}x real time",
+            epoch + 1,
+            starts.len() + 1,
+            b.f1,
+            memory.tree.primitives().len(),
+            memory.tree.nodes().values().map(|n| n.depth).max().unwrap_or(0),
+            s.matched_accuracy,
+            s.nmi,
+            stream.len() as f64 / stream.rate / secs.max(1e-9)
+        );
+    }
+    let memory = learner.into_memory();
+    let labels = memory.frame_labels(1, stream.len());
+    println!("  primitives (majority motion of their frames in the last epoch) and their most likely successor:");
+    let name_of = |p: u64| {
+        let mut votes = vec![0usize; stream.label_names.len()];
+        for (l, &t) in labels.iter().zip(&stream.labels) {
+            if *l == p as i64 {
+                votes[t] += 1;
+            }
+        }
+        let best = (0..votes.len()).max_by_key(|&t| votes[t]).unwrap_or(0);
+        let total: usize = votes.iter().sum();
+        if total == 0 {
+            "(not in the last epoch)".to_string()
+        } else {
+            format!("{} {:.0} %", stream.label_names[best], 100.0 * votes[best] as f64 / total as f64)
+        }
+    };
+    for p in memory.tree.primitives() {
+        let next = memory.graph.successors(p).into_iter().max_by(|a, b| a.1.total_cmp(&b.1));
+        println!(
+            "    {:>3}: {:<28} {:>2} exemplars{}",
+            p,
+            name_of(p),
+            memory.tree.subtree_exemplars(p),
+            next.map(|(n, pr)| format!(", then {n} ({:.0} %)", 100.0 * pr)).unwrap_or_default()
+        );
+    }
+    let path = out.join("memory.json");
+    std::fs::write(&path, serde_json::to_string(&memory)?).with_context(|| format!("writing {}", path.display()))?;
+    println!(
+        "  memory written to {} ({} exemplars, {} graph edges)",
+        path.display(),
+        memory.tree.exemplars().len(),
+        memory.graph.edges().len()
+    );
     Ok(())
 }
 

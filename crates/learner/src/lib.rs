@@ -66,6 +66,9 @@ pub struct LearnerConfig {
     pub max_segment: f64,
     /// Report early recognition every this many frames of an open segment (0 = never).
     pub early_every: usize,
+    /// Segments are averaged down to about this rate (Hz) before they become HMMs, so that model
+    /// cost does not grow with the capture rate (block means of `round(rate / tree_rate)` frames).
+    pub tree_rate: f64,
 }
 
 impl Default for LearnerConfig {
@@ -79,6 +82,7 @@ impl Default for LearnerConfig {
             min_segment: 0.4,
             max_segment: 20.0,
             early_every: 0,
+            tree_rate: 30.0,
         }
     }
 }
@@ -101,9 +105,17 @@ impl LearnerConfig {
         if !(self.min_segment >= 0.0 && self.max_segment > self.min_segment) {
             return Err(LearnerError::Config("need 0 <= min_segment < max_segment".into()));
         }
+        if !(self.tree_rate.is_finite() && self.tree_rate > 0.0) {
+            return Err(LearnerError::Config("tree_rate must be positive".into()));
+        }
         self.segmenter.rate = self.rate;
-        self.tree.rate = self.rate;
+        self.tree.rate = self.rate / self.decimation() as f64;
         Ok(self)
+    }
+
+    /// Frames averaged into one tree frame.
+    pub fn decimation(&self) -> usize {
+        ((self.rate / self.tree_rate).round() as usize).max(1)
     }
 }
 
@@ -388,8 +400,9 @@ impl Learner {
         };
         self.open_start = end;
         self.memory.counters.segments += 1;
+        let factor = self.memory.config.decimation();
         let min_len = ((self.memory.config.min_segment * self.memory.config.rate).round() as usize)
-            .max(2 * self.memory.config.tree.min_states);
+            .max(2 * self.memory.config.tree.min_states * factor);
         let Some(cal) = self.memory.calibration.clone() else {
             // No calibration yet (a stream shorter than the warm-up): nothing to learn from.
             out.push(LearnerEvent::SegmentClosed { segment: record, decided_at });
@@ -403,10 +416,7 @@ impl Learner {
             self.last_primitive = None;
             return Ok(());
         }
-        let mut z = vec![0.0; raw.len()];
-        for (src, dst) in raw.chunks_exact(dim).zip(z.chunks_exact_mut(dim)) {
-            cal.standardizer.apply(src, dst);
-        }
+        let z = decimate(&raw, dim, factor, &cal);
         let insertion = self.memory.tree.insert(&z)?;
         self.memory.counters.inserted += 1;
         record.exemplar = Some(insertion.exemplar);
@@ -535,19 +545,28 @@ impl Learner {
         let Some(cal) = &self.memory.calibration else { return Ok(()) };
         let tree = &self.memory.tree;
         let dim = self.memory.dim;
+        let factor = self.memory.config.decimation();
+        let unscale = |z: &[f64]| -> Vec<f64> {
+            z.iter()
+                .zip(cal.standardizer.mean.iter().zip(&cal.standardizer.scale))
+                .map(|(z, (m, s))| z * s + m)
+                .collect()
+        };
         let mut known = Vec::new();
         for p in tree.primitives() {
             let node = &tree.nodes()[&p];
-            let mut frames = Vec::new();
+            let mut frames: Vec<Vec<f64>> = Vec::new();
             for e in node.exemplars.iter().take(3) {
                 let ex = &tree.exemplars()[e];
-                for row in ex.frames.chunks_exact(dim) {
-                    frames.push(
-                        row.iter()
-                            .zip(cal.standardizer.mean.iter().zip(&cal.standardizer.scale))
-                            .map(|(z, (m, s))| z * s + m)
-                            .collect(),
-                    );
+                // Back to the stream's rate: linear interpolation between tree frames.
+                let rows: Vec<&[f64]> = ex.frames.chunks_exact(dim).collect();
+                for (i, row) in rows.iter().enumerate() {
+                    let next = rows.get(i + 1).unwrap_or(row);
+                    for k in 0..factor {
+                        let a = k as f64 / factor as f64;
+                        let z: Vec<f64> = row.iter().zip(next.iter()).map(|(x, y)| x + a * (y - x)).collect();
+                        frames.push(unscale(&z));
+                    }
                 }
             }
             if frames.len() > self.segmenter.geometry().embedding_span() {
@@ -566,17 +585,21 @@ impl Learner {
         }
         let Some(cal) = &self.memory.calibration else { return Ok(()) };
         let dim = self.memory.dim;
+        let factor = self.memory.config.decimation();
+        let open_frames = self.open.len() / dim;
         if self.early.is_none() {
             let mut r = EarlyRecognizer::new(&self.memory.tree)?;
-            // Catch up with the frames of the open segment seen so far.
-            for row in self.open.chunks_exact(dim) {
-                cal.standardizer.apply(row, &mut self.scratch);
-                r.push(&self.scratch)?;
+            // Catch up with the complete blocks of the open segment seen so far.
+            let z = decimate(&self.open[..(open_frames / factor) * factor * dim], dim, factor, cal);
+            for row in z.chunks_exact(dim) {
+                r.push(row)?;
             }
             self.early = Some(r);
-        } else if let Some(r) = &mut self.early {
-            let row = &self.open[self.open.len() - dim..];
-            cal.standardizer.apply(row, &mut self.scratch);
+        } else if let Some(r) = &mut self.early
+            && open_frames.is_multiple_of(factor)
+        {
+            let z = decimate(&self.open[(open_frames - factor) * dim..], dim, factor, cal);
+            self.scratch.copy_from_slice(&z);
             r.push(&self.scratch)?;
         }
         let r = self.early.as_ref().expect("early recogniser");
@@ -628,4 +651,23 @@ impl Memory {
         }
         Ok(t)
     }
+}
+
+/// Standardises `raw` (row-major, `dim` channels) and averages blocks of `factor` frames (a last,
+/// shorter block is averaged over what it has).
+fn decimate(raw: &[f64], dim: usize, factor: usize, cal: &KlCalibration) -> Vec<f64> {
+    let n = raw.len() / dim;
+    let mut out = Vec::with_capacity(n.div_ceil(factor) * dim);
+    let mut z = vec![0.0; dim];
+    let mut acc = vec![0.0; dim];
+    for block in raw.chunks(factor * dim) {
+        acc.iter_mut().for_each(|a| *a = 0.0);
+        let rows = block.len() / dim;
+        for row in block.chunks_exact(dim) {
+            cal.standardizer.apply(row, &mut z);
+            acc.iter_mut().zip(&z).for_each(|(a, v)| *a += v);
+        }
+        out.extend(acc.iter().map(|a| a / rows as f64));
+    }
+    out
 }

@@ -711,6 +711,14 @@ impl Core {
         let mut pa = std::mem::take(&mut self.scratch_a);
         let mut pb = std::mem::take(&mut self.scratch_b);
         let ok = self.points_of(a, &mut pa) && self.points_of(b, &mut pb);
+        // The report needs no more than 32 points a side (evenly thinned).
+        for p in [&mut pa, &mut pb] {
+            let n = p.len() / d;
+            if n > 32 {
+                let kept: Vec<f64> = (0..32).flat_map(|k| p[(k * n / 32) * d..(k * n / 32 + 1) * d].to_vec()).collect();
+                *p = kept;
+            }
+        }
         let r = if ok && !pa.is_empty() && !pb.is_empty() {
             let ew = |u: &[f64], v: &[f64]| {
                 let mut e = 0.0;
@@ -991,21 +999,31 @@ impl KlSegmenter {
                 });
             }
         }
+        // States given again unchanged keep their running sums as they are.
+        let reuse: Vec<u64> = states.iter().filter(|s| self.known.iter().any(|o| o == *s)).map(|s| s.id).collect();
         self.known = states;
         if self.core.is_some() {
-            self.rebuild_known();
+            self.rebuild_known(&reuse);
         }
         Ok(())
     }
 
-    fn rebuild_known(&mut self) {
+    fn rebuild_known(&mut self, reuse: &[u64]) {
         let Some(cal) = self.calibration.clone() else { return };
         let core = self.core.as_mut().expect("calibrated");
         let geo = self.geo;
         let (dim, w, lag0) = (self.dim, geo.window, geo.embedding_span());
         let d = geo.embedding * dim;
         let mut fresh = Vec::with_capacity(self.known.len());
+        let mut rebuilt = Vec::new();
         for ks in &self.known {
+            if reuse.contains(&ks.id)
+                && let Some(old) = core.known.iter().find(|k| k.id == ks.id)
+            {
+                fresh.push(old.clone());
+                continue;
+            }
+            rebuilt.push(fresh.len());
             let z: Vec<Vec<f64>> = ks
                 .frames
                 .iter()
@@ -1019,9 +1037,9 @@ impl KlSegmenter {
                 Some(w) => normalise_weights(w.clone()),
                 None => activity_weights(&z, self.config.activity_threshold, self.config.inactive_weight),
             };
-            // Embedded points, evenly thinned to at most 2W.
+            // Embedded points, evenly thinned to at most W (Kulić's known states hold L points).
             let available = z.len() - lag0;
-            let n = available.min(2 * w);
+            let n = available.min(w);
             let mut points = Vec::with_capacity(n * d);
             for p in 0..n {
                 let i = lag0 + (p * available) / n;
@@ -1063,7 +1081,7 @@ impl KlSegmenter {
         // Bring the new runtimes' window sums up to date from the frames in the ring.
         let t_end = core.t;
         let from = t_end.saturating_sub(2 * w + lag0 + 2);
-        for kidx in 0..core.known.len() {
+        for kidx in rebuilt {
             for t in from..t_end {
                 core.update_known(kidx, t);
             }
@@ -1076,7 +1094,7 @@ impl KlSegmenter {
         core.retrospective = self.config.retrospective;
         self.calibration = Some(calibration);
         self.core = Some(core);
-        self.rebuild_known();
+        self.rebuild_known(&[]);
         Ok(())
     }
 

@@ -790,20 +790,7 @@ impl PrimitiveTree {
                 events.push(TreeEvent::NodeMerged { from: vec![b], into: a });
             }
         }
-        // Empty leaves disappear (their parent takes nothing: they hold nothing).
-        let empty: Vec<NodeId> = self
-            .nodes
-            .values()
-            .filter(|n| n.id != ROOT && n.children.is_empty() && n.exemplars.is_empty())
-            .map(|n| n.id)
-            .collect();
-        for e in empty {
-            let parent = self.nodes[&e].parent.expect("non-root");
-            self.nodes.get_mut(&parent).expect("node").children.retain(|&c| c != e);
-            self.nodes.remove(&e);
-            self.counters.merged_nodes += 1;
-            events.push(TreeEvent::NodeMerged { from: vec![e], into: parent });
-        }
+        self.remove_empty_leaves(&mut events);
         // Re-cluster and retrain, deepest first so that parents see their children's final content.
         let mut order: Vec<(usize, NodeId)> = self.nodes.values().map(|n| (n.depth, n.id)).collect();
         order.sort_by(|a, b| b.0.cmp(&a.0).then(a.1.cmp(&b.1)));
@@ -819,7 +806,31 @@ impl PrimitiveTree {
             }
         }
         self.enforce_caps(&mut events)?;
+        self.remove_empty_leaves(&mut events);
         Ok(events)
+    }
+
+    /// Leaves left without exemplars (moved or forgotten) disappear; reported as merged into their
+    /// parent, which becomes a leaf again if it has no other child.
+    fn remove_empty_leaves(&mut self, events: &mut Vec<TreeEvent>) {
+        loop {
+            let empty: Vec<NodeId> = self
+                .nodes
+                .values()
+                .filter(|n| n.id != ROOT && n.children.is_empty() && n.exemplars.is_empty())
+                .map(|n| n.id)
+                .collect();
+            if empty.is_empty() {
+                return;
+            }
+            for e in empty {
+                let parent = self.nodes[&e].parent.expect("non-root");
+                self.nodes.get_mut(&parent).expect("node").children.retain(|&c| c != e);
+                self.nodes.remove(&e);
+                self.counters.merged_nodes += 1;
+                events.push(TreeEvent::NodeMerged { from: vec![e], into: parent });
+            }
+        }
     }
 
     fn is_ancestor(&self, a: NodeId, mut b: NodeId) -> bool {
