@@ -108,6 +108,8 @@ pub fn run(args: LearnArgs) -> Result<()> {
         eprint!("\r{:40}\r", "");
     }
     let total = started.elapsed().as_secs_f64();
+    let stages = learner.timing();
+    tracing::info!("time: {stages:?}");
     let memory = learner.into_memory();
     let last_epoch = memory.epochs - 1;
     let labels = memory.frame_labels(last_epoch, frames);
@@ -178,7 +180,7 @@ pub fn run(args: LearnArgs) -> Result<()> {
             "graph": {"edges": edges},
             "counters": memory.counters,
             "skipped_rows": skipped,
-            "timing": {"seconds": total, "epoch_seconds": epoch_secs, "real_time_factor": (frames * args.epochs) as f64 / data.rate / total.max(1e-9)},
+            "timing": {"seconds": total, "epoch_seconds": epoch_secs, "stages": stages, "real_time_factor": (frames * args.epochs) as f64 / data.rate / total.max(1e-9)},
         });
         std::fs::write(path, serde_json::to_string_pretty(&doc)?)
             .with_context(|| format!("writing {}", path.display()))?;

@@ -81,7 +81,8 @@ pub struct ScoreArgs {
     #[arg(long)]
     pub labels: PathBuf,
     /// Detections: JSON with `"boundaries": [{"frame": i, "decided_at": j?}, ...]` (as written by
-    /// `mneme segment --json`; `decided_at` defaults to `frame`).
+    /// `mneme segment --json`; `decided_at` defaults to `frame`), and optionally `"frame_labels"`
+    /// (one cluster id per row, -1 = none) to score label agreement too.
     #[arg(long)]
     pub boundaries: PathBuf,
     /// Where to write the scores (JSON).
@@ -345,8 +346,22 @@ pub fn run_score(args: ScoreArgs) -> Result<()> {
     for l in lines {
         println!("{l}");
     }
+    let mut out = json!({"scores": s});
+    // Frame labels (one per row, -1 = none), as written by `mneme learn --json`: label agreement.
+    if let Some(fl) = doc.get("frame_labels").and_then(|f| f.as_array()) {
+        if fl.len() != labels.frames {
+            bail!("{}: {} frame labels for {} frames", args.boundaries.display(), fl.len(), labels.frames);
+        }
+        let pred: Vec<Option<u64>> = fl.iter().map(|v| v.as_i64().filter(|&x| x >= 0).map(|x| x as u64)).collect();
+        let c = mneme_eval::cluster_scores(&labels.labels, &pred);
+        println!(
+            "frame labels: matched accuracy {:.3}  NMI {:.3}  ARI {:.3}  purity {:.3}  ({} clusters for {} labels)",
+            c.matched_accuracy, c.nmi, c.ari, c.purity, c.clusters, c.labels
+        );
+        out["frame_labels"] = serde_json::to_value(c)?;
+    }
     if let Some(path) = &args.json {
-        std::fs::write(path, serde_json::to_string_pretty(&json!({"scores": s}))?)
+        std::fs::write(path, serde_json::to_string_pretty(&out)?)
             .with_context(|| format!("writing {}", path.display()))?;
     }
     Ok(())

@@ -234,6 +234,19 @@ pub enum LearnerEvent {
     },
 }
 
+/// Where the learner's time went (not part of the memory).
+#[derive(Debug, Clone, Copy, Default, PartialEq, Serialize, Deserialize)]
+pub struct LearnerTiming {
+    /// Segmenter (per-frame decoding, including known states).
+    pub segmenter: f64,
+    /// Encoding and inserting segments.
+    pub insert: f64,
+    /// Consolidation passes.
+    pub consolidate: f64,
+    /// Rebuilding the segmenter's known states.
+    pub scaffold: f64,
+}
+
 /// Keep this many segment records (older ones only matter for the graph, which keeps its counts).
 const MAX_RECORDS: usize = 100_000;
 
@@ -249,6 +262,7 @@ pub struct Learner {
     early_frames: usize,
     scratch: Vec<f64>,
     last_primitive: Option<NodeId>,
+    timing: LearnerTiming,
 }
 
 impl Learner {
@@ -297,12 +311,18 @@ impl Learner {
             early_frames: 0,
             scratch: vec![0.0; dim],
             last_primitive: None,
+            timing: LearnerTiming::default(),
         };
         learner.refresh_scaffold()?;
         // Rebuilding the known states of a stored memory is not a new refresh.
         learner.memory.counters.scaffold_refreshes -=
             u64::from(learner.memory.calibration.is_some() && learner.memory.config.scaffold);
         Ok(learner)
+    }
+
+    /// Seconds spent in each stage since this learner was made.
+    pub fn timing(&self) -> LearnerTiming {
+        self.timing
     }
 
     /// The learned state.
@@ -324,7 +344,10 @@ impl Learner {
     /// counted; the learner is unchanged.
     pub fn push(&mut self, frame: &[f64], out: &mut Vec<LearnerEvent>) -> Result<()> {
         let mut boundaries = Vec::new();
-        if let Err(e) = self.segmenter.push(frame, &mut boundaries) {
+        let t = std::time::Instant::now();
+        let pushed = self.segmenter.push(frame, &mut boundaries);
+        self.timing.segmenter += t.elapsed().as_secs_f64();
+        if let Err(e) = pushed {
             self.memory.counters.rejected_frames += 1;
             return Err(e.into());
         }
@@ -417,7 +440,9 @@ impl Learner {
             return Ok(());
         }
         let z = decimate(&raw, dim, factor, &cal);
+        let t = std::time::Instant::now();
         let insertion = self.memory.tree.insert(&z)?;
+        self.timing.insert += t.elapsed().as_secs_f64();
         self.memory.counters.inserted += 1;
         record.exemplar = Some(insertion.exemplar);
         record.node = Some(insertion.node);
@@ -436,7 +461,9 @@ impl Learner {
         let every = self.memory.config.consolidate_every;
         let consolidated = every > 0 && self.memory.counters.inserted.is_multiple_of(every as u64);
         if consolidated {
+            let t = std::time::Instant::now();
             events.extend(self.memory.tree.consolidate()?);
+            self.timing.consolidate += t.elapsed().as_secs_f64();
         }
         let previous = self.last_primitive;
         let rebuilt = self.apply_tree_events(&events, consolidated, out)?;
@@ -542,6 +569,13 @@ impl Learner {
         if !self.memory.config.scaffold {
             return Ok(());
         }
+        let t = std::time::Instant::now();
+        let r = self.refresh_scaffold_inner();
+        self.timing.scaffold += t.elapsed().as_secs_f64();
+        r
+    }
+
+    fn refresh_scaffold_inner(&mut self) -> Result<()> {
         let Some(cal) = &self.memory.calibration else { return Ok(()) };
         let tree = &self.memory.tree;
         let dim = self.memory.dim;

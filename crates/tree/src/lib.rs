@@ -70,6 +70,8 @@ pub struct TreeConfig {
     pub max_exemplars_per_node: usize,
     /// Most frames stored over all exemplars.
     pub max_total_frames: usize,
+    /// Exemplars re-inserted per consolidation pass (a rotating sample; all when fewer).
+    pub consolidate_sample: usize,
     /// Seed of HMM training.
     pub seed: u64,
 }
@@ -90,6 +92,7 @@ impl Default for TreeConfig {
             representatives: 6,
             max_exemplars_per_node: 24,
             max_total_frames: 60 * 60 * 60,
+            consolidate_sample: 100,
             seed: 0,
         }
     }
@@ -239,6 +242,10 @@ pub struct PrimitiveTree {
     next_node: NodeId,
     next_exemplar: ExemplarId,
     counters: TreeCounters,
+    /// Next exemplar id the rotating rehearsal starts from.
+    rehearsal_cursor: ExemplarId,
+    /// Nodes that received exemplars since the last consolidation.
+    touched: std::collections::BTreeSet<NodeId>,
 }
 
 /// Serialises the pair map as a list (JSON keys must be strings).
@@ -310,6 +317,8 @@ impl PrimitiveTree {
             next_node: 1,
             next_exemplar: 0,
             counters: TreeCounters::default(),
+            rehearsal_cursor: 0,
+            touched: std::collections::BTreeSet::new(),
         })
     }
 
@@ -528,6 +537,7 @@ impl PrimitiveTree {
             Exemplar { id, frames: frames.to_vec(), len, model, self_log_likelihood: ll, node: placement.node },
         );
         self.nodes.get_mut(&placement.node).expect("node").exemplars.push(id);
+        self.touched.insert(placement.node);
         self.counters.inserted += 1;
         let mut events = Vec::new();
         self.recluster(placement.node, &mut events)?;
@@ -632,7 +642,21 @@ impl PrimitiveTree {
         let mut lens = lengths.clone();
         lens.sort_unstable();
         let states = self.states_for(lens[lens.len() / 2]);
-        let model = self.train(&seqs, states)?;
+        // A node that already has a model of this size is refined from it (a few warm-started
+        // iterations); otherwise trained from scratch.
+        let model = match self.nodes[&node].model.as_ref().filter(|m| m.n_states() == states) {
+            Some(old) => {
+                let mut m = old.clone();
+                let config = TrainConfig {
+                    max_iter: self.config.train_iterations.div_ceil(3),
+                    initialize: mneme_hmm::ParamSet::NONE,
+                    ..self.train_config()
+                };
+                m.fit(&seqs, &config, &self.prior())?;
+                m
+            }
+            None => self.train(&seqs, states)?,
+        };
         let ll = model.score(&seqs)?;
         let n = self.nodes.get_mut(&node).expect("node");
         n.model = Some(model);
@@ -720,15 +744,29 @@ impl PrimitiveTree {
         events.push(TreeEvent::ExemplarDropped { exemplar: id, node: e.node });
     }
 
-    /// Memory consolidation (rehearsal): every stored exemplar is taken out and re-inserted by
-    /// descent, nodes holding exemplars are re-clustered, sibling leaves that became
-    /// indistinguishable are merged, empty leaves are removed, and group models are retrained.
+    /// Memory consolidation (rehearsal): stored exemplars (a rotating sample of
+    /// `consolidate_sample`) are taken out and re-inserted by descent; sibling leaves that became
+    /// indistinguishable are merged, empty leaves removed, and the nodes that changed (by moves,
+    /// merges or insertions since the last pass, with their ancestors) are re-clustered and
+    /// retrained.
     pub fn consolidate(&mut self) -> Result<Vec<TreeEvent>> {
         let mut events = Vec::new();
         self.counters.consolidations += 1;
-        // Motion level.
-        let ids: Vec<ExemplarId> = self.exemplars.keys().copied().collect();
-        for id in ids {
+        let mut dirty: std::collections::BTreeSet<NodeId> = std::collections::BTreeSet::new();
+        // Motion level: re-insert a rotating sample of the stored exemplars (all of them when there
+        // are no more than `consolidate_sample`), so that a pass costs the same however long the
+        // daemon has run and every exemplar is rehearsed in turn.
+        let all: Vec<ExemplarId> = self.exemplars.keys().copied().collect();
+        let sample: Vec<ExemplarId> = if all.len() <= self.config.consolidate_sample {
+            all
+        } else {
+            let start = all.partition_point(|&e| e < self.rehearsal_cursor);
+            let picked: Vec<ExemplarId> =
+                (0..self.config.consolidate_sample).map(|k| all[(start + k) % all.len()]).collect();
+            self.rehearsal_cursor = all[(start + self.config.consolidate_sample) % all.len()];
+            picked
+        };
+        for id in sample {
             let old = self.exemplars[&id].node;
             let placement = {
                 let e = &self.exemplars[&id];
@@ -747,9 +785,18 @@ impl PrimitiveTree {
                 self.nodes.get_mut(&to).expect("node").exemplars.push(id);
                 self.exemplars.get_mut(&id).expect("exemplar").node = to;
                 self.counters.moved_exemplars += 1;
+                self.mark_dirty(old, &mut dirty);
+                self.mark_dirty(to, &mut dirty);
             }
         }
-        // Node level: merge indistinguishable sibling leaves.
+        // Nodes that changed since the last pass (insertions) are examined too.
+        let touched = std::mem::take(&mut self.touched);
+        for n in touched {
+            if self.nodes.contains_key(&n) {
+                self.mark_dirty(n, &mut dirty);
+            }
+        }
+        // Node level: merge indistinguishable sibling leaves (pairs with at least one changed leaf).
         let parents: Vec<NodeId> = self.nodes.keys().copied().collect();
         for p in parents {
             if !self.nodes.contains_key(&p) {
@@ -761,6 +808,9 @@ impl PrimitiveTree {
                 let mut merge: Option<(NodeId, NodeId)> = None;
                 'outer: for (i, &a) in leaves.iter().enumerate() {
                     for &b in &leaves[i + 1..] {
+                        if !dirty.contains(&a) && !dirty.contains(&b) {
+                            continue;
+                        }
                         let (na, nb) = (&self.nodes[&a], &self.nodes[&b]);
                         if na.model.is_none() || nb.model.is_none() {
                             continue;
@@ -785,29 +835,57 @@ impl PrimitiveTree {
                 }
                 self.nodes.get_mut(&p).expect("node").children.retain(|&c| c != b);
                 self.nodes.remove(&b);
+                dirty.remove(&b);
                 self.counters.merged_nodes += 1;
                 self.train_node(a)?;
+                self.mark_dirty(a, &mut dirty);
                 events.push(TreeEvent::NodeMerged { from: vec![b], into: a });
             }
         }
         self.remove_empty_leaves(&mut events);
-        // Re-cluster and retrain, deepest first so that parents see their children's final content.
-        let mut order: Vec<(usize, NodeId)> = self.nodes.values().map(|n| (n.depth, n.id)).collect();
+        dirty.retain(|n| self.nodes.contains_key(n));
+        // Re-cluster and retrain the changed nodes, deepest first so that parents see their
+        // children's final content.
+        let mut order: Vec<(usize, NodeId)> = dirty.iter().map(|n| (self.nodes[n].depth, *n)).collect();
         order.sort_by(|a, b| b.0.cmp(&a.0).then(a.1.cmp(&b.1)));
         for (_, n) in &order {
             if self.nodes.contains_key(n) {
                 self.recluster(*n, &mut events)?;
             }
         }
-        let ids: Vec<NodeId> = self.nodes.keys().copied().collect();
-        for n in ids {
-            if n != ROOT && self.subtree_exemplars(n) > 0 {
-                self.train_node(n)?;
+        for (_, n) in &order {
+            if *n != ROOT && self.nodes.contains_key(n) && self.needs_training(*n) {
+                self.train_node(*n)?;
             }
         }
         self.enforce_caps(&mut events)?;
         self.remove_empty_leaves(&mut events);
+        self.touched.clear();
         Ok(events)
+    }
+
+    /// A group model is retrained when it has none, when its subtree grew or shrank by a quarter
+    /// since it was trained, or when one of its representatives left the subtree.
+    fn needs_training(&self, node: NodeId) -> bool {
+        let n = &self.nodes[&node];
+        let count = self.subtree_exemplars(node);
+        if count == 0 {
+            return false;
+        }
+        if n.model.is_none() || count * 4 >= n.trained_on * 5 || count * 5 <= n.trained_on * 4 {
+            return true;
+        }
+        let members = self.subtree_exemplar_ids(node);
+        n.representatives.iter().any(|r| members.binary_search(r).is_err())
+    }
+
+    /// Marks `node` and its ancestors as changed.
+    fn mark_dirty(&self, node: NodeId, dirty: &mut std::collections::BTreeSet<NodeId>) {
+        let mut at = Some(node);
+        while let Some(n) = at {
+            dirty.insert(n);
+            at = self.nodes.get(&n).and_then(|x| x.parent);
+        }
     }
 
     /// Leaves left without exemplars (moved or forgotten) disappear; reported as merged into their
