@@ -34,7 +34,7 @@ def run(cmd):
     return subprocess.run([str(c) for c in cmd], check=True, capture_output=True, text=True).stdout
 
 
-def baseline(x, rate):
+def baseline(x, rate, n_types):
     import ruptures as rpt
     from hmmlearn import hmm
     from scipy.cluster.hierarchy import fcluster, linkage
@@ -77,15 +77,25 @@ def baseline(x, rate):
             dij = (ll[j, j] - ll[i, j]) / lj
             dji = (ll[i, i] - ll[j, i]) / li
             d[i, j] = d[j, i] = 0.5 * (dij + dji)
+    # A segment a model cannot explain at all (log-likelihood -inf) is as far as the farthest pair;
+    # the cut rule uses the finite distances only.
+    finite_mask = np.isfinite(d)
+    finite = squareform(np.where(finite_mask, d, 0.0), checks=False)[squareform(finite_mask, checks=False)]
+    d[~finite_mask] = 2.0 * (finite.max() if finite.size else 1.0)
     tri = squareform(d, checks=False)
-    cut = tri.mean() - 1.0 * tri.std()
-    labels = fcluster(linkage(tri, method="complete"), t=cut, criterion="distance")
-    counts = {c: int((labels == c).sum()) for c in set(labels)}
-    frame = np.full(n, -1, dtype=int)
-    for (a, b), c in zip(segs, labels):
-        if counts[c] > 1:
-            frame[a:b] = c
-    return bk[:-1], frame.tolist()
+    tree = linkage(tri, method="complete")
+    out = {}
+    for name, labels in (
+        ("rule", fcluster(tree, t=finite.mean() - 1.0 * finite.std(), criterion="distance")),
+        ("oracle", fcluster(tree, t=n_types, criterion="maxclust")),
+    ):
+        counts = {c: int((labels == c).sum()) for c in set(labels)}
+        frame = np.full(n, -1, dtype=int)
+        for (a, b), c in zip(segs, labels):
+            if counts[c] > 1 or name == "oracle":
+                frame[a:b] = c
+        out[name] = frame.tolist()
+    return bk[:-1], out
 
 
 def score(exe, labels, boundaries, frame_labels, work):
@@ -106,7 +116,11 @@ def main():
     exe = os.environ.get("MNEME_BIN") or str(ROOT / "target/release/mneme")
     if not os.environ.get("MNEME_BIN"):
         subprocess.run(["cargo", "build", "--release", "-q", "-p", "mneme-cli"], cwd=ROOT, check=True)
-    rows = {"mneme learn (on-line, 3 epochs)": [], "ruptures + hmmlearn + agglomerative (off-line)": []}
+    rows = {
+        "mneme learn (on-line, 3 epochs)": [],
+        "ruptures + hmmlearn + agglomerative, cut mean - 1 sd (off-line)": [],
+        "ruptures + hmmlearn + agglomerative, true cluster count (off-line oracle)": [],
+    }
     with tempfile.TemporaryDirectory() as tmp:
         work = Path(tmp)
         for seed in args.seeds:
@@ -122,9 +136,12 @@ def main():
             rows["mneme learn (on-line, 3 epochs)"].append((*score(exe, labels, starts, doc["frame_labels"], work), secs))
             x = np.loadtxt(csv, delimiter=",", skiprows=1)[:, 1:]
             t = time.perf_counter()
-            bk, frame = baseline(x, truth["rate"])
+            bk, frames = baseline(x, truth["rate"], len(truth["label_names"]))
             secs = time.perf_counter() - t
-            rows["ruptures + hmmlearn + agglomerative (off-line)"].append((*score(exe, labels, bk, frame, work), secs))
+            rows["ruptures + hmmlearn + agglomerative, cut mean - 1 sd (off-line)"].append(
+                (*score(exe, labels, bk, frames["rule"], work), secs))
+            rows["ruptures + hmmlearn + agglomerative, true cluster count (off-line oracle)"].append(
+                (*score(exe, labels, bk, frames["oracle"], work), secs))
     print("| method | boundary F1 ±0.5 s | frame accuracy (Hungarian) | frame NMI | clusters (15 types) | s per stream |")
     print("|---|---|---|---|---|---|")
     for name, r in rows.items():

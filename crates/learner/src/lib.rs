@@ -66,6 +66,9 @@ pub struct LearnerConfig {
     pub max_segment: f64,
     /// Report early recognition every this many frames of an open segment (0 = never).
     pub early_every: usize,
+    /// Most known states given to the segmenter (the primitives with the most exemplars): each costs
+    /// about as much per frame as the rest of the segmenter.
+    pub max_known_states: usize,
     /// Segments are averaged down to about this rate (Hz) before they become HMMs, so that model
     /// cost does not grow with the capture rate (block means of `round(rate / tree_rate)` frames).
     pub tree_rate: f64,
@@ -82,6 +85,7 @@ impl Default for LearnerConfig {
             min_segment: 0.4,
             max_segment: 20.0,
             early_every: 0,
+            max_known_states: 16,
             tree_rate: 30.0,
         }
     }
@@ -587,7 +591,11 @@ impl Learner {
                 .collect()
         };
         let mut known = Vec::new();
-        for p in tree.primitives() {
+        let mut chosen = tree.primitives();
+        chosen.sort_by_key(|&p| (std::cmp::Reverse(tree.subtree_exemplars(p)), p));
+        chosen.truncate(self.memory.config.max_known_states);
+        chosen.sort_unstable();
+        for p in chosen {
             let node = &tree.nodes()[&p];
             let mut frames: Vec<Vec<f64>> = Vec::new();
             for e in node.exemplars.iter().take(3) {
