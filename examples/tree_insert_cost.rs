@@ -20,7 +20,9 @@ fn segment(kind: u64, variant: u64, dim: usize) -> Vec<f64> {
         .flat_map(|t| {
             let x = t as f64 / 30.0;
             (0..dim)
-                .map(|c| amp[c] * (6.283 * f * x + phase[c]).sin() + 0.05 * noise.random_range(-1.0..1.0))
+                .map(|c| {
+                    amp[c] * (std::f64::consts::TAU * f * x + phase[c]).sin() + 0.05 * noise.random_range(-1.0..1.0)
+                })
                 .collect::<Vec<_>>()
         })
         .collect()
