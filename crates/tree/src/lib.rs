@@ -89,7 +89,7 @@ impl Default for TreeConfig {
             cutoff_k: 1.0,
             threshold_factor: 2.0,
             merge_factor: 0.5,
-            representatives: 6,
+            representatives: 3,
             max_exemplars_per_node: 24,
             max_total_frames: 60 * 60 * 60,
             consolidate_sample: 100,
