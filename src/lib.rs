@@ -34,21 +34,4 @@ pub fn fixture_clips(
         .collect()
 }
 
-/// Names of the 15 bundled DeepMimic clips.
-pub const FIXTURE_CLIP_NAMES: [&str; 15] = [
-    "backflip",
-    "cartwheel",
-    "crawl",
-    "dance_a",
-    "dance_b",
-    "getup_facedown",
-    "getup_faceup",
-    "jump",
-    "kick",
-    "punch",
-    "roll",
-    "run",
-    "spin",
-    "spinkick",
-    "walk",
-];
+pub use kinematics::FIXTURE_CLIP_NAMES;

@@ -229,16 +229,11 @@ fn learn_stream(stream: &mneme_eval::Stream, out: &std::path::Path) -> Result<()
 /// states, and scores the boundaries against the ground truth.
 fn segment_stream(stream: &mneme_eval::Stream, clips: &[mneme_eval::LabeledClip]) -> Result<()> {
     use mneme_eval::{Detection, TOLERANCES, count_boundaries};
-    use mneme_segment::{KlConfig, KlSegmenter, KnownState, SegmentState, segment_all};
+    use mneme_segment::{KlConfig, KlSegmenter, SegmentState, segment_all};
     let dim = stream.channels.len();
     let model = mneme_kinematics::bundled_humanoid()?;
     let spec = FeatureSpec::heading_invariant(&model);
-    let known: Vec<KnownState> = (0..clips.len())
-        .map(|k| {
-            let config = StreamConfig { rate: stream.rate, seed: 1000 + k as u64, ..StreamConfig::default() };
-            Ok(KnownState::new(k as u64, build_stream(&model, clips, &[k], &spec, &config)?.features))
-        })
-        .collect::<Result<_>>()?;
+    let known = crate::segment::known_from_clips(&model, clips, &spec, stream.rate)?;
     println!(
         "
 on-line segmentation (Kohlmorgen-Lemm, default parameters, calibrated on the first 10 s):"

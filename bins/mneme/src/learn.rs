@@ -10,22 +10,13 @@ use clap::Args;
 use mneme_learner::{Learner, LearnerConfig, LearnerEvent, Memory};
 use serde_json::json;
 
-use crate::segment::{InputFormat, load};
+use crate::segment::{InputArgs, load};
 
 /// Arguments of `mneme learn`.
 #[derive(Args, Debug)]
 pub struct LearnArgs {
-    /// Feature stream (CSV with a header of channel names and an optional first column `time` in s;
-    /// NPY T x D float32/float64 with --rate), or DeepMimic clip files with --format deepmimic.
-    #[arg(long, num_args = 1.., required = true)]
-    pub input: Vec<PathBuf>,
-    /// Input format; guessed from the extension when absent (.csv, .npy, .txt = deepmimic).
-    #[arg(long, value_enum)]
-    pub format: Option<InputFormat>,
-    /// Frame rate (Hz). CSV: from the `time` column when absent; NPY: required; DeepMimic: the
-    /// rate clips are resampled to (default 60).
-    #[arg(long)]
-    pub rate: Option<f64>,
+    #[command(flatten)]
+    pub input: InputArgs,
     /// Learner configuration (TOML: top-level keys of LearnerConfig, `[segmenter]` and `[tree]`
     /// tables); absent keys keep their defaults.
     #[arg(long)]
@@ -49,7 +40,7 @@ pub fn run(args: LearnArgs) -> Result<()> {
     if args.epochs == 0 {
         bail!("--epochs must be at least 1");
     }
-    let data = load(&args.input, args.format, args.rate)?;
+    let data = load(&args.input)?;
     let frames = data.rows.len();
     let dim = data.rows.first().map_or(0, |r| r.len());
     if dim == 0 {

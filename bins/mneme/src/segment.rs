@@ -36,10 +36,12 @@ pub enum Method {
     Window,
 }
 
-/// Arguments of `mneme segment`.
+/// The feature stream a command reads (shared by `mneme segment` and `mneme learn`).
 #[derive(Args, Debug)]
-pub struct SegmentArgs {
-    /// Feature stream (CSV or NPY), or DeepMimic clip files (several allowed with --format deepmimic).
+pub struct InputArgs {
+    /// Feature stream (CSV with a header of channel names and an optional first column `time` in s;
+    /// NPY T x D float32/float64 with --rate), or DeepMimic clip files (several allowed with
+    /// --format deepmimic).
     #[arg(long, num_args = 1.., required = true)]
     pub input: Vec<PathBuf>,
     /// Input format; guessed from the extension when absent (.csv, .npy, .txt = deepmimic).
@@ -49,6 +51,13 @@ pub struct SegmentArgs {
     /// the rate the clips are resampled to (default 60).
     #[arg(long)]
     pub rate: Option<f64>,
+}
+
+/// Arguments of `mneme segment`.
+#[derive(Args, Debug)]
+pub struct SegmentArgs {
+    #[command(flatten)]
+    pub input: InputArgs,
     /// Where to write the boundaries (JSON).
     #[arg(long)]
     pub json: Option<PathBuf>,
@@ -107,7 +116,8 @@ fn guess_format(path: &Path) -> Result<InputFormat> {
 }
 
 /// Loads `--input` as one feature stream.
-pub(crate) fn load(inputs: &[PathBuf], format: Option<InputFormat>, rate: Option<f64>) -> Result<Loaded> {
+pub(crate) fn load(args: &InputArgs) -> Result<Loaded> {
+    let (inputs, format, rate) = (&args.input[..], args.format, args.rate);
     let format = match format {
         Some(f) => f,
         None => guess_format(&inputs[0])?,
@@ -167,12 +177,19 @@ fn known_states(paths: &[PathBuf], rate: f64, dim: usize) -> Result<Vec<KnownSta
     if spec.dim() != dim {
         bail!("--known clips give {} heading-invariant features, the input has {dim} channels", spec.dim());
     }
+    known_from_clips(&model, &clips, &spec, rate)
+}
+
+/// One known state per clip (id = its index), each clip played once at `rate` with `spec`'s features.
+pub(crate) fn known_from_clips(
+    model: &mneme_kinematics::Model,
+    clips: &[mneme_eval::LabeledClip],
+    spec: &FeatureSpec,
+    rate: f64,
+) -> Result<Vec<KnownState>> {
+    let config = StreamConfig { rate, ..StreamConfig::default() };
     (0..clips.len())
-        .map(|k| {
-            let config = StreamConfig { rate, ..StreamConfig::default() };
-            let stream = build_stream(&model, &clips, &[k], &spec, &config)?;
-            Ok(KnownState::new(k as u64, stream.features))
-        })
+        .map(|k| Ok(KnownState::new(k as u64, build_stream(model, clips, &[k], spec, &config)?.features)))
         .collect()
 }
 
@@ -233,7 +250,7 @@ fn read_labels(path: &Path) -> Result<StreamLabels> {
 
 /// Runs `mneme segment`.
 pub fn run(args: SegmentArgs) -> Result<()> {
-    let data = load(&args.input, args.format, args.rate)?;
+    let data = load(&args.input)?;
     let frames = data.rows.len();
     let dim = data.rows.first().map_or(0, |r| r.len());
     if dim == 0 {

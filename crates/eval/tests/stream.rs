@@ -4,23 +4,7 @@ use mneme_eval::{LabeledClip, StreamConfig, build_stream, shuffled_order};
 use mneme_kinematics::{Clip, FeatureSpec, LoadOptions, Model};
 use std::path::PathBuf;
 
-const CLIPS: [&str; 15] = [
-    "backflip",
-    "cartwheel",
-    "crawl",
-    "dance_a",
-    "dance_b",
-    "getup_facedown",
-    "getup_faceup",
-    "jump",
-    "kick",
-    "punch",
-    "roll",
-    "run",
-    "spin",
-    "spinkick",
-    "walk",
-];
+use mneme_kinematics::FIXTURE_CLIP_NAMES as CLIPS;
 
 fn setup() -> (Model, Vec<LabeledClip>) {
     let fx = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../../fixtures");

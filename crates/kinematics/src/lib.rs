@@ -24,7 +24,7 @@ pub mod pose;
 /// The nalgebra version this crate's public types use.
 pub use nalgebra;
 
-pub use bundled::{BUNDLED_HUMANOID_URDF, bundled_humanoid};
+pub use bundled::{BUNDLED_HUMANOID_URDF, FIXTURE_CLIP_NAMES, bundled_humanoid};
 pub use deepmimic::{Clip, DeepMimicLayout, LoopMode, planar_alignment};
 pub use error::{KinematicsError, Result};
 pub use features::{FeatureDecoder, FeatureExtractor, FeatureSpec, RootFeatures, unwrap_rotation_vector, yaw_about};

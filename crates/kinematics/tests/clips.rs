@@ -7,7 +7,7 @@ use mneme_kinematics::{Clip, DeepMimicLayout, KinematicsError, LoopMode, Pose};
 #[test]
 fn all_fixture_clips_load_with_documented_rates() {
     let model = common::humanoid();
-    for name in common::CLIPS {
+    for name in mneme_kinematics::FIXTURE_CLIP_NAMES {
         let clip = common::clip(&model, name);
         let rate = clip.mean_rate();
         let expected = match name {

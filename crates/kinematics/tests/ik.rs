@@ -24,7 +24,7 @@ fn ik_recovers_real_clips_from_noisy_markers() {
         "{:<16} {:>6} {:>8} {:>8} {:>9} {:>10} {:>7}",
         "clip", "frames", "rms mm", "max mm", "ball deg", "hinge deg", "beyond"
     );
-    for name in common::CLIPS {
+    for name in mneme_kinematics::FIXTURE_CLIP_NAMES {
         let clip = common::clip(&model, name).resample(&model, 60.0).unwrap();
         let mut solver = IkSolver::new(&model, markers.clone(), IkConfig::default());
         let mut pose = Pose::rest(&model);

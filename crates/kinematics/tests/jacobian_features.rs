@@ -132,7 +132,7 @@ fn heading_invariant_features_ignore_heading_and_decode_back() {
 fn clip_features_are_continuous() {
     let model = common::humanoid();
     let spec = FeatureSpec::heading_invariant(&model);
-    for name in common::CLIPS {
+    for name in mneme_kinematics::FIXTURE_CLIP_NAMES {
         let clip = common::clip(&model, name).resample(&model, 60.0).unwrap();
         let feats = FeatureExtractor::extract_all(&model, &spec, &clip.times, &clip.poses).unwrap();
         for w in feats.windows(2) {

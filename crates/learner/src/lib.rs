@@ -12,7 +12,7 @@
 //! ([`Learner::from_memory`]). Nothing here does I/O.
 
 use mneme_graph::MotionGraph;
-use mneme_segment::{KlCalibration, KlConfig, KlSegmenter, KnownState, SegmentState, Segmenter};
+use mneme_segment::{KlCalibration, KlConfig, KlSegmenter, KnownState, Segmenter};
 use mneme_tree::{EarlyRecognizer, ExemplarId, NodeId, PrimitiveTree, TreeConfig, TreeEvent};
 use serde::{Deserialize, Serialize};
 use thiserror::Error;
@@ -48,7 +48,7 @@ pub type Result<T> = std::result::Result<T, LearnerError>;
 /// Every parameter of the pipeline, with defaults that calibrate themselves on the stream. Loadable
 /// from TOML (`[segmenter]`, `[tree]` tables and the top-level keys below).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-#[serde(default)]
+#[serde(default, deny_unknown_fields)]
 pub struct LearnerConfig {
     /// Frame rate (Hz); copied into the segmenter and tree settings.
     pub rate: f64,
@@ -97,7 +97,8 @@ impl LearnerConfig {
         Self { rate, ..Self::default() }
     }
 
-    /// Parses a TOML configuration; absent keys keep their defaults.
+    /// Parses a TOML configuration; absent keys keep their defaults, unknown (misspelt) ones are
+    /// errors.
     pub fn from_toml(text: &str) -> std::result::Result<Self, String> {
         toml::from_str(text).map_err(|e| e.to_string())
     }
@@ -622,7 +623,7 @@ impl Learner {
 
     fn early_step(&mut self, out: &mut Vec<LearnerEvent>) -> Result<()> {
         let every = self.memory.config.early_every;
-        if every == 0 || self.memory.tree.primitives().is_empty() {
+        if every == 0 || !self.memory.tree.has_primitives() {
             return Ok(());
         }
         let Some(cal) = &self.memory.calibration else { return Ok(()) };
@@ -640,8 +641,7 @@ impl Learner {
         } else if let Some(r) = &mut self.early
             && open_frames.is_multiple_of(factor)
         {
-            let z = decimate(&self.open[(open_frames - factor) * dim..], dim, factor, cal);
-            self.scratch.copy_from_slice(&z);
+            block_mean(&self.open[(open_frames - factor) * dim..], cal, &mut self.scratch);
             r.push(&self.scratch)?;
         }
         let r = self.early.as_ref().expect("early recogniser");
@@ -653,14 +653,6 @@ impl Learner {
             });
         }
         Ok(())
-    }
-
-    /// The primitive the segmenter's current path is in, if it is a known state.
-    pub fn current_state(state: SegmentState) -> Option<NodeId> {
-        match state {
-            SegmentState::Known(id) => Some(id),
-            _ => None,
-        }
     }
 }
 
@@ -698,18 +690,20 @@ impl Memory {
 /// Standardises `raw` (row-major, `dim` channels) and averages blocks of `factor` frames (a last,
 /// shorter block is averaged over what it has).
 fn decimate(raw: &[f64], dim: usize, factor: usize, cal: &KlCalibration) -> Vec<f64> {
-    let n = raw.len() / dim;
-    let mut out = Vec::with_capacity(n.div_ceil(factor) * dim);
-    let mut z = vec![0.0; dim];
-    let mut acc = vec![0.0; dim];
-    for block in raw.chunks(factor * dim) {
-        acc.iter_mut().for_each(|a| *a = 0.0);
-        let rows = block.len() / dim;
-        for row in block.chunks_exact(dim) {
-            cal.standardizer.apply(row, &mut z);
-            acc.iter_mut().zip(&z).for_each(|(a, v)| *a += v);
-        }
-        out.extend(acc.iter().map(|a| a / rows as f64));
+    let mut out = vec![0.0; (raw.len() / dim).div_ceil(factor) * dim];
+    for (block, o) in raw.chunks(factor * dim).zip(out.chunks_exact_mut(dim)) {
+        block_mean(block, cal, o);
     }
     out
+}
+
+/// Mean of the standardised frames of `block` (row-major, `out.len()` channels), into `out`.
+fn block_mean(block: &[f64], cal: &KlCalibration, out: &mut [f64]) {
+    let dim = out.len();
+    let rows = (block.len() / dim) as f64;
+    out.iter_mut().for_each(|o| *o = 0.0);
+    for row in block.chunks_exact(dim) {
+        cal.standardizer.accumulate(row, out);
+    }
+    out.iter_mut().for_each(|o| *o /= rows);
 }

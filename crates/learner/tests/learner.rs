@@ -103,10 +103,8 @@ fn configuration_loads_from_toml_and_is_checked() {
         .unwrap();
     assert_eq!((c.consolidate_every, c.segmenter.window, c.tree.min_cluster), (5, 0.8, 4));
     assert_eq!(c.segmenter.history, LearnerConfig::default().segmenter.history, "absent keys keep defaults");
-    assert!(
-        LearnerConfig::from_toml("windw = 3").is_ok_and(|c| c == LearnerConfig::default())
-            || LearnerConfig::from_toml("windw = 3").is_err()
-    );
+    let typo = LearnerConfig::from_toml("[segmenter]\nwindw = 3\n").unwrap_err();
+    assert!(typo.contains("windw"), "a misspelt key is named in the error: {typo}");
     assert!(LearnerConfig::from_toml("rate = \"fast\"").is_err());
     assert!(Learner::new(4, vec![], LearnerConfig { rate: -1.0, ..Default::default() }).is_err());
 }

@@ -15,7 +15,7 @@ use crate::{Result, SegmentBoundary, SegmentError, SegmentState, Segmenter, chec
 
 /// Parameters of [`WindowChangeDetector`].
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-#[serde(default)]
+#[serde(default, deny_unknown_fields)]
 pub struct WindowChangeConfig {
     /// Frame rate (Hz).
     pub rate: f64,

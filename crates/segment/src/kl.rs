@@ -48,7 +48,7 @@ use crate::{Result, SegmentBoundary, SegmentError, SegmentState, Segmenter, chec
 /// Parameters of [`KlSegmenter`]. Times are in seconds and converted to frames with `rate`; every
 /// scale-dependent value is calibrated unless set.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-#[serde(default)]
+#[serde(default, deny_unknown_fields)]
 pub struct KlConfig {
     /// Frame rate of the stream (Hz).
     pub rate: f64,

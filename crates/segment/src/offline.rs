@@ -138,16 +138,21 @@ fn distances(p: &OfflineProblem) -> (Vec<Vec<f64>>, usize, usize) {
     let self_sum: Vec<f64> = (0..n).map(|t| if t >= t0 { block(t, t) } else { 0.0 }).collect();
     let wf = w as f64;
     let d_window = |s: usize, t: usize| ((self_sum[s] - 2.0 * block(s, t) + self_sum[t]) / (wf * wf)).max(0.0);
-    let d_known = |k: &KnownModel, t: usize| {
-        let d = geo.embedding * dim;
+    // Self-sums of the known densities do not depend on the frame.
+    let d = geo.embedding * dim;
+    let known_self: Vec<f64> = p
+        .known
+        .iter()
+        .map(|k| {
+            let pts: Vec<&[f64]> = k.points.chunks_exact(d).collect();
+            pts.iter().flat_map(|a| pts.iter().map(move |b| (a, b))).map(|(a, b)| kern(a, b, Some(&k.weights))).sum()
+        })
+        .collect();
+    let d_known = |idx: usize, t: usize| {
+        let k = &p.known[idx];
         let pts: Vec<&[f64]> = k.points.chunks_exact(d).collect();
         let nk = pts.len() as f64;
-        let mut skk = 0.0;
-        for a in &pts {
-            for b in &pts {
-                skk += kern(a, b, Some(&k.weights));
-            }
-        }
+        let skk = known_self[idx];
         let mut skt = 0.0;
         let mut stt = 0.0;
         for i in t + 1 - w..=t {
@@ -175,7 +180,7 @@ fn distances(p: &OfflineProblem) -> (Vec<Vec<f64>>, usize, usize) {
                 } else if s < n {
                     if s <= t { d_window(s, t) } else { d_window(t, s) }
                 } else {
-                    d_known(&p.known[s - n], t)
+                    d_known(s - n, t)
                 }
             })
             .collect();

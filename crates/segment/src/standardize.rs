@@ -83,6 +83,13 @@ impl Standardizer {
         self.mean.len()
     }
 
+    /// Adds the standardised `frame` to `acc` (for block means without a scratch row).
+    pub fn accumulate(&self, frame: &[f64], acc: &mut [f64]) {
+        for ((a, &y), (&m, &s)) in acc.iter_mut().zip(frame).zip(self.mean.iter().zip(&self.scale)) {
+            *a += (y - m) / s;
+        }
+    }
+
     /// Writes the standardised `frame` into `out`.
     pub fn apply(&self, frame: &[f64], out: &mut [f64]) {
         for ((o, &y), (&m, &s)) in out.iter_mut().zip(frame).zip(self.mean.iter().zip(&self.scale)) {

@@ -1,6 +1,7 @@
 //! The on-line Kohlmorgen-Lemm decoder against the exhaustive off-line program, on synthetic switching
 //! streams with known boundaries; bad input; scaffolding; bounded state.
 
+use mneme_eval::{Detection, count_boundaries};
 use mneme_segment::offline::{KnownModel, OfflineProblem, path_cost, solve};
 use mneme_segment::{
     KlCalibration, KlConfig, KlSegmenter, KnownState, SegmentBoundary, SegmentError, SegmentState, Segmenter,
@@ -78,16 +79,13 @@ fn known_models(seg: &KlSegmenter) -> Vec<KnownModel> {
     seg.known_models().into_iter().map(|(id, points, weights)| KnownModel { id, points, weights }).collect()
 }
 
+/// One-to-one matches of `found` to `truth` within `tol` frames, by the eval crate's boundary
+/// matching: (matched, true, found).
 fn f1_within(truth: &[usize], found: &[usize], tol: usize) -> (usize, usize, usize) {
-    let mut used = vec![false; found.len()];
-    let mut hit = 0;
-    for &t in truth {
-        if let Some(j) = (0..found.len()).find(|&j| !used[j] && found[j].abs_diff(t) <= tol) {
-            used[j] = true;
-            hit += 1;
-        }
-    }
-    (hit, truth.len(), found.len())
+    let det: Vec<Detection> = found.iter().map(|&f| Detection { frame: f, decided_at: f }).collect();
+    let len = truth.iter().chain(found).max().map_or(0, |m| m + 1);
+    let c = count_boundaries(truth, &det, 1.0, tol as f64, len);
+    (c.matched, c.truth, c.detected)
 }
 
 #[test]

@@ -38,7 +38,7 @@ pub type ExemplarId = u64;
 /// Parameters of the tree. Durations are in seconds; distances are calibrated from the observed
 /// distance distributions.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-#[serde(default)]
+#[serde(default, deny_unknown_fields)]
 pub struct TreeConfig {
     /// Frame rate of the exemplars (Hz), to size HMMs by duration.
     pub rate: f64,
@@ -350,6 +350,11 @@ impl PrimitiveTree {
     /// The leaves other than the root: the primitives, in id order.
     pub fn primitives(&self) -> Vec<NodeId> {
         self.nodes.values().filter(|n| n.id != ROOT && n.children.is_empty()).map(|n| n.id).collect()
+    }
+
+    /// Whether there is at least one primitive (without collecting them).
+    pub fn has_primitives(&self) -> bool {
+        self.nodes.values().any(|n| n.id != ROOT && n.children.is_empty())
     }
 
     /// Whether `node` is a primitive (a leaf other than the root).

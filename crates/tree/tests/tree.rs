@@ -1,7 +1,7 @@
 //! The clustering tree on real clips (pre-segmented exemplars) and on bad input; determinism, serde
 //! round trip, memory caps and early recognition.
 
-use mneme_eval::{StreamConfig, build_stream};
+use mneme_eval::{StreamConfig, build_stream, cluster_scores};
 use mneme_kinematics::{Clip, FeatureSpec, bundled_humanoid};
 use mneme_tree::{EarlyRecognizer, PrimitiveTree, TreeConfig, TreeError, TreeEvent};
 
@@ -48,18 +48,12 @@ fn exemplars(per_type: usize, seed: u64) -> (Vec<(usize, Vec<f64>)>, usize) {
     (out, dim)
 }
 
+/// Leaf purity by the eval crate's metric (exemplars outside leaves count as impure) and the
+/// number of leaves.
 fn leaf_purity(tree: &PrimitiveTree, ids: &[(u64, usize)]) -> (f64, usize) {
-    let mut pure = 0;
-    for leaf in tree.primitives() {
-        let mut counts = [0usize; 4];
-        for (e, t) in ids {
-            if tree.node_of(*e) == Some(leaf) {
-                counts[*t] += 1;
-            }
-        }
-        pure += counts.iter().max().unwrap();
-    }
-    (pure as f64 / ids.len() as f64, tree.primitives().len())
+    let truth: Vec<usize> = ids.iter().map(|x| x.1).collect();
+    let pred: Vec<Option<u64>> = ids.iter().map(|(e, _)| tree.node_of(*e).filter(|n| tree.is_primitive(*n))).collect();
+    (cluster_scores(&truth, &pred).purity, tree.primitives().len())
 }
 
 #[test]

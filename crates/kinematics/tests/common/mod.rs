@@ -13,24 +13,6 @@ pub fn humanoid() -> Model {
         .expect("bundled humanoid loads")
 }
 
-pub const CLIPS: [&str; 15] = [
-    "backflip",
-    "cartwheel",
-    "crawl",
-    "dance_a",
-    "dance_b",
-    "getup_facedown",
-    "getup_faceup",
-    "jump",
-    "kick",
-    "punch",
-    "roll",
-    "run",
-    "spin",
-    "spinkick",
-    "walk",
-];
-
 pub fn clip(model: &Model, name: &str) -> Clip {
     Clip::load_deepmimic(model, fixtures().join(format!("motions/humanoid3d_{name}.txt"))).expect("clip loads")
 }
