@@ -118,63 +118,77 @@ pub fn run(args: LearnArgs) -> Result<()> {
         (frames * args.epochs) as f64 / data.rate / total.max(1e-9),
         if skipped > 0 { format!("; {skipped} bad rows skipped") } else { String::new() }
     );
-    for p in &primitives {
-        let frames_of: usize = labels.iter().filter(|&&l| l == *p as i64).count();
-        let succ: Vec<String> =
-            memory.graph.successors(*p).iter().map(|(s, pr)| format!("{s} ({:.0} %)", 100.0 * pr)).collect();
-        println!(
-            "  primitive {p:>3}: {:>3} exemplars, {:>6.1} s in the last epoch; next: {}",
-            tree.subtree_exemplars(*p),
-            frames_of as f64 / data.rate,
-            if succ.is_empty() { "-".to_string() } else { succ.join(", ") }
-        );
-    }
+    print_primitives(&memory, &labels, data.rate);
     if let Some(path) = &args.memory_out {
         std::fs::write(path, serde_json::to_string(&memory)?).with_context(|| format!("writing {}", path.display()))?;
     }
     if let Some(path) = &args.json {
-        let segments: Vec<_> = memory
-            .segments
-            .iter()
-            .filter(|r| r.epoch == last_epoch)
-            .map(|r| json!({"start": r.start, "end": r.end, "primitive": r.primitive, "node": r.node}))
-            .collect();
-        let nodes: Vec<_> = tree
-            .nodes()
-            .values()
-            .map(|n| {
-                json!({
-                    "id": n.id,
-                    "parent": n.parent,
-                    "children": n.children,
-                    "exemplars": n.exemplars.len(),
-                    "subtree_exemplars": tree.subtree_exemplars(n.id),
-                    "depth": n.depth,
-                    "primitive": tree.is_primitive(n.id),
-                })
-            })
-            .collect();
-        let edges: Vec<_> = memory
-            .graph
-            .edges()
-            .iter()
-            .map(|e| json!({"from": e.from, "to": e.to, "count": e.count, "probability": e.probability}))
-            .collect();
-        let doc = json!({
-            "frames": frames,
-            "rate": data.rate,
-            "epochs": args.epochs,
-            "first_epoch_index": first_epoch,
-            "segments": segments,
-            "frame_labels": labels,
-            "tree": {"nodes": nodes, "primitives": primitives, "counters": tree.counters()},
-            "graph": {"edges": edges},
-            "counters": memory.counters,
-            "skipped_rows": skipped,
-            "timing": {"seconds": total, "epoch_seconds": epoch_secs, "stages": stages, "real_time_factor": (frames * args.epochs) as f64 / data.rate / total.max(1e-9)},
-        });
+        let mut doc = memory_report(&memory, frames, data.rate, &labels);
+        doc["epochs"] = json!(args.epochs);
+        doc["first_epoch_index"] = json!(first_epoch);
+        doc["skipped_rows"] = json!(skipped);
+        doc["timing"] = json!({"seconds": total, "epoch_seconds": epoch_secs, "stages": stages, "real_time_factor": (frames * args.epochs) as f64 / data.rate / total.max(1e-9)});
         std::fs::write(path, serde_json::to_string_pretty(&doc)?)
             .with_context(|| format!("writing {}", path.display()))?;
     }
     Ok(())
+}
+
+/// Prints each primitive with its exemplars, its share of the last epoch and its successors.
+pub(crate) fn print_primitives(memory: &Memory, labels: &[i64], rate: f64) {
+    let tree = &memory.tree;
+    for p in tree.primitives() {
+        let frames_of: usize = labels.iter().filter(|&&l| l == p as i64).count();
+        let succ: Vec<String> =
+            memory.graph.successors(p).iter().map(|(s, pr)| format!("{s} ({:.0} %)", 100.0 * pr)).collect();
+        println!(
+            "  primitive {p:>3}: {:>3} exemplars, {:>6.1} s in the last epoch; next: {}",
+            tree.subtree_exemplars(p),
+            frames_of as f64 / rate,
+            if succ.is_empty() { "-".to_string() } else { succ.join(", ") }
+        );
+    }
+}
+
+/// The JSON report of a memory after an epoch of `frames` frames: the last epoch's segments and
+/// frame labels, the tree nodes, the graph edges and the counters.
+pub(crate) fn memory_report(memory: &Memory, frames: usize, rate: f64, labels: &[i64]) -> serde_json::Value {
+    let tree = &memory.tree;
+    let last_epoch = memory.epochs.saturating_sub(1);
+    let segments: Vec<_> = memory
+        .segments
+        .iter()
+        .filter(|r| r.epoch == last_epoch)
+        .map(|r| json!({"start": r.start, "end": r.end, "primitive": r.primitive, "node": r.node}))
+        .collect();
+    let nodes: Vec<_> = tree
+        .nodes()
+        .values()
+        .map(|n| {
+            json!({
+                "id": n.id,
+                "parent": n.parent,
+                "children": n.children,
+                "exemplars": n.exemplars.len(),
+                "subtree_exemplars": tree.subtree_exemplars(n.id),
+                "depth": n.depth,
+                "primitive": tree.is_primitive(n.id),
+            })
+        })
+        .collect();
+    let edges: Vec<_> = memory
+        .graph
+        .edges()
+        .iter()
+        .map(|e| json!({"from": e.from, "to": e.to, "count": e.count, "probability": e.probability}))
+        .collect();
+    json!({
+        "frames": frames,
+        "rate": rate,
+        "segments": segments,
+        "frame_labels": labels,
+        "tree": {"nodes": nodes, "primitives": tree.primitives(), "counters": tree.counters()},
+        "graph": {"edges": edges},
+        "counters": memory.counters,
+    })
 }

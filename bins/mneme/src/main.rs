@@ -1,13 +1,18 @@
 //! `mneme`: the command-line tool over mneme's libraries.
 //!
 //! Subcommands build evaluation streams from real clips (`stream`), train and score HMMs on feature
-//! files (`hmm`), and run the main job on the bundled data (`demo`). The binary owns argument parsing, logging and exit codes; all the work is
+//! files (`hmm`), segment and learn from feature streams (`segment`, `score`, `learn`), record,
+//! replay and inspect MCAP files (`record`, `replay`, `inspect`), and run the main job on the
+//! bundled data (`demo`). The binary owns argument parsing, logging and exit codes; all the work is
 //! done by the library crates.
 
 mod demo;
 mod hmm;
 mod inputs;
+mod inspect;
 mod learn;
+mod record;
+mod replay;
 mod segment;
 mod stream;
 
@@ -40,6 +45,15 @@ enum Command {
     Score(segment::ScoreArgs),
     /// Learn motion primitives and their transitions on-line from a stream (one or more epochs).
     Learn(learn::LearnArgs),
+    /// Convert motion data (DeepMimic clips, pose feature tables) into an MCAP pose recording that
+    /// Foxglove shows as a moving humanoid.
+    Record(record::RecordArgs),
+    /// Run the learner over an MCAP pose recording as the daemon would, and write segments, events,
+    /// the humanoid with its primitives and the final memory to an MCAP file.
+    Replay(replay::ReplayArgs),
+    /// Show what an MCAP file holds: channels, counts, time range, damage, and a memory's tree and
+    /// graph.
+    Inspect(inspect::InspectArgs),
 }
 
 fn main() -> std::process::ExitCode {
@@ -54,6 +68,9 @@ fn main() -> std::process::ExitCode {
         Command::Segment(args) => segment::run(args),
         Command::Score(args) => segment::run_score(args),
         Command::Learn(args) => learn::run(args),
+        Command::Record(args) => record::run(args),
+        Command::Replay(args) => replay::run(args),
+        Command::Inspect(args) => inspect::run(args),
     };
     match result {
         Ok(()) => std::process::ExitCode::SUCCESS,

@@ -18,6 +18,9 @@ use serde::{Deserialize, Serialize};
 use thiserror::Error;
 
 pub use mneme_graph::{Trajectory, WalkMode, generate};
+pub use poses::PosePipeline;
+
+mod poses;
 
 /// Version of the [`Memory`] format.
 pub const MEMORY_VERSION: u32 = 1;
@@ -40,6 +43,9 @@ pub enum LearnerError {
     /// A stored memory does not fit (version, dimension).
     #[error("memory: {0}")]
     Memory(String),
+    /// A pose or its time was rejected; the pipeline is unchanged.
+    #[error("bad input: {0}")]
+    Input(String),
 }
 
 /// Result alias of this crate.

@@ -1,0 +1,227 @@
+//! Memory snapshots: one [`Memory`] per MCAP file, written atomically, checked on load.
+//!
+//! A snapshot file holds one message on `/mneme/memory` (CBOR) and a `mneme.snapshot` metadata
+//! record with the snapshot format, the memory version, the payload length and its CRC-32; the file's
+//! chunk CRC and data-section CRC are checked as well. [`SnapshotStore`] keeps numbered files
+//! (`snapshot-0000000042.mcap`) in a directory: a new snapshot is written to a temporary file, fsynced,
+//! renamed into place and the directory fsynced, so a crash at any moment leaves either the old set
+//! or the old set plus the complete new file. Loading takes the newest file that passes every check
+//! and reports each newer one it had to pass over.
+
+use std::fs;
+use std::io::{Cursor, Write};
+use std::path::{Path, PathBuf};
+
+use mneme_learner::{MEMORY_VERSION, Memory};
+
+use crate::reader::read_mcap;
+use crate::writer::{Compression, McapWriter, WriterOptions};
+use crate::{Result, SNAPSHOT_FORMAT, SNAPSHOT_METADATA, SNAPSHOT_PROFILE, StorageError, topics};
+
+/// Encodes `memory` as a complete snapshot file (bytes).
+pub fn encode_snapshot(memory: &Memory) -> Result<Vec<u8>> {
+    let options = WriterOptions { compression: Compression::None, chunk_size: 64 << 20, profile: SNAPSHOT_PROFILE };
+    let mut w = McapWriter::new(Cursor::new(Vec::new()), options)?;
+    w.write_memory(0, memory)?;
+    Ok(w.finish()?.into_inner())
+}
+
+/// Checks the data-section CRC recorded in the DataEnd record (0 = not recorded).
+fn check_data_crc(bytes: &[u8]) -> Result<()> {
+    let footer = mcap::read::footer(bytes).map_err(|e| StorageError::Corrupt(format!("footer: {e}")))?;
+    // Footer record: opcode + length + summary_start + summary_offset_start + summary_crc, then magic.
+    let footer_at = bytes.len() - mcap::MAGIC.len() - (1 + 8 + 8 + 8 + 4);
+    let data_end_at = if footer.summary_start != 0 { footer.summary_start as usize } else { footer_at }
+        .checked_sub(1 + 8 + 4)
+        .ok_or_else(|| StorageError::Corrupt("no data end record".into()))?;
+    if bytes.get(data_end_at) != Some(&0x0F) {
+        return Err(StorageError::Corrupt("data end record not where the footer says".into()));
+    }
+    let stored = u32::from_le_bytes(bytes[data_end_at + 9..data_end_at + 13].try_into().unwrap_or_default());
+    if stored != 0 && crc32fast::hash(&bytes[..data_end_at]) != stored {
+        return Err(StorageError::Corrupt("data section CRC mismatch".into()));
+    }
+    Ok(())
+}
+
+/// Decodes the last snapshot message of an MCAP file (a snapshot file or a replay result).
+///
+/// Every check must pass: the file is complete and undamaged, the metadata names a known format and
+/// this build's memory version, and the payload has the recorded length and CRC-32.
+pub fn decode_snapshot(bytes: &[u8]) -> Result<Memory> {
+    let contents = read_mcap(bytes)?;
+    if let Some(d) = contents.damage.first() {
+        return Err(StorageError::Corrupt(format!("at byte {}: {}", d.offset, d.what)));
+    }
+    check_data_crc(bytes)?;
+    let message = contents.messages_on(topics::MEMORY).last().ok_or(StorageError::NoMemory)?;
+    let meta = contents
+        .metadata
+        .iter()
+        .rev()
+        .find(|(name, m)| name == SNAPSHOT_METADATA && m.get("sequence") == Some(&message.sequence.to_string()))
+        .map(|(_, m)| m)
+        .ok_or_else(|| StorageError::Corrupt("snapshot metadata record missing".into()))?;
+    let field = |k: &str| -> Result<u64> {
+        meta.get(k)
+            .and_then(|v| v.parse().ok())
+            .ok_or_else(|| StorageError::Corrupt(format!("snapshot metadata field {k} missing or malformed")))
+    };
+    let format = field("format")?;
+    if format != SNAPSHOT_FORMAT as u64 {
+        return Err(StorageError::Version {
+            what: "snapshot format",
+            found: format,
+            supported: SNAPSHOT_FORMAT as u64,
+        });
+    }
+    let version = field("memory_version")?;
+    if version != MEMORY_VERSION as u64 {
+        return Err(StorageError::Version { what: "memory version", found: version, supported: MEMORY_VERSION as u64 });
+    }
+    if field("bytes")? != message.data.len() as u64 || field("crc32")? != crc32fast::hash(&message.data) as u64 {
+        return Err(StorageError::Corrupt("snapshot payload length or CRC-32 mismatch".into()));
+    }
+    let memory: Memory =
+        ciborium::from_reader(&message.data[..]).map_err(|e| StorageError::Corrupt(format!("memory payload: {e}")))?;
+    if memory.version != MEMORY_VERSION {
+        return Err(StorageError::Version {
+            what: "memory version",
+            found: memory.version as u64,
+            supported: MEMORY_VERSION as u64,
+        });
+    }
+    Ok(memory)
+}
+
+/// Reads and decodes a snapshot file.
+pub fn read_snapshot_file(path: &Path) -> Result<Memory> {
+    let bytes = fs::read(path).map_err(|e| StorageError::io(path, e))?;
+    decode_snapshot(&bytes)
+}
+
+/// Writes `bytes` to `path` atomically: a temporary file beside it, fsync, rename, fsync of the
+/// directory. An existing file at `path` is replaced only by a complete new one.
+pub fn write_atomic(path: &Path, bytes: &[u8]) -> Result<()> {
+    let dir = path.parent().filter(|p| !p.as_os_str().is_empty()).unwrap_or(Path::new("."));
+    let name = path.file_name().and_then(|n| n.to_str()).unwrap_or("snapshot");
+    let tmp = dir.join(format!(".{name}.{}.tmp", std::process::id()));
+    let result = (|| -> std::io::Result<()> {
+        let mut f = fs::OpenOptions::new().write(true).create(true).truncate(true).open(&tmp)?;
+        f.write_all(bytes)?;
+        f.sync_all()?;
+        drop(f);
+        fs::rename(&tmp, path)?;
+        if let Ok(d) = fs::File::open(dir) {
+            // Directory fsync makes the rename durable; not every filesystem supports it.
+            let _ = d.sync_all();
+        }
+        Ok(())
+    })();
+    if result.is_err() {
+        let _ = fs::remove_file(&tmp);
+    }
+    result.map_err(|e| StorageError::io(path, e))
+}
+
+/// Writes a snapshot of `memory` to `path` atomically (see [`write_atomic`]); returns its size.
+pub fn write_snapshot_file(path: &Path, memory: &Memory) -> Result<u64> {
+    let bytes = encode_snapshot(memory)?;
+    write_atomic(path, &bytes)?;
+    Ok(bytes.len() as u64)
+}
+
+/// A snapshot file passed over while loading, and why.
+#[derive(Debug, Clone)]
+pub struct RejectedSnapshot {
+    /// The file.
+    pub path: PathBuf,
+    /// Why it was not used.
+    pub reason: String,
+}
+
+/// The snapshot a store loaded.
+#[derive(Debug, Clone)]
+pub struct LoadedSnapshot {
+    /// The memory.
+    pub memory: Memory,
+    /// Its file.
+    pub path: PathBuf,
+    /// Its sequence number.
+    pub sequence: u64,
+    /// Newer files that failed a check (newest first).
+    pub rejected: Vec<RejectedSnapshot>,
+}
+
+/// A directory of numbered snapshot files (see the module docs).
+#[derive(Debug, Clone)]
+pub struct SnapshotStore {
+    dir: PathBuf,
+    keep: usize,
+}
+
+impl SnapshotStore {
+    /// Opens (and creates) the directory; at most `keep` snapshots are kept (at least 2, so that a
+    /// previous good one always exists).
+    pub fn open(dir: impl Into<PathBuf>, keep: usize) -> Result<Self> {
+        let dir = dir.into();
+        fs::create_dir_all(&dir).map_err(|e| StorageError::io(&dir, e))?;
+        Ok(Self { dir, keep: keep.max(2) })
+    }
+
+    /// The directory.
+    pub fn dir(&self) -> &Path {
+        &self.dir
+    }
+
+    /// Snapshot files by sequence number, oldest first.
+    pub fn list(&self) -> Result<Vec<(u64, PathBuf)>> {
+        let mut out = Vec::new();
+        for entry in fs::read_dir(&self.dir).map_err(|e| StorageError::io(&self.dir, e))? {
+            let entry = entry.map_err(|e| StorageError::io(&self.dir, e))?;
+            let name = entry.file_name();
+            let Some(name) = name.to_str() else { continue };
+            if let Some(seq) = name.strip_prefix("snapshot-").and_then(|s| s.strip_suffix(".mcap"))
+                && let Ok(seq) = seq.parse::<u64>()
+            {
+                out.push((seq, entry.path()));
+            }
+        }
+        out.sort();
+        Ok(out)
+    }
+
+    /// Writes a new snapshot (the next sequence number) and prunes the oldest beyond `keep`.
+    pub fn save(&self, memory: &Memory) -> Result<(u64, PathBuf)> {
+        let existing = self.list()?;
+        let seq = existing.last().map_or(1, |(s, _)| s + 1);
+        let path = self.dir.join(format!("snapshot-{seq:010}.mcap"));
+        write_snapshot_file(&path, memory)?;
+        let all = self.list()?;
+        if all.len() > self.keep {
+            for (_, old) in &all[..all.len() - self.keep] {
+                fs::remove_file(old).map_err(|e| StorageError::io(old, e))?;
+            }
+        }
+        Ok((seq, path))
+    }
+
+    /// Loads the newest snapshot that passes every check; `Ok(None)` when the store is empty, an
+    /// error listing every file when none is usable.
+    pub fn load_latest(&self) -> Result<Option<LoadedSnapshot>> {
+        let files = self.list()?;
+        let mut rejected = Vec::new();
+        for (seq, path) in files.into_iter().rev() {
+            match read_snapshot_file(&path) {
+                Ok(memory) => return Ok(Some(LoadedSnapshot { memory, path, sequence: seq, rejected })),
+                Err(e) => rejected.push(RejectedSnapshot { path, reason: e.to_string() }),
+            }
+        }
+        if rejected.is_empty() {
+            Ok(None)
+        } else {
+            let list: Vec<String> = rejected.iter().map(|r| format!("{}: {}", r.path.display(), r.reason)).collect();
+            Err(StorageError::NoValidSnapshot(list.join("; ")))
+        }
+    }
+}
