@@ -6,7 +6,7 @@ VENV := .venv
 VPY := $(VENV)/bin/python
 CARGO ?= cargo
 
-.PHONY: demo test rust-test py-test lint bench peers fixtures clean-venv
+.PHONY: demo test rust-test py-test chromium lint bench peers fixtures clean-venv
 
 demo:
 	$(CARGO) run --release --quiet -p mneme-cli -- demo
@@ -21,7 +21,11 @@ $(VENV)/.installed: requirements-test.txt
 	$(VPY) -m pip install --quiet --disable-pip-version-check -r requirements-test.txt
 	touch $@
 
-py-test: $(VENV)/.installed
+# The report test renders HTML in Debian's Chromium; install it when missing (needs root, as in CI).
+chromium:
+	@command -v chromium >/dev/null || (apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq chromium >/dev/null)
+
+py-test: $(VENV)/.installed chromium
 	$(CARGO) build --release --quiet -p mneme-cli
 	MNEME_BIN=$(CURDIR)/target/release/mneme $(VPY) -m pytest -q tests/python
 

@@ -13,6 +13,7 @@ mod inspect;
 mod learn;
 mod record;
 mod replay;
+mod report;
 mod segment;
 mod stream;
 
@@ -54,6 +55,8 @@ enum Command {
     /// Show what an MCAP file holds: channels, counts, time range, damage, and a memory's tree and
     /// graph.
     Inspect(inspect::InspectArgs),
+    /// Render a replay result as one self-contained HTML page with SVG figures.
+    Report(report::ReportArgs),
 }
 
 fn main() -> std::process::ExitCode {
@@ -71,6 +74,7 @@ fn main() -> std::process::ExitCode {
         Command::Record(args) => record::run(args),
         Command::Replay(args) => replay::run(args),
         Command::Inspect(args) => inspect::run(args),
+        Command::Report(args) => report::run(args),
     };
     match result {
         Ok(()) => std::process::ExitCode::SUCCESS,
