@@ -108,3 +108,38 @@ fn configuration_loads_from_toml_and_is_checked() {
     assert!(LearnerConfig::from_toml("rate = \"fast\"").is_err());
     assert!(Learner::new(4, vec![], LearnerConfig { rate: -1.0, ..Default::default() }).is_err());
 }
+
+#[test]
+fn pose_pipeline_rejects_bad_poses_and_time_going_backwards() {
+    use mneme_learner::PosePipeline;
+    let model = bundled_humanoid().unwrap();
+    let dir = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../../fixtures/motions");
+    let clip = Clip::load_deepmimic(&model, dir.join("humanoid3d_walk.txt")).unwrap();
+    let spec = PosePipeline::spec(&model);
+    let learner = Learner::new(spec.dim(), spec.names.clone(), LearnerConfig::at_rate(30.0)).unwrap();
+    let mut p = PosePipeline::new(model.clone(), learner).unwrap();
+    let mut out = Vec::new();
+    let mut pose = mneme_kinematics::Pose::rest(&model);
+    for i in 0..40 {
+        clip.sample_looped(&model, i as f64 / 30.0, &mut pose);
+        p.push(i as f64 / 30.0, &pose, &mut out).unwrap();
+    }
+    let before = p.learner().memory().counters;
+    let features = p.last_features().to_vec();
+    assert!(matches!(p.push(1.0, &pose, &mut out), Err(LearnerError::Input(_))), "time going backwards");
+    assert!(matches!(p.push(39.0 / 30.0, &pose, &mut out), Err(LearnerError::Input(_))), "repeated time");
+    assert!(matches!(p.push(f64::NAN, &pose, &mut out), Err(LearnerError::Input(_))));
+    let mut bad = pose.clone();
+    bad.values[0] = f64::INFINITY;
+    assert!(matches!(p.push(2.0, &bad, &mut out), Err(LearnerError::Input(_))));
+    bad.values.pop();
+    assert!(matches!(p.push(2.0, &bad, &mut out), Err(LearnerError::Input(_))));
+    assert_eq!(p.learner().memory().counters, before, "nothing changed");
+    assert_eq!(p.last_features(), &features[..]);
+    clip.sample_looped(&model, 40.0 / 30.0, &mut pose);
+    p.push(40.0 / 30.0, &pose, &mut out).unwrap();
+    assert_eq!(p.learner().memory().counters.frames, before.frames + 1);
+    // A learner of the wrong width is refused.
+    let narrow = Learner::new(3, Vec::new(), LearnerConfig::at_rate(30.0)).unwrap();
+    assert!(PosePipeline::new(model, narrow).is_err());
+}

@@ -98,7 +98,15 @@ fn pose_of(frame: &PoseFrame, model: &Model) -> Option<Pose> {
     }
     let [px, py, pz] = frame.root_position;
     let pose = Pose {
-        root: Isometry3::from_parts(Translation3::new(px, py, pz), UnitQuaternion::from_quaternion(q)),
+        // Stored unit quaternions are kept bit for bit; others are normalised.
+        root: Isometry3::from_parts(
+            Translation3::new(px, py, pz),
+            if (q.norm() - 1.0).abs() < 1e-9 {
+                UnitQuaternion::new_unchecked(q)
+            } else {
+                UnitQuaternion::from_quaternion(q)
+            },
+        ),
         values: frame.values.clone(),
     };
     pose.validate(model).ok().map(|_| pose)

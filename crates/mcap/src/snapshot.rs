@@ -166,6 +166,13 @@ impl SnapshotStore {
     pub fn open(dir: impl Into<PathBuf>, keep: usize) -> Result<Self> {
         let dir = dir.into();
         fs::create_dir_all(&dir).map_err(|e| StorageError::io(&dir, e))?;
+        // Temporary files of writes a crash interrupted are never snapshots: remove them.
+        for entry in fs::read_dir(&dir).map_err(|e| StorageError::io(&dir, e))?.flatten() {
+            let name = entry.file_name();
+            if name.to_str().is_some_and(|n| n.starts_with(".snapshot-") && n.ends_with(".tmp")) {
+                let _ = fs::remove_file(entry.path());
+            }
+        }
         Ok(Self { dir, keep: keep.max(2) })
     }
 
