@@ -145,9 +145,13 @@ struct GaussianHmmRepr {
     dim: usize,
     covariance: Covariance,
     topology: Topology,
+    #[serde(with = "crate::packed_f64")]
     startprob: Vec<f64>,
+    #[serde(with = "crate::packed_f64")]
     transmat: Vec<f64>,
+    #[serde(with = "crate::packed_f64")]
     means: Vec<f64>,
+    #[serde(with = "crate::packed_f64")]
     covars: Vec<f64>,
 }
 

@@ -25,6 +25,8 @@ pub mod error;
 pub mod gaussian;
 mod kmeans;
 pub mod markov;
+#[path = "packed.rs"]
+pub mod packed_f64;
 pub mod train;
 
 pub use categorical::CategoricalHmm;

@@ -1,15 +1,16 @@
 //! Memory snapshots: one [`Memory`] per MCAP file, written atomically, checked on load.
 //!
 //! A snapshot file holds one message on `/mneme/memory` (CBOR) and a `mneme.snapshot` metadata
-//! record with the snapshot format, the memory version, the payload length and its CRC-32; the file's
-//! chunk CRC and data-section CRC are checked as well. [`SnapshotStore`] keeps numbered files
+//! record with the snapshot format, the memory version, the payload length and its CRC-32; chunk
+//! and data-section CRCs are checked as well when a file has them (replay results do). [`SnapshotStore`] keeps numbered files
 //! (`snapshot-0000000042.mcap`) in a directory: a new snapshot is written to a temporary file, fsynced,
 //! renamed into place and the directory fsynced, so a crash at any moment leaves either the old set
 //! or the old set plus the complete new file. Loading takes the newest file that passes every check
 //! and reports each newer one it had to pass over.
 
+use std::collections::BTreeMap;
 use std::fs;
-use std::io::{Cursor, Write};
+use std::io::{Cursor, Seek, Write};
 use std::path::{Path, PathBuf};
 
 use mneme_learner::{MEMORY_VERSION, Memory};
@@ -18,12 +19,63 @@ use crate::reader::read_mcap;
 use crate::writer::{Compression, McapWriter, WriterOptions};
 use crate::{Result, SNAPSHOT_FORMAT, SNAPSHOT_METADATA, SNAPSHOT_PROFILE, StorageError, topics};
 
+/// Snapshot files: one large message, unchunked (floats do not compress, and a chunk would copy
+/// every byte once more). Integrity: the payload's CRC-32 in the `mneme.snapshot` record, which
+/// is itself checked against the payload, and the record framing; a data-section CRC would be a
+/// second pass over the same bytes (it is checked when present, as in files of other writers).
+const SNAPSHOT_OPTIONS: WriterOptions = WriterOptions {
+    compression: Compression::None,
+    chunk_size: 64 << 20,
+    profile: SNAPSHOT_PROFILE,
+    chunked: false,
+    data_crc: false,
+};
+
 /// Encodes `memory` as a complete snapshot file (bytes).
 pub fn encode_snapshot(memory: &Memory) -> Result<Vec<u8>> {
-    let options = WriterOptions { compression: Compression::None, chunk_size: 64 << 20, profile: SNAPSHOT_PROFILE };
-    let mut w = McapWriter::new(Cursor::new(Vec::new()), options)?;
+    let mut w = McapWriter::new(Cursor::new(Vec::new()), SNAPSHOT_OPTIONS)?;
     w.write_memory(0, memory)?;
     Ok(w.finish()?.into_inner())
+}
+
+/// The last `/mneme/memory` message and its `mneme.snapshot` metadata, borrowed from an unchunked
+/// file; `None` when the file has chunks (then [`read_mcap`] decodes it).
+#[allow(clippy::type_complexity)]
+fn borrowed_snapshot(bytes: &[u8]) -> Result<Option<(&[u8], u32, Vec<BTreeMap<String, String>>)>> {
+    let mut memory_channel = None;
+    let mut last: Option<(&[u8], u32)> = None;
+    let mut metadata = Vec::new();
+    let mut complete = false;
+    // Walk the record framing (opcode, u64 length, body) and let the mcap crate parse each body
+    // in place: its readers copy every record into a buffer of their own first.
+    let mut at = mcap::MAGIC.len();
+    while at + 9 <= bytes.len() {
+        let op = bytes[at];
+        let len = u64::from_le_bytes(bytes[at + 1..at + 9].try_into().unwrap_or_default()) as usize;
+        let body = bytes
+            .get(at + 9..(at + 9).saturating_add(len))
+            .ok_or_else(|| StorageError::Corrupt(format!("record at byte {at} runs past the end")))?;
+        at += 9 + len;
+        match mcap::parse_record(op, body).map_err(|e| StorageError::Corrupt(e.to_string()))? {
+            mcap::records::Record::Chunk { .. } => return Ok(None),
+            mcap::records::Record::Channel(c) if c.topic == topics::MEMORY => memory_channel = Some(c.id),
+            mcap::records::Record::Message { header, data } if Some(header.channel_id) == memory_channel => {
+                let std::borrow::Cow::Borrowed(data) = data else { return Ok(None) };
+                last = Some((data, header.sequence));
+            }
+            mcap::records::Record::Metadata(m) if m.name == SNAPSHOT_METADATA => metadata.push(m.metadata),
+            mcap::records::Record::Footer(_) => {
+                complete = bytes[at..] == *mcap::MAGIC;
+                break;
+            }
+            _ => {}
+        }
+    }
+    if !complete {
+        return Err(StorageError::Corrupt("file ends without footer".into()));
+    }
+    let (data, sequence) = last.ok_or(StorageError::NoMemory)?;
+    Ok(Some((data, sequence, metadata)))
 }
 
 /// Checks the data-section CRC recorded in the DataEnd record (0 = not recorded).
@@ -49,18 +101,35 @@ fn check_data_crc(bytes: &[u8]) -> Result<()> {
 /// Every check must pass: the file is complete and undamaged, the metadata names a known format and
 /// this build's memory version, and the payload has the recorded length and CRC-32.
 pub fn decode_snapshot(bytes: &[u8]) -> Result<Memory> {
-    let contents = read_mcap(bytes)?;
-    if let Some(d) = contents.damage.first() {
-        return Err(StorageError::Corrupt(format!("at byte {}: {}", d.offset, d.what)));
+    if bytes.is_empty() {
+        return Err(StorageError::Empty);
+    }
+    if !bytes.starts_with(mcap::MAGIC) {
+        return Err(StorageError::NotMcap);
     }
     check_data_crc(bytes)?;
-    let message = contents.messages_on(topics::MEMORY).last().ok_or(StorageError::NoMemory)?;
-    let meta = contents
-        .metadata
+    let contents;
+    let (data, sequence, metadata) = match borrowed_snapshot(bytes)? {
+        Some(found) => found,
+        None => {
+            contents = read_mcap(bytes)?;
+            if let Some(d) = contents.damage.first() {
+                return Err(StorageError::Corrupt(format!("at byte {}: {}", d.offset, d.what)));
+            }
+            let message = contents.messages_on(topics::MEMORY).last().ok_or(StorageError::NoMemory)?;
+            let metadata = contents
+                .metadata
+                .iter()
+                .filter(|(name, _)| name == SNAPSHOT_METADATA)
+                .map(|(_, m)| m.clone())
+                .collect();
+            (&message.data[..], message.sequence, metadata)
+        }
+    };
+    let meta = metadata
         .iter()
         .rev()
-        .find(|(name, m)| name == SNAPSHOT_METADATA && m.get("sequence") == Some(&message.sequence.to_string()))
-        .map(|(_, m)| m)
+        .find(|m| m.get("sequence") == Some(&sequence.to_string()))
         .ok_or_else(|| StorageError::Corrupt("snapshot metadata record missing".into()))?;
     let field = |k: &str| -> Result<u64> {
         meta.get(k)
@@ -79,11 +148,11 @@ pub fn decode_snapshot(bytes: &[u8]) -> Result<Memory> {
     if version != MEMORY_VERSION as u64 {
         return Err(StorageError::Version { what: "memory version", found: version, supported: MEMORY_VERSION as u64 });
     }
-    if field("bytes")? != message.data.len() as u64 || field("crc32")? != crc32fast::hash(&message.data) as u64 {
+    if field("bytes")? != data.len() as u64 || field("crc32")? != crc32fast::hash(data) as u64 {
         return Err(StorageError::Corrupt("snapshot payload length or CRC-32 mismatch".into()));
     }
     let memory: Memory =
-        ciborium::from_reader(&message.data[..]).map_err(|e| StorageError::Corrupt(format!("memory payload: {e}")))?;
+        ciborium::from_reader(data).map_err(|e| StorageError::Corrupt(format!("memory payload: {e}")))?;
     if memory.version != MEMORY_VERSION {
         return Err(StorageError::Version {
             what: "memory version",
@@ -103,15 +172,26 @@ pub fn read_snapshot_file(path: &Path) -> Result<Memory> {
 /// Writes `bytes` to `path` atomically: a temporary file beside it, fsync, rename, fsync of the
 /// directory. An existing file at `path` is replaced only by a complete new one.
 pub fn write_atomic(path: &Path, bytes: &[u8]) -> Result<()> {
+    atomically(path, |f| f.write_all(bytes).map_err(|e| StorageError::io(path, e)))
+}
+
+/// Runs `write` on a temporary file beside `path`, then fsyncs it, renames it to `path` and fsyncs
+/// the directory; on any error the temporary file is removed and `path` is untouched.
+fn atomically(path: &Path, write: impl FnOnce(&mut fs::File) -> Result<()>) -> Result<()> {
     let dir = path.parent().filter(|p| !p.as_os_str().is_empty()).unwrap_or(Path::new("."));
     let name = path.file_name().and_then(|n| n.to_str()).unwrap_or("snapshot");
     let tmp = dir.join(format!(".{name}.{}.tmp", std::process::id()));
-    let result = (|| -> std::io::Result<()> {
-        let mut f = fs::OpenOptions::new().write(true).create(true).truncate(true).open(&tmp)?;
-        f.write_all(bytes)?;
-        f.sync_all()?;
+    let result = (|| -> Result<()> {
+        let mut f = fs::OpenOptions::new()
+            .write(true)
+            .create(true)
+            .truncate(true)
+            .open(&tmp)
+            .map_err(|e| StorageError::io(&tmp, e))?;
+        write(&mut f)?;
+        f.sync_all().map_err(|e| StorageError::io(&tmp, e))?;
         drop(f);
-        fs::rename(&tmp, path)?;
+        fs::rename(&tmp, path).map_err(|e| StorageError::io(path, e))?;
         if let Ok(d) = fs::File::open(dir) {
             // Directory fsync makes the rename durable; not every filesystem supports it.
             let _ = d.sync_all();
@@ -121,14 +201,29 @@ pub fn write_atomic(path: &Path, bytes: &[u8]) -> Result<()> {
     if result.is_err() {
         let _ = fs::remove_file(&tmp);
     }
-    result.map_err(|e| StorageError::io(path, e))
+    result
 }
 
 /// Writes a snapshot of `memory` to `path` atomically (see [`write_atomic`]); returns its size.
 pub fn write_snapshot_file(path: &Path, memory: &Memory) -> Result<u64> {
-    let bytes = encode_snapshot(memory)?;
-    write_atomic(path, &bytes)?;
-    Ok(bytes.len() as u64)
+    write_snapshot_with(path, memory, &mut Vec::new())
+}
+
+/// [`write_snapshot_file`] encoding in `scratch`, which keeps its capacity for the next call.
+fn write_snapshot_with(path: &Path, memory: &Memory, scratch: &mut Vec<u8>) -> Result<u64> {
+    let mut size = 0;
+    atomically(path, |f| {
+        let buffer = std::mem::take(scratch);
+        let mut w =
+            McapWriter::with_buffer(std::io::BufWriter::with_capacity(1 << 20, f), SNAPSHOT_OPTIONS, buffer)?;
+        w.write_memory(0, memory)?;
+        let (mut out, buffer) = w.finish_with_buffer()?;
+        *scratch = buffer;
+        out.flush().map_err(|e| StorageError::io(path, e))?;
+        size = out.stream_position().map_err(|e| StorageError::io(path, e))?;
+        Ok(())
+    })?;
+    Ok(size)
 }
 
 /// A snapshot file passed over while loading, and why.
@@ -153,11 +248,14 @@ pub struct LoadedSnapshot {
     pub rejected: Vec<RejectedSnapshot>,
 }
 
-/// A directory of numbered snapshot files (see the module docs).
-#[derive(Debug, Clone)]
+/// A directory of numbered snapshot files (see the module docs). It keeps its encoding buffer
+/// between saves, so periodic snapshots do not fault in a fresh buffer of the memory's size each
+/// time.
+#[derive(Debug)]
 pub struct SnapshotStore {
     dir: PathBuf,
     keep: usize,
+    scratch: std::sync::Mutex<Vec<u8>>,
 }
 
 impl SnapshotStore {
@@ -173,7 +271,7 @@ impl SnapshotStore {
                 let _ = fs::remove_file(entry.path());
             }
         }
-        Ok(Self { dir, keep: keep.max(2) })
+        Ok(Self { dir, keep: keep.max(2), scratch: std::sync::Mutex::new(Vec::new()) })
     }
 
     /// The directory.
@@ -203,7 +301,10 @@ impl SnapshotStore {
         let existing = self.list()?;
         let seq = existing.last().map_or(1, |(s, _)| s + 1);
         let path = self.dir.join(format!("snapshot-{seq:010}.mcap"));
-        write_snapshot_file(&path, memory)?;
+        {
+            let mut scratch = self.scratch.lock().unwrap_or_else(|p| p.into_inner());
+            write_snapshot_with(&path, memory, &mut scratch)?;
+        }
         let all = self.list()?;
         if all.len() > self.keep {
             for (_, old) in &all[..all.len() - self.keep] {

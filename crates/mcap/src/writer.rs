@@ -40,11 +40,17 @@ pub struct WriterOptions {
     pub chunk_size: u64,
     /// MCAP profile string in the header.
     pub profile: &'static str,
+    /// Group messages in (compressed, CRC-checked, indexed) chunks; without, messages are written
+    /// directly, which saves a copy of every byte (snapshots: one large message).
+    pub chunked: bool,
+    /// Record the CRC-32 of the whole data section (one more pass over every byte; snapshots
+    /// carry a CRC-32 of their payload instead).
+    pub data_crc: bool,
 }
 
 impl Default for WriterOptions {
     fn default() -> Self {
-        Self { compression: Compression::Zstd, chunk_size: 1 << 20, profile: "" }
+        Self { compression: Compression::Zstd, chunk_size: 1 << 20, profile: "", chunked: true, data_crc: true }
     }
 }
 
@@ -112,6 +118,12 @@ pub fn primitive_color(id: u64) -> [f64; 3] {
 impl<W: Write + Seek> McapWriter<W> {
     /// Starts a file on `w`.
     pub fn new(w: W, options: WriterOptions) -> Result<Self> {
+        Self::with_buffer(w, options, Vec::new())
+    }
+
+    /// Starts a file on `w`, encoding messages in `buffer` (reused across files by callers that
+    /// write large messages repeatedly, such as periodic snapshots; see [`Self::finish_with_buffer`]).
+    pub fn with_buffer(w: W, options: WriterOptions, buffer: Vec<u8>) -> Result<Self> {
         let compression = match options.compression {
             Compression::Zstd => Some(mcap::Compression::Zstd),
             Compression::Lz4 => Some(mcap::Compression::Lz4),
@@ -121,9 +133,11 @@ impl<W: Write + Seek> McapWriter<W> {
             .compression(compression)
             .chunk_size(Some(options.chunk_size))
             .profile(options.profile)
+            .use_chunks(options.chunked)
+            .calculate_data_section_crc(options.data_crc)
             .library(format!("mneme {} ({RECORDING_FORMAT})", env!("CARGO_PKG_VERSION")))
             .create(w)?;
-        Ok(Self { inner, channels: HashMap::new(), sequences: HashMap::new(), buf: Vec::new(), visual: None })
+        Ok(Self { inner, channels: HashMap::new(), sequences: HashMap::new(), buf: buffer, visual: None })
     }
 
     fn channel(
@@ -403,6 +417,10 @@ impl<W: Write + Seek> McapWriter<W> {
         let ch =
             self.channel(topics::MEMORY, "mneme.Memory", messages::memory_schema, MEMORY_ENCODING, BTreeMap::new)?;
         self.buf.clear();
+        // Most of a memory is stored frames and model parameters: reserve for them up front so that
+        // the buffer is not regrown (and its pages faulted in) several times.
+        let floats = memory.tree.stored_frames() * memory.dim * 3 / 2 + 1024 * memory.tree.exemplars().len();
+        self.buf.reserve(8 * floats + (1 << 20));
         ciborium::into_writer(memory, &mut self.buf).map_err(|e| StorageError::Encode(e.to_string()))?;
         let crc32 = crc32fast::hash(&self.buf);
         let bytes = self.buf.len() as u64;
@@ -431,9 +449,14 @@ impl<W: Write + Seek> McapWriter<W> {
     }
 
     /// Finishes the file (summary, indexes, footer) and returns the sink.
-    pub fn finish(mut self) -> Result<W> {
+    pub fn finish(self) -> Result<W> {
+        Ok(self.finish_with_buffer()?.0)
+    }
+
+    /// Finishes the file and returns the sink and the encoding buffer.
+    pub fn finish_with_buffer(mut self) -> Result<(W, Vec<u8>)> {
         self.inner.finish()?;
-        Ok(self.inner.into_inner())
+        Ok((self.inner.into_inner(), self.buf))
     }
 }
 

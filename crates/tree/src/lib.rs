@@ -104,6 +104,7 @@ pub struct Exemplar {
     /// Identifier.
     pub id: ExemplarId,
     /// Frames, row-major `len × dim`.
+    #[serde(with = "mneme_hmm::packed_f64")]
     pub frames: Vec<f64>,
     /// Number of frames.
     pub len: usize,
