@@ -5,8 +5,10 @@
 //! with its ground truth, then tracks the stream's virtual markers with the on-line IK solver and
 //! reports how well the body is recovered, segments the stream on-line (with and without the clips as
 //! known primitives) and scores the boundaries, trains one HMM per motion on the first pass of the
-//! stream to recognise the second pass, and finally runs the on-line learner over the stream for two
-//! epochs, prints the primitives and transitions it found and writes its memory. It grows into the full learning demo as the pipeline lands.
+//! stream to recognise the second pass, and finally takes the product's path: the stream's poses
+//! become an MCAP recording, the learner replays it for two epochs as the daemon would, and the
+//! result (segments, events, the humanoid with its primitives, the memory), a memory snapshot and an
+//! HTML report are written; it prints the primitives and transitions it found.
 
 use std::path::PathBuf;
 use std::time::Instant;
@@ -135,59 +137,66 @@ pub fn run(args: DemoArgs) -> Result<()> {
     Ok(())
 }
 
-/// The on-line learner over the stream for two epochs from an empty memory: what it found, scored
-/// against the ground truth; the memory and a report are written next to the stream.
+/// The product's path on the stream: the poses become an MCAP recording (with ground truth and
+/// markers), `mneme replay` learns from it for two epochs exactly as the daemon would, the memory is
+/// saved to a snapshot store, and `mneme report` renders the result; what was learned is scored
+/// against the ground truth epoch by epoch.
 fn learn_stream(stream: &mneme_eval::Stream, out: &std::path::Path) -> Result<()> {
     use mneme_eval::{Detection, cluster_scores, count_boundaries};
-    use mneme_learner::{Learner, LearnerConfig, LearnerEvent};
-    let mut learner =
-        Learner::new(stream.channels.len(), stream.channels.clone(), LearnerConfig::at_rate(stream.rate))?;
-    println!("\non-line learning (segmenter scaffolded by the tree's leaves, consolidation every 10 segments):");
-    let mut events = Vec::new();
-    for epoch in 0..2u32 {
-        let started = Instant::now();
-        let mut starts = Vec::new();
-        let mut created = 0;
-        for f in &stream.features {
-            learner.push(f, &mut events)?;
-            for e in events.drain(..) {
-                match e {
-                    LearnerEvent::SegmentClosed { segment, decided_at } if segment.start > 0 => {
-                        starts.push(Detection { frame: segment.start, decided_at })
-                    }
-                    LearnerEvent::PrimitiveCreated { .. } => created += 1,
-                    _ => {}
-                }
-            }
-        }
-        learner.flush(&mut events)?;
-        for e in events.drain(..) {
-            if let LearnerEvent::SegmentClosed { segment, decided_at } = e
-                && segment.start > 0
-            {
-                starts.push(Detection { frame: segment.start, decided_at });
-            }
-        }
-        let secs = started.elapsed().as_secs_f64();
-        let memory = learner.memory();
+    let model = mneme_kinematics::bundled_humanoid()?;
+    let recording = mneme_mcap::PoseRecording {
+        rate: stream.rate,
+        times: stream.times.clone(),
+        poses: stream.poses.clone(),
+        truth: Some(mneme_mcap::GroundTruth {
+            names: stream.label_names.clone(),
+            segments: stream.segments.iter().map(|s| (s.start, s.end, s.label)).collect(),
+        }),
+        source: "mneme demo stream".into(),
+        skipped: 0,
+    };
+    let rec_path = out.join("recording.mcap");
+    crate::record::write_file(&rec_path, &model, &recording, true)?;
+    println!(
+        "
+pose recording (poses, link transforms, robot description, markers, ground truth; opens in Foxglove): {} ({:.1} MB)",
+        rec_path.display(),
+        std::fs::metadata(&rec_path).map(|m| m.len()).unwrap_or(0) as f64 / 1e6
+    );
+    println!("
+on-line learning from the recording, 2 epochs (`mneme replay`: poses -> features -> segmenter scaffolded by the tree's leaves -> tree, graph):");
+    let result = out.join("result.mcap");
+    crate::replay::run(crate::replay::ReplayArgs {
+        recording: rec_path.clone(),
+        memory: None,
+        config: None,
+        epochs: 2,
+        out: result.clone(),
+        json: Some(out.join("result.json")),
+    })?;
+    let memory = crate::replay::load_memory(&result)?;
+    println!("  against the ground truth:");
+    for epoch in 0..memory.epochs {
+        let starts: Vec<Detection> = memory
+            .segments
+            .iter()
+            .filter(|r| r.epoch == epoch && r.start > 0)
+            .map(|r| Detection { frame: r.start, decided_at: r.start })
+            .collect();
         let b = count_boundaries(&stream.boundaries, &starts, stream.rate, 0.5, stream.len()).scores(0.5);
         let labels = memory.frame_labels(epoch, stream.len());
         let pred: Vec<Option<u64>> = labels.iter().map(|&l| (l >= 0).then_some(l as u64)).collect();
         let s = cluster_scores(&stream.labels, &pred);
         println!(
-            "  epoch {}: {} segments (boundary F1 {:.2} at ±0.5 s), {} primitives ({created} formed), tree depth {}; frame labels vs truth: matched accuracy {:.2}, NMI {:.2}; {:.0}x real time",
+            "    epoch {}: {} segments, boundary F1 {:.2} at ±0.5 s; frame labels (current tree): matched accuracy {:.2}, NMI {:.2}",
             epoch + 1,
             starts.len() + 1,
             b.f1,
-            memory.tree.primitives().len(),
-            memory.tree.nodes().values().map(|n| n.depth).max().unwrap_or(0),
             s.matched_accuracy,
-            s.nmi,
-            stream.len() as f64 / stream.rate / secs.max(1e-9)
+            s.nmi
         );
     }
-    let memory = learner.into_memory();
-    let labels = memory.frame_labels(1, stream.len());
+    let labels = memory.frame_labels(memory.epochs - 1, stream.len());
     println!("  primitives (majority motion of their frames in the last epoch) and their most likely successor:");
     let name_of = |p: u64| {
         let mut votes = vec![0usize; stream.label_names.len()];
@@ -214,14 +223,16 @@ fn learn_stream(stream: &mneme_eval::Stream, out: &std::path::Path) -> Result<()
             next.map(|(n, pr)| format!(", then {n} ({:.0} %)", 100.0 * pr)).unwrap_or_default()
         );
     }
-    let path = out.join("memory.json");
-    std::fs::write(&path, serde_json::to_string(&memory)?).with_context(|| format!("writing {}", path.display()))?;
+    let store = mneme_mcap::SnapshotStore::open(out.join("memory"), 3)?;
+    let (seq, path) = store.save(&memory)?;
     println!(
-        "  memory written to {} ({} exemplars, {} graph edges)",
+        "  memory snapshot {seq} written to {} ({} exemplars, {} graph edges; `mneme inspect` shows it, `mneme replay --memory` resumes from it)",
         path.display(),
         memory.tree.exemplars().len(),
         memory.graph.edges().len()
     );
+    let report = out.join("report.html");
+    crate::report::run(crate::report::ReportArgs { result, out: report, channels: 4 })?;
     Ok(())
 }
 

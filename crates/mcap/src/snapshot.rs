@@ -214,8 +214,7 @@ fn write_snapshot_with(path: &Path, memory: &Memory, scratch: &mut Vec<u8>) -> R
     let mut size = 0;
     atomically(path, |f| {
         let buffer = std::mem::take(scratch);
-        let mut w =
-            McapWriter::with_buffer(std::io::BufWriter::with_capacity(1 << 20, f), SNAPSHOT_OPTIONS, buffer)?;
+        let mut w = McapWriter::with_buffer(std::io::BufWriter::with_capacity(1 << 20, f), SNAPSHOT_OPTIONS, buffer)?;
         w.write_memory(0, memory)?;
         let (mut out, buffer) = w.finish_with_buffer()?;
         *scratch = buffer;

@@ -133,8 +133,12 @@ fn truncated_and_unindexed_files_yield_what_is_whole() {
         }
     }
     // An unindexed, unchunked file (as a writer killed before the summary, or other tools, leave).
-    let mut w = mcap::WriteOptions::new().use_chunks(false).emit_summary_records(false).emit_summary_offsets(false)
-        .create(Cursor::new(Vec::new())).unwrap();
+    let mut w = mcap::WriteOptions::new()
+        .use_chunks(false)
+        .emit_summary_records(false)
+        .emit_summary_offsets(false)
+        .create(Cursor::new(Vec::new()))
+        .unwrap();
     let schema = w.add_schema("mneme.FeatureFrame", "jsonschema", b"{}").unwrap();
     let ch = w.add_channel(schema, topics::FEATURES, "json", &BTreeMap::new()).unwrap();
     for i in 0..10u32 {
