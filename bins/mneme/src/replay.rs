@@ -67,7 +67,7 @@ struct Progress {
 
 impl Progress {
     fn show(&self, done: usize) {
-        if !self.on || done % 256 != 0 {
+        if !self.on || !done.is_multiple_of(256) {
             return;
         }
         let f = done as f64 / self.total.max(1) as f64;

@@ -11,7 +11,7 @@ use clap::Args;
 use mneme_eval::{Detection, cluster_scores, count_boundaries};
 use mneme_learner::Memory;
 use mneme_mcap::messages::{GroundTruthSegment, SegmentMessage};
-use mneme_mcap::{decode_snapshot, primitive_color, read_mcap, topics};
+use mneme_mcap::{GroundTruth, decode_snapshot, primitive_color, read_mcap, topics};
 
 /// Arguments of `mneme report`.
 #[derive(Args, Debug)]
@@ -36,7 +36,7 @@ pub(crate) struct ReportData {
     pub segments: Vec<(usize, usize, Option<u64>)>,
     /// Detected boundaries (frame, decided_at) of the last epoch.
     pub detections: Vec<Detection>,
-    pub truth: Option<(Vec<String>, Vec<(usize, usize, usize)>)>,
+    pub truth: Option<GroundTruth>,
     pub channels_per_primitive: usize,
 }
 
@@ -69,7 +69,7 @@ fn timeline(d: &ReportData) -> String {
         r#"<svg class="figure" id="timeline" viewBox="0 0 {w} {h}" width="100%" role="img"><title>segmentation timeline</title>"#
     );
     let mut y = 20.0;
-    if let Some((names, segs)) = &d.truth {
+    if let Some(GroundTruth { names, segments: segs }) = &d.truth {
         let _ = write!(s, r#"<text x="4" y="{}" class="lab">ground truth</text>"#, y + row * 0.6);
         for &(a, b, l) in segs {
             let name = names.get(l).map_or(String::new(), |n| esc(n));
@@ -253,9 +253,15 @@ fn graph_figure(m: &Memory) -> String {
     s
 }
 
-/// Mean and standard deviation of each channel of `p`'s exemplars over normalised time
-/// (`points` samples), in feature units.
-fn primitive_profile(m: &Memory, p: u64, points: usize) -> Option<(Vec<Vec<f64>>, Vec<Vec<f64>>, usize)> {
+/// Per channel, mean and standard deviation over a primitive's exemplars in normalised time.
+struct Profile {
+    mean: Vec<Vec<f64>>,
+    sd: Vec<Vec<f64>>,
+    exemplars: usize,
+}
+
+/// The [`Profile`] of `p` at `points` samples, in feature units.
+fn primitive_profile(m: &Memory, p: u64, points: usize) -> Option<Profile> {
     let tree = &m.tree;
     let dim = m.dim;
     let ids = tree.subtree_exemplar_ids(p);
@@ -288,13 +294,13 @@ fn primitive_profile(m: &Memory, p: u64, points: usize) -> Option<(Vec<Vec<f64>>
         .zip(&mean)
         .map(|(r, mu)| r.iter().zip(mu).map(|(q, m)| (q / n - m * m).max(0.0).sqrt()).collect())
         .collect();
-    Some((mean, sd, ex.len()))
+    Some(Profile { mean, sd, exemplars: ex.len() })
 }
 
 fn trajectories(m: &Memory, per: usize) -> String {
     let mut s = String::from(r#"<div class="grid">"#);
     for p in m.tree.primitives() {
-        let Some((mean, sd, n)) = primitive_profile(m, p, 50) else { continue };
+        let Some(Profile { mean, sd, exemplars: n }) = primitive_profile(m, p, 50) else { continue };
         // The channels whose mean moves most.
         // Joint channels only (root height and velocities have other units), unless there are none.
         let joints: Vec<usize> =
@@ -343,7 +349,7 @@ fn trajectories(m: &Memory, per: usize) -> String {
 pub(crate) fn render(d: &ReportData) -> String {
     let m = &d.memory;
     let mut scores = String::new();
-    if let Some((_, segs)) = &d.truth {
+    if let Some(GroundTruth { segments: segs, .. }) = &d.truth {
         let truth_bounds: Vec<usize> = segs.iter().map(|s| s.0).filter(|&f| f > 0).collect();
         let f1 = count_boundaries(&truth_bounds, &d.detections, d.rate, 0.5, d.frames).scores(0.5);
         let mut truth_labels = vec![usize::MAX; d.frames];
@@ -435,7 +441,10 @@ pub fn run(args: ReportArgs) -> Result<()> {
         let names: Vec<String> =
             c.metadata.get("labels").and_then(|l| serde_json::from_str(l).ok()).unwrap_or_default();
         let gt: Vec<GroundTruthSegment> = contents.decode_json(topics::GROUND_TRUTH).unwrap_or_default();
-        (names, gt.iter().map(|g| (g.start as usize, g.end as usize, g.label as usize)).collect())
+        GroundTruth {
+            names,
+            segments: gt.iter().map(|g| (g.start as usize, g.end as usize, g.label as usize)).collect(),
+        }
     });
     let title = replay.get("recording").cloned().unwrap_or_else(|| args.result.display().to_string());
     let data =

@@ -36,7 +36,7 @@ impl<'de> Visitor<'de> for Packed {
     }
 
     fn visit_bytes<E: de::Error>(self, b: &[u8]) -> Result<Vec<f64>, E> {
-        if b.len() % 8 != 0 {
+        if !b.len().is_multiple_of(8) {
             return Err(E::invalid_length(b.len(), &"a multiple of 8 bytes"));
         }
         if cfg!(target_endian = "little") {

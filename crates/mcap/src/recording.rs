@@ -93,7 +93,7 @@ pub fn write_recording<W: Write + Seek>(
 fn pose_of(frame: &PoseFrame, model: &Model) -> Option<Pose> {
     let [w, x, y, z] = frame.root_orientation;
     let q = Quaternion::new(w, x, y, z);
-    if !(q.norm() > 1e-9) {
+    if !q.norm().is_finite() || q.norm() <= 1e-9 {
         return None;
     }
     let [px, py, pz] = frame.root_position;

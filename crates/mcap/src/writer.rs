@@ -56,7 +56,7 @@ impl Default for WriterOptions {
 
 /// Converts seconds to MCAP nanoseconds; negative or non-finite times are errors.
 pub fn nanos(seconds: f64) -> Result<u64> {
-    if !(seconds.is_finite() && seconds >= 0.0 && seconds < 4.0e9) {
+    if !(0.0..4.0e9).contains(&seconds) {
         return Err(StorageError::Time(seconds));
     }
     Ok((seconds * 1e9).round() as u64)
