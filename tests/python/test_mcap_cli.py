@@ -258,3 +258,26 @@ def test_report_renders_in_headless_chromium(files, mneme_bin, tmp_path):
     img = Image.open(io.BytesIO(shot.read_bytes())).convert("RGB")
     colours = img.getcolors(maxcolors=1 << 20)
     assert colours is not None and len(colours) > 50  # figures drawn in colour, not a blank page
+
+
+def test_record_from_a_feature_table_decodes_the_same_poses(tmp_path, mneme_bin, clips):
+    picked = [c for c in clips if c.stem.removeprefix("humanoid3d_") in ("walk", "jump")]
+    run(mneme_bin, "stream", "--clips", *picked, "--features", "full", "--rate", "30", "--out", tmp_path / "s.csv")
+    run(mneme_bin, "record", "--from", tmp_path / "s.csv", "--out", tmp_path / "csv.mcap")
+    run(mneme_bin, "record", "--from", *picked, "--rate", "30", "--out", tmp_path / "clips.mcap")
+    _, _, a, meta, _, _ = read_all(tmp_path / "csv.mcap")
+    _, _, b, _, _, _ = read_all(tmp_path / "clips.mcap")
+    assert len(a["/mneme/pose"]) == len(b["/mneme/pose"]) == int(meta["mneme.recording"]["frames"])
+    # Ground truth comes from the labels file beside the table.
+    names = [c.stem.removeprefix("humanoid3d_") for c in picked]
+    assert [json.loads(m.data)["name"] for _, _, m in a["/mneme/ground_truth"]] == names
+    worst = 0.0
+    for (_, _, ma), (_, _, mb) in zip(a["/tf"], b["/tf"]):
+        ta, tb = json.loads(ma.data)["transforms"], json.loads(mb.data)["transforms"]
+        for x, y in zip(ta, tb):
+            assert x["child_frame_id"] == y["child_frame_id"]
+            worst = max(worst, *(abs(x["translation"][k] - y["translation"][k]) for k in "xyz"))
+    assert worst < 1e-6, worst  # full features (CSV, 17 significant digits) decode to the same poses
+    res = run(mneme_bin, "record", "--from", tmp_path / "s.labels.json", "--format", "csv",
+              "--out", tmp_path / "bad.mcap", check=False)
+    assert res.returncode == 1 and "error" in res.stderr
