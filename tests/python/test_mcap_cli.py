@@ -281,3 +281,19 @@ def test_record_from_a_feature_table_decodes_the_same_poses(tmp_path, mneme_bin,
     res = run(mneme_bin, "record", "--from", tmp_path / "s.labels.json", "--format", "csv",
               "--out", tmp_path / "bad.mcap", check=False)
     assert res.returncode == 1 and "error" in res.stderr
+
+
+def test_replay_from_a_snapshot_directory_falls_back_past_a_corrupt_newest(files, mneme_bin, tmp_path):
+    store = tmp_path / "memory"
+    store.mkdir()
+    # A replay result holds a complete memory snapshot: a good older file, and a newer one cut in half.
+    data = (files / "a.mcap").read_bytes()
+    (store / "snapshot-0000000001.mcap").write_bytes(data)
+    (store / "snapshot-0000000002.mcap").write_bytes(data[: len(data) // 2])
+    res = run(mneme_bin, "replay", files / "rec.mcap", "--memory", store, "--out", tmp_path / "r3.mcap",
+              "--json", tmp_path / "r3.json")
+    assert "skipped snapshot" in res.stderr and "snapshot-0000000002.mcap" in res.stderr
+    assert json.loads((tmp_path / "r3.json").read_text())["first_epoch_index"] == 2
+    (store / "snapshot-0000000001.mcap").write_bytes(b"")
+    res = run(mneme_bin, "replay", files / "rec.mcap", "--memory", store, "--out", tmp_path / "r4.mcap", check=False)
+    assert res.returncode == 1 and "no valid snapshot" in res.stderr

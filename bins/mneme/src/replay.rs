@@ -19,7 +19,8 @@ use serde_json::json;
 pub struct ReplayArgs {
     /// Pose recording (from `mneme record` or the daemon).
     pub recording: PathBuf,
-    /// Start from the memory in this MCAP file (a snapshot or a replay result) instead of empty.
+    /// Start from the memory in this MCAP file (a snapshot or a replay result), or the newest valid
+    /// snapshot in this snapshot directory, instead of empty.
     #[arg(long)]
     pub memory: Option<PathBuf>,
     /// Learner configuration (TOML) for an empty memory.
@@ -36,8 +37,22 @@ pub struct ReplayArgs {
     pub json: Option<PathBuf>,
 }
 
-/// Loads the memory stored in an MCAP file.
+/// Loads the memory stored in an MCAP file, or the newest valid snapshot of a snapshot directory
+/// (warning about every newer one it had to pass over).
 pub(crate) fn load_memory(path: &Path) -> Result<Memory> {
+    if path.is_dir() {
+        let store = mneme_mcap::SnapshotStore::open(path, 2)?;
+        let loaded = store
+            .load_latest()
+            .with_context(|| format!("loading a snapshot from {}", path.display()))?
+            .with_context(|| format!("{} holds no snapshot", path.display()))?;
+        for r in &loaded.rejected {
+            tracing::warn!("skipped snapshot {}: {}", r.path.display(), r.reason);
+            eprintln!("mneme: warning: skipped snapshot {}: {}", r.path.display(), r.reason);
+        }
+        tracing::info!("memory from {}", loaded.path.display());
+        return Ok(loaded.memory);
+    }
     let bytes = std::fs::read(path).with_context(|| format!("reading {}", path.display()))?;
     decode_snapshot(&bytes).with_context(|| format!("loading the memory in {}", path.display()))
 }
