@@ -26,7 +26,7 @@ chromium:
 	@command -v chromium >/dev/null || (apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq chromium >/dev/null)
 
 py-test: $(VENV)/.installed chromium
-	$(CARGO) build --release --quiet -p mneme-cli
+	$(CARGO) build --release --quiet -p mneme-cli -p mnemed
 	MNEME_BIN=$(CURDIR)/target/release/mneme $(VPY) -m pytest -q tests/python
 
 lint:

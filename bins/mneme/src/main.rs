@@ -6,6 +6,7 @@
 //! bundled data (`demo`). The binary owns argument parsing, logging and exit codes; all the work is
 //! done by the library crates.
 
+mod bus;
 mod demo;
 mod hmm;
 mod inputs;
@@ -57,6 +58,10 @@ enum Command {
     Inspect(inspect::InspectArgs),
     /// Render a replay result as one self-contained HTML page with SVG figures.
     Report(report::ReportArgs),
+    /// Stream a recording's poses into a running mnemed at the recorded rate (or as fast as it takes them).
+    Publish(bus::PublishArgs),
+    /// Ask a running mnemed for its status (and optionally a snapshot).
+    Status(bus::StatusArgs),
 }
 
 fn main() -> std::process::ExitCode {
@@ -75,6 +80,8 @@ fn main() -> std::process::ExitCode {
         Command::Replay(args) => replay::run(args),
         Command::Inspect(args) => inspect::run(args),
         Command::Report(args) => report::run(args),
+        Command::Publish(args) => bus::publish(args),
+        Command::Status(args) => bus::status(args),
     };
     match result {
         Ok(()) => std::process::ExitCode::SUCCESS,

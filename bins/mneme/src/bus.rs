@@ -1,0 +1,147 @@
+//! `mneme publish` and `mneme status`: clients of a running `mnemed`.
+
+use std::path::PathBuf;
+use std::time::{Duration, Instant};
+
+use anyhow::{Result, bail};
+use clap::Args;
+use mneme_bus::iceoryx2::prelude::PortFactory;
+use mneme_bus::{PoseFrame, ServiceNames, control};
+
+/// Arguments of `mneme publish`.
+#[derive(Args, Debug)]
+pub struct PublishArgs {
+    /// Pose recording (MCAP).
+    pub recording: PathBuf,
+    /// Service prefix of the daemon.
+    #[arg(long, default_value = "mneme")]
+    pub prefix: String,
+    /// Speed: a factor of the recorded rate (1.0 = real time), or `max` (as fast as the daemon
+    /// takes them; no frame is lost).
+    #[arg(long, default_value = "1.0")]
+    pub speed: String,
+    /// Start over at the end (a new stream each time, after a pause that closes the open segment).
+    #[arg(long)]
+    pub r#loop: bool,
+    /// Subject id written into the frames.
+    #[arg(long, default_value_t = 0)]
+    pub subject: u32,
+    /// Seconds to wait for a subscriber before giving up.
+    #[arg(long, default_value_t = 10.0)]
+    pub wait: f64,
+}
+
+/// Runs `mneme publish`.
+pub fn publish(args: PublishArgs) -> Result<()> {
+    let speed: Option<f64> = match args.speed.as_str() {
+        "max" => None,
+        s => match s.parse::<f64>() {
+            Ok(v) if v > 0.0 && v.is_finite() => Some(v),
+            _ => bail!("--speed takes a positive factor or `max`, got {s}"),
+        },
+    };
+    let model = mneme_kinematics::bundled_humanoid()?;
+    let rec = crate::replay::load_recording(&args.recording, &model)?;
+    let node = mneme_bus::node(true)?;
+    let names = ServiceNames::new(&args.prefix);
+    let service = mneme_bus::pose_service(&node, &names)?;
+    let publisher = mneme_bus::pose_publisher(&service)?;
+    let waited = Instant::now();
+    while service.dynamic_config().number_of_subscribers() == 0 {
+        if waited.elapsed().as_secs_f64() > args.wait {
+            bail!(
+                "no subscriber on {} after {} s (is mnemed running with --prefix {}?)",
+                names.poses,
+                args.wait,
+                args.prefix
+            );
+        }
+        std::thread::sleep(Duration::from_millis(20));
+    }
+    let t0 = rec.times[0];
+    let period = rec.times[rec.times.len() - 1] - t0 + 1.0;
+    let mut sequence = 0u64;
+    let mut pass = 0u64;
+    let started = Instant::now();
+    loop {
+        for (t, pose) in rec.times.iter().zip(&rec.poses) {
+            let at = pass as f64 * period + (t - t0);
+            if let Some(speed) = speed {
+                let due = Duration::from_secs_f64(at / speed);
+                let now = started.elapsed();
+                if due > now {
+                    std::thread::sleep(due - now);
+                }
+            }
+            let frame = PoseFrame::from_pose(sequence, mneme_mcap::nanos(at)?, args.subject, pose)?;
+            publisher.send_copy(frame).map_err(mneme_bus::BusError::ipc)?;
+            sequence += 1;
+        }
+        pass += 1;
+        if !args.r#loop || node.wait(Duration::ZERO).is_err() {
+            break;
+        }
+    }
+    let secs = started.elapsed().as_secs_f64();
+    println!(
+        "published {sequence} poses to {} in {secs:.2} s ({:.0} frames/s)",
+        names.poses,
+        sequence as f64 / secs.max(1e-9)
+    );
+    Ok(())
+}
+
+/// Arguments of `mneme status`.
+#[derive(Args, Debug)]
+pub struct StatusArgs {
+    /// Service prefix of the daemon.
+    #[arg(long, default_value = "mneme")]
+    pub prefix: String,
+    /// Ask for a snapshot now as well.
+    #[arg(long)]
+    pub snapshot: bool,
+    /// Print JSON.
+    #[arg(long)]
+    pub json: bool,
+}
+
+/// Runs `mneme status`.
+pub fn status(args: StatusArgs) -> Result<()> {
+    let kind = if args.snapshot { control::SNAPSHOT } else { control::STATUS };
+    let s = mneme_bus::request_status(&args.prefix, kind, Duration::from_secs(5))?;
+    let r = s.rejected;
+    if args.json {
+        let doc = serde_json::json!({
+            "received": s.received, "queued": s.queued, "learned": s.learned, "dropped": s.dropped,
+            "rejected": {"version": r[mneme_bus::reject::VERSION], "size": r[mneme_bus::reject::SIZE],
+                         "non_finite": r[mneme_bus::reject::NON_FINITE], "time_backwards": r[mneme_bus::reject::TIME_BACKWARDS],
+                         "duplicate": r[mneme_bus::reject::DUPLICATE]},
+            "gaps": s.gaps, "long_gaps": s.long_gaps, "queue_len": s.queue_len, "segments": s.segments,
+            "primitives": s.primitives, "edges": s.edges, "snapshots": s.snapshots,
+            "last_snapshot": s.last_snapshot, "uptime_s": s.uptime_s,
+        });
+        println!("{}", serde_json::to_string_pretty(&doc)?);
+    } else {
+        println!(
+            "up {:.1} s: {} received, {} learned, {} dropped, rejected {} (version {}, size {}, non-finite {}, time {}, duplicate {}), {} missing, queue {}; {} segments, {} primitives, {} transitions; {} snapshots (last {})",
+            s.uptime_s,
+            s.received,
+            s.learned,
+            s.dropped,
+            r.iter().sum::<u64>(),
+            r[0],
+            r[1],
+            r[2],
+            r[3],
+            r[4],
+            s.gaps,
+            s.queue_len,
+            s.segments,
+            s.primitives,
+            s.edges,
+            s.snapshots,
+            s.last_snapshot
+        );
+    }
+    Ok(())
+}

@@ -1,0 +1,506 @@
+//! `mnemed`: the mneme daemon. It learns motion primitives on-line, for days, from the poses a mocap
+//! rig publishes on iceoryx2 (see `mneme-bus` for the services and payloads).
+//!
+//! Threads: the ingest thread (main) receives frames, checks them (version, size, finite values,
+//! time order, duplicate and missing sequence numbers), counts every rejection by reason, and hands
+//! good frames to the learner thread through a bounded queue; it never waits for learning unless the
+//! queue policy is `block`. The learner thread runs the same pose pipeline as `mneme replay`,
+//! publishes learner events and writes snapshots (periodically, on request and at shutdown). A gap
+//! in time longer than `gap` seconds closes the open segment. SIGINT/SIGTERM: stop ingest, learn
+//! what is queued, close the open segment, write a snapshot, exit 0. On start the newest valid
+//! snapshot in the memory directory is restored (or an empty memory made at `rate`).
+//!
+//! Settings: embedded defaults, then a TOML file (`--config`, same keys, plus a `[learner]` table of
+//! `LearnerConfig`), then flags.
+
+use std::collections::VecDeque;
+use std::path::PathBuf;
+use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
+use std::sync::{Arc, Condvar, Mutex};
+use std::time::{Duration, Instant};
+
+use anyhow::{Context, Result, bail};
+use clap::{Parser, ValueEnum};
+use mneme_bus::{BUS_VERSION, PoseFrame, ServiceNames, StatusReply, control, reject};
+use mneme_kinematics::{Model, Pose};
+use mneme_learner::{Learner, LearnerConfig, LearnerEvent, PosePipeline};
+use mneme_mcap::SnapshotStore;
+use serde::Deserialize;
+
+/// What happens when the learner falls behind and the queue is full.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Deserialize, ValueEnum)]
+#[serde(rename_all = "kebab-case")]
+enum Policy {
+    /// Drop the oldest queued frame (ingest never waits).
+    DropOldest,
+    /// Drop the incoming frame (ingest never waits).
+    DropNewest,
+    /// Wait for room (back-pressure up to the publishers).
+    Block,
+}
+
+/// Daemon settings (TOML keys = these field names).
+#[derive(Debug, Clone, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+struct Settings {
+    /// Service prefix.
+    prefix: String,
+    /// Snapshot directory.
+    memory_dir: PathBuf,
+    /// Frame rate of the poses (Hz), for an empty memory.
+    rate: f64,
+    /// Seconds between periodic snapshots (0: only on request and at shutdown).
+    snapshot_every: f64,
+    /// Snapshots kept.
+    keep_snapshots: usize,
+    /// Queue capacity (frames).
+    queue: usize,
+    /// Queue policy.
+    policy: Policy,
+    /// A pause longer than this (s) closes the open segment.
+    gap: f64,
+    /// Seconds between status log lines (0: none).
+    status_every: f64,
+    /// Learner parameters for an empty memory (`rate` is taken from above).
+    learner: LearnerConfig,
+}
+
+impl Default for Settings {
+    fn default() -> Self {
+        Self {
+            prefix: "mneme".into(),
+            memory_dir: PathBuf::from("mneme-memory"),
+            rate: 60.0,
+            snapshot_every: 60.0,
+            keep_snapshots: 5,
+            queue: 8192,
+            policy: Policy::DropOldest,
+            gap: 0.5,
+            status_every: 10.0,
+            learner: LearnerConfig::default(),
+        }
+    }
+}
+
+/// Learns motion primitives on-line from poses on iceoryx2.
+#[derive(Parser, Debug)]
+#[command(name = "mnemed", version, about)]
+struct Args {
+    /// TOML settings (keys: prefix, memory_dir, rate, snapshot_every, keep_snapshots, queue, policy,
+    /// gap, status_every, and a [learner] table).
+    #[arg(long)]
+    config: Option<PathBuf>,
+    /// Service prefix.
+    #[arg(long)]
+    prefix: Option<String>,
+    /// Snapshot directory.
+    #[arg(long)]
+    memory_dir: Option<PathBuf>,
+    /// Pose rate (Hz) for an empty memory.
+    #[arg(long)]
+    rate: Option<f64>,
+    /// Seconds between snapshots.
+    #[arg(long)]
+    snapshot_every: Option<f64>,
+    /// Queue capacity.
+    #[arg(long)]
+    queue: Option<usize>,
+    /// Queue policy.
+    #[arg(long, value_enum)]
+    policy: Option<Policy>,
+    /// Gap (s) that closes the open segment.
+    #[arg(long)]
+    gap: Option<f64>,
+    /// Log filter.
+    #[arg(long, default_value = "info", env = "MNEME_LOG")]
+    log: String,
+}
+
+#[derive(Default)]
+struct Counters {
+    received: AtomicU64,
+    queued: AtomicU64,
+    learned: AtomicU64,
+    dropped: AtomicU64,
+    rejected: [AtomicU64; reject::COUNT],
+    gaps: AtomicU64,
+    long_gaps: AtomicU64,
+    segments: AtomicU64,
+    primitives: AtomicU64,
+    edges: AtomicU64,
+    snapshots: AtomicU64,
+    last_snapshot: AtomicU64,
+}
+
+// Frames are kept inline (not boxed) so that the preallocated queue never allocates per frame.
+#[allow(clippy::large_enum_variant)]
+enum Item {
+    Frame(PoseFrame),
+    /// A long gap: close the open segment.
+    Break,
+}
+
+/// Bounded queue between ingest and learning; allocates only at construction.
+struct FrameQueue {
+    items: Mutex<VecDeque<Item>>,
+    ready: Condvar,
+    room: Condvar,
+    capacity: usize,
+    closed: AtomicBool,
+}
+
+impl FrameQueue {
+    fn new(capacity: usize) -> Self {
+        Self {
+            items: Mutex::new(VecDeque::with_capacity(capacity.max(1))),
+            ready: Condvar::new(),
+            room: Condvar::new(),
+            capacity: capacity.max(1),
+            closed: AtomicBool::new(false),
+        }
+    }
+
+    /// Queues `item`; returns how many frames the policy dropped (0 or 1).
+    fn push(&self, item: Item, policy: Policy) -> u64 {
+        let mut q = self.items.lock().unwrap_or_else(|p| p.into_inner());
+        let mut dropped = 0;
+        if q.len() >= self.capacity {
+            match policy {
+                Policy::DropOldest => {
+                    q.pop_front();
+                    dropped = 1;
+                }
+                Policy::DropNewest => return 1,
+                Policy::Block => {
+                    while q.len() >= self.capacity && !self.closed.load(Ordering::Relaxed) {
+                        q = self
+                            .room
+                            .wait_timeout(q, Duration::from_millis(10))
+                            .map(|r| r.0)
+                            .unwrap_or_else(|p| p.into_inner().0);
+                    }
+                }
+            }
+        }
+        q.push_back(item);
+        self.ready.notify_one();
+        dropped
+    }
+
+    fn pop(&self, timeout: Duration) -> Option<Item> {
+        let mut q = self.items.lock().unwrap_or_else(|p| p.into_inner());
+        if q.is_empty() {
+            q = self.ready.wait_timeout(q, timeout).map(|r| r.0).unwrap_or_else(|p| p.into_inner().0);
+        }
+        let item = q.pop_front();
+        if item.is_some() {
+            self.room.notify_one();
+        }
+        item
+    }
+
+    fn len(&self) -> usize {
+        self.items.lock().map(|q| q.len()).unwrap_or(0)
+    }
+}
+
+fn settings(args: &Args) -> Result<Settings> {
+    let mut s = match &args.config {
+        Some(path) => {
+            let text = std::fs::read_to_string(path).with_context(|| format!("reading {}", path.display()))?;
+            toml::from_str(&text).map_err(|e| anyhow::anyhow!("{}: {e}", path.display()))?
+        }
+        None => Settings::default(),
+    };
+    if let Some(v) = &args.prefix {
+        s.prefix = v.clone();
+    }
+    if let Some(v) = &args.memory_dir {
+        s.memory_dir = v.clone();
+    }
+    if let Some(v) = args.rate {
+        s.rate = v;
+    }
+    if let Some(v) = args.snapshot_every {
+        s.snapshot_every = v;
+    }
+    if let Some(v) = args.queue {
+        s.queue = v;
+    }
+    if let Some(v) = args.policy {
+        s.policy = v;
+    }
+    if let Some(v) = args.gap {
+        s.gap = v;
+    }
+    let positive = |v: f64| v.is_finite() && v > 0.0;
+    if !positive(s.rate) || !positive(s.gap) || s.queue == 0 {
+        bail!("settings: rate and gap must be positive and the queue non-empty");
+    }
+    Ok(s)
+}
+
+fn status(c: &Counters, queue: &FrameQueue, started: Instant) -> StatusReply {
+    let g = |a: &AtomicU64| a.load(Ordering::Relaxed);
+    let mut rejected = [0u64; 8];
+    for (r, a) in rejected.iter_mut().zip(&c.rejected) {
+        *r = g(a);
+    }
+    StatusReply {
+        version: BUS_VERSION,
+        reserved: 0,
+        ok: 1,
+        received: g(&c.received),
+        queued: g(&c.queued),
+        learned: g(&c.learned),
+        dropped: g(&c.dropped),
+        rejected,
+        gaps: g(&c.gaps),
+        long_gaps: g(&c.long_gaps),
+        queue_len: queue.len() as u64,
+        segments: g(&c.segments),
+        primitives: g(&c.primitives),
+        edges: g(&c.edges),
+        snapshots: g(&c.snapshots),
+        last_snapshot: g(&c.last_snapshot),
+        uptime_s: started.elapsed().as_secs_f64(),
+    }
+}
+
+/// The learner thread: queue -> pose pipeline -> events and snapshots.
+fn learn(
+    mut pipeline: PosePipeline,
+    queue: Arc<FrameQueue>,
+    counters: Arc<Counters>,
+    snapshot_now: Arc<AtomicBool>,
+    store: SnapshotStore,
+    names: ServiceNames,
+    every: f64,
+) -> Result<()> {
+    let node = mneme_bus::node(false)?;
+    let events_service = mneme_bus::event_service(&node, &names)?;
+    let publisher = events_service.publisher_builder().create().map_err(mneme_bus::BusError::ipc)?;
+    let model: Model = pipeline.model().clone();
+    let mut pose = Pose::rest(&model);
+    let mut events: Vec<LearnerEvent> = Vec::with_capacity(64);
+    let mut since_flush = 0u64;
+    let mut last_save = Instant::now();
+    let mut last_time_ns = 0u64;
+    let save = |pipeline: &PosePipeline, counters: &Counters| -> Result<()> {
+        let (seq, path) = store.save(pipeline.learner().memory())?;
+        counters.snapshots.fetch_add(1, Ordering::Relaxed);
+        counters.last_snapshot.store(seq, Ordering::Relaxed);
+        tracing::info!("snapshot {seq} written to {}", path.display());
+        Ok(())
+    };
+    loop {
+        let item = queue.pop(Duration::from_millis(20));
+        let epoch = pipeline.learner().memory().epochs;
+        match item {
+            Some(Item::Frame(f)) => {
+                let frame_index = since_flush;
+                let pushed = f.to_pose(&model, &mut pose).map_err(|e| anyhow::anyhow!("{e}")).and_then(|()| {
+                    pipeline.push(f.timestamp_ns as f64 * 1e-9, &pose, &mut events).map_err(|e| anyhow::anyhow!("{e}"))
+                });
+                match pushed {
+                    Ok(()) => {
+                        since_flush += 1;
+                        last_time_ns = f.timestamp_ns;
+                        counters.learned.fetch_add(1, Ordering::Relaxed);
+                    }
+                    Err(e) => {
+                        counters.rejected[reject::NON_FINITE].fetch_add(1, Ordering::Relaxed);
+                        tracing::warn!("frame {} rejected by the learner: {e}", f.sequence);
+                    }
+                }
+                publish(&publisher, &mut events, epoch, frame_index, f.timestamp_ns, &counters, &pipeline);
+            }
+            Some(Item::Break) if since_flush > 0 => {
+                pipeline.flush(&mut events)?;
+                publish(&publisher, &mut events, epoch, since_flush, last_time_ns, &counters, &pipeline);
+                since_flush = 0;
+            }
+            Some(Item::Break) => {}
+            None if queue.closed.load(Ordering::Relaxed) && queue.len() == 0 => break,
+            None => {}
+        }
+        let due = every > 0.0 && last_save.elapsed().as_secs_f64() >= every;
+        if due || snapshot_now.swap(false, Ordering::Relaxed) {
+            save(&pipeline, &counters)?;
+            last_save = Instant::now();
+        }
+    }
+    if since_flush > 0 {
+        let epoch = pipeline.learner().memory().epochs;
+        pipeline.flush(&mut events)?;
+        publish(&publisher, &mut events, epoch, since_flush, last_time_ns, &counters, &pipeline);
+    }
+    save(&pipeline, &counters)?;
+    Ok(())
+}
+
+fn publish(
+    publisher: &mneme_bus::EventPublisher,
+    events: &mut Vec<LearnerEvent>,
+    epoch: u32,
+    frame: u64,
+    timestamp_ns: u64,
+    counters: &Counters,
+    pipeline: &PosePipeline,
+) {
+    if events.is_empty() {
+        return;
+    }
+    for e in events.drain(..) {
+        if matches!(e, LearnerEvent::SegmentClosed { .. }) {
+            counters.segments.fetch_add(1, Ordering::Relaxed);
+        }
+        if let Err(err) = publisher.send_copy(mneme_bus::EventFrame::of(&e, epoch, frame, timestamp_ns)) {
+            tracing::warn!("event not published: {err:?}");
+        }
+    }
+    let memory = pipeline.learner().memory();
+    counters.primitives.store(memory.tree.primitives().len() as u64, Ordering::Relaxed);
+    counters.edges.store(memory.graph.edges().len() as u64, Ordering::Relaxed);
+}
+
+fn run(args: Args) -> Result<()> {
+    let s = settings(&args)?;
+    let started = Instant::now();
+    let model = mneme_kinematics::bundled_humanoid()?;
+    let spec = PosePipeline::spec(&model);
+    let store = SnapshotStore::open(&s.memory_dir, s.keep_snapshots)?;
+    let learner = match store.load_latest() {
+        Ok(Some(loaded)) => {
+            for r in &loaded.rejected {
+                tracing::warn!("skipped snapshot {}: {}", r.path.display(), r.reason);
+            }
+            tracing::info!(
+                "restored {} ({} primitives, {} frames learned)",
+                loaded.path.display(),
+                loaded.memory.tree.primitives().len(),
+                loaded.memory.counters.frames
+            );
+            Learner::from_memory(loaded.memory)?
+        }
+        Ok(None) => {
+            tracing::info!("no snapshot in {}: empty memory at {} Hz", s.memory_dir.display(), s.rate);
+            Learner::new(spec.dim(), spec.names.clone(), LearnerConfig { rate: s.rate, ..s.learner.clone() })?
+        }
+        Err(e) => bail!(
+            "{e}; refusing to start over a memory directory whose snapshots all fail (move them away to start empty)"
+        ),
+    };
+    let pipeline = PosePipeline::new(model.clone(), learner)?;
+    let names = ServiceNames::new(&s.prefix);
+    let node = mneme_bus::node(true)?;
+    let poses = mneme_bus::pose_service(&node, &names)?;
+    let subscriber = mneme_bus::pose_subscriber(&poses)?;
+    let control = mneme_bus::control_service(&node, &names)?;
+    let server = control.server_builder().create().map_err(mneme_bus::BusError::ipc)?;
+    let queue = Arc::new(FrameQueue::new(s.queue));
+    let counters = Arc::new(Counters::default());
+    let snapshot_now = Arc::new(AtomicBool::new(false));
+    let learner_thread = {
+        let (q, c, f, n, every) =
+            (queue.clone(), counters.clone(), snapshot_now.clone(), names.clone(), s.snapshot_every);
+        std::thread::Builder::new().name("learner".into()).spawn(move || learn(pipeline, q, c, f, store, n, every))?
+    };
+    tracing::info!("listening on {} (control {}, events {})", names.poses, names.control, names.events);
+    let gap_ns = (s.gap * 1e9) as u64;
+    let (mut last_seq, mut last_time): (Option<u64>, Option<u64>) = (None, None);
+    let mut last_status = Instant::now();
+    let n_values = 7 + model.num_values;
+    while node.wait(Duration::from_micros(200)).is_ok() {
+        while let Some(sample) = subscriber.receive().map_err(mneme_bus::BusError::ipc)? {
+            let f: &PoseFrame = &sample;
+            counters.received.fetch_add(1, Ordering::Relaxed);
+            let reason = if f.version != BUS_VERSION {
+                Some(reject::VERSION)
+            } else if f.len as usize != n_values {
+                Some(reject::SIZE)
+            } else if f.values[..n_values].iter().any(|v| !v.is_finite()) || f.values[3..7].iter().all(|v| *v == 0.0) {
+                Some(reject::NON_FINITE)
+            } else if last_seq.is_some_and(|s| f.sequence <= s) {
+                Some(reject::DUPLICATE)
+            } else if last_time.is_some_and(|t| f.timestamp_ns <= t) {
+                Some(reject::TIME_BACKWARDS)
+            } else {
+                None
+            };
+            if let Some(r) = reason {
+                counters.rejected[r].fetch_add(1, Ordering::Relaxed);
+                continue;
+            }
+            if let Some(s) = last_seq
+                && f.sequence > s + 1
+            {
+                counters.gaps.fetch_add(f.sequence - s - 1, Ordering::Relaxed);
+            }
+            if let Some(t) = last_time
+                && f.timestamp_ns - t > gap_ns
+            {
+                counters.long_gaps.fetch_add(1, Ordering::Relaxed);
+                queue.push(Item::Break, Policy::Block);
+            }
+            last_seq = Some(f.sequence);
+            last_time = Some(f.timestamp_ns);
+            let dropped = queue.push(Item::Frame(*f), s.policy);
+            counters.dropped.fetch_add(dropped, Ordering::Relaxed);
+            let refused = dropped > 0 && s.policy == Policy::DropNewest;
+            counters.queued.fetch_add(u64::from(!refused), Ordering::Relaxed);
+        }
+        while let Some(request) = server.receive().map_err(mneme_bus::BusError::ipc)? {
+            let kind = request.kind;
+            if request.version == BUS_VERSION && kind == control::SNAPSHOT {
+                snapshot_now.store(true, Ordering::Relaxed);
+            }
+            let mut reply = status(&counters, &queue, started);
+            reply.ok =
+                u32::from(request.version == BUS_VERSION && (kind == control::STATUS || kind == control::SNAPSHOT));
+            if let Err(e) = request.send_copy(reply) {
+                tracing::warn!("status reply not sent: {e:?}");
+            }
+        }
+        if s.status_every > 0.0 && last_status.elapsed().as_secs_f64() >= s.status_every {
+            let st = status(&counters, &queue, started);
+            tracing::info!(
+                "status: {} received, {} learned, {} dropped, {} rejected, {} segments, {} primitives, queue {}",
+                st.received,
+                st.learned,
+                st.dropped,
+                st.rejected.iter().sum::<u64>(),
+                st.segments,
+                st.primitives,
+                st.queue_len
+            );
+            last_status = Instant::now();
+        }
+        if learner_thread.is_finished() {
+            break;
+        }
+    }
+    tracing::info!("stopping: learning what is queued, then a final snapshot");
+    queue.closed.store(true, Ordering::Relaxed);
+    match learner_thread.join() {
+        Ok(r) => r?,
+        Err(_) => bail!("the learner thread panicked"),
+    }
+    let st = status(&counters, &queue, started);
+    tracing::info!("stopped: {} received, {} learned, {} snapshots", st.received, st.learned, st.snapshots);
+    Ok(())
+}
+
+fn main() -> std::process::ExitCode {
+    let args = Args::parse();
+    let filter = tracing_subscriber::EnvFilter::try_new(&args.log)
+        .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("info"));
+    tracing_subscriber::fmt().with_env_filter(filter).with_writer(std::io::stderr).init();
+    match run(args) {
+        Ok(()) => std::process::ExitCode::SUCCESS,
+        Err(e) => {
+            eprintln!("mnemed: error: {e:#}");
+            std::process::ExitCode::FAILURE
+        }
+    }
+}

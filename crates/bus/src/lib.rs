@@ -1,0 +1,438 @@
+//! The daemon's shared-memory interface on iceoryx2: fixed-size, `#[repr(C)]`, zero-copy payloads
+//! with a version field, and the services they travel on.
+//!
+//! Services, all under one prefix (default `mneme`):
+//!
+//! | service | pattern | payload | direction |
+//! |---|---|---|---|
+//! | `<prefix>/poses` | publish-subscribe | [`PoseFrame`] (type name `mneme::PoseFrame`) | mocap -> daemon |
+//! | `<prefix>/markers` | publish-subscribe | [`MarkerFrame`] (`mneme::MarkerFrame`) | mocap -> daemon |
+//! | `<prefix>/events` | publish-subscribe | [`EventFrame`] (`mneme::EventFrame`) | daemon -> any number of subscribers |
+//! | `<prefix>/control` | request-response | [`ControlRequest`] -> [`StatusReply`] | client <-> daemon |
+//!
+//! Every payload starts with `version` ([`BUS_VERSION`]); a frame of another version is rejected and
+//! counted. Pose values are laid out as root position (3), root orientation (w, x, y, z), then the
+//! model's joint values ([`PoseFrame::from_pose`]); at most [`MAX_POSE_VALUES`]. The services are
+//! opened with the QoS of [`pose_service`] and friends on both sides, so that publishers and the
+//! daemon always agree.
+
+use iceoryx2::node::Node;
+use iceoryx2::port::publisher::Publisher;
+use iceoryx2::port::subscriber::Subscriber;
+use iceoryx2::prelude::*;
+use iceoryx2::service::port_factory::publish_subscribe::PortFactory as PubSubFactory;
+use iceoryx2::service::port_factory::request_response::PortFactory as ReqResFactory;
+use mneme_kinematics::nalgebra::{Isometry3, Quaternion, Translation3, UnitQuaternion};
+use mneme_kinematics::{Model, Pose};
+use thiserror::Error;
+
+pub use iceoryx2;
+
+/// The daemon's publisher of learner events.
+pub type EventPublisher = Publisher<ipc::Service, EventFrame, ()>;
+
+/// Version of every payload layout.
+pub const BUS_VERSION: u16 = 1;
+/// Most values in a pose frame (root 7 + joint values).
+pub const MAX_POSE_VALUES: usize = 128;
+/// Most markers in a marker frame.
+pub const MAX_MARKERS: usize = 128;
+/// Buffer of each subscriber (frames it can hold before the publisher must wait or drop).
+pub const SUBSCRIBER_BUFFER: usize = 4096;
+
+/// Errors of the bus layer.
+#[derive(Debug, Error)]
+pub enum BusError {
+    /// iceoryx2 failed.
+    #[error("iceoryx2: {0}")]
+    Ipc(String),
+    /// A frame does not fit the model or the layout.
+    #[error("frame: {0}")]
+    Frame(String),
+}
+
+impl BusError {
+    /// Wraps any iceoryx2 error.
+    pub fn ipc(e: impl std::fmt::Debug) -> Self {
+        Self::Ipc(format!("{e:?}"))
+    }
+}
+
+/// Result alias of this crate.
+pub type Result<T> = std::result::Result<T, BusError>;
+
+/// One pose of the tracked person (see the crate docs for the value layout).
+#[derive(Debug, Clone, Copy, ZeroCopySend)]
+#[repr(C)]
+#[type_name("mneme::PoseFrame")]
+pub struct PoseFrame {
+    /// [`BUS_VERSION`].
+    pub version: u16,
+    /// Reserved (0).
+    pub reserved: u16,
+    /// Subject (person) id.
+    pub subject: u32,
+    /// Sequence number, +1 per frame of a stream.
+    pub sequence: u64,
+    /// Capture time (ns, any epoch, increasing).
+    pub timestamp_ns: u64,
+    /// Values used.
+    pub len: u32,
+    /// Padding (0).
+    pub padding: u32,
+    /// Root position, root orientation (w, x, y, z), joint values.
+    pub values: [f64; MAX_POSE_VALUES],
+}
+
+impl Default for PoseFrame {
+    fn default() -> Self {
+        Self {
+            version: BUS_VERSION,
+            reserved: 0,
+            subject: 0,
+            sequence: 0,
+            timestamp_ns: 0,
+            len: 0,
+            padding: 0,
+            values: [0.0; MAX_POSE_VALUES],
+        }
+    }
+}
+
+impl PoseFrame {
+    /// A frame of `pose`.
+    pub fn from_pose(sequence: u64, timestamp_ns: u64, subject: u32, pose: &Pose) -> Result<Self> {
+        let n = 7 + pose.values.len();
+        if n > MAX_POSE_VALUES {
+            return Err(BusError::Frame(format!("{n} values, at most {MAX_POSE_VALUES}")));
+        }
+        let mut f = Self { sequence, timestamp_ns, subject, len: n as u32, ..Self::default() };
+        let t = pose.root.translation.vector;
+        let q = pose.root.rotation;
+        f.values[..7].copy_from_slice(&[t.x, t.y, t.z, q.w, q.i, q.j, q.k]);
+        f.values[7..n].copy_from_slice(&pose.values);
+        Ok(f)
+    }
+
+    /// The pose in this frame, into `pose` (no allocation once `pose` has the model's size).
+    pub fn to_pose(&self, model: &Model, pose: &mut Pose) -> Result<()> {
+        let n = self.len as usize;
+        if n != 7 + model.num_values {
+            return Err(BusError::Frame(format!("{n} values, the model takes {}", 7 + model.num_values)));
+        }
+        let v = &self.values[..n];
+        let q = Quaternion::new(v[3], v[4], v[5], v[6]);
+        let rotation = if (q.norm() - 1.0).abs() < 1e-9 {
+            UnitQuaternion::new_unchecked(q)
+        } else {
+            UnitQuaternion::from_quaternion(q)
+        };
+        pose.root = Isometry3::from_parts(Translation3::new(v[0], v[1], v[2]), rotation);
+        pose.values.clear();
+        pose.values.extend_from_slice(&v[7..]);
+        Ok(())
+    }
+}
+
+/// 3-D markers with validity flags.
+#[derive(Debug, Clone, Copy, ZeroCopySend)]
+#[repr(C)]
+#[type_name("mneme::MarkerFrame")]
+pub struct MarkerFrame {
+    /// [`BUS_VERSION`].
+    pub version: u16,
+    /// Reserved (0).
+    pub reserved: u16,
+    /// Subject id.
+    pub subject: u32,
+    /// Sequence number.
+    pub sequence: u64,
+    /// Capture time (ns).
+    pub timestamp_ns: u64,
+    /// Markers used.
+    pub count: u32,
+    /// Padding (0).
+    pub padding: u32,
+    /// Positions (model units and axes).
+    pub positions: [[f64; 3]; MAX_MARKERS],
+    /// 1 where the marker was seen.
+    pub valid: [u8; MAX_MARKERS],
+}
+
+impl Default for MarkerFrame {
+    fn default() -> Self {
+        Self {
+            version: BUS_VERSION,
+            reserved: 0,
+            subject: 0,
+            sequence: 0,
+            timestamp_ns: 0,
+            count: 0,
+            padding: 0,
+            positions: [[0.0; 3]; MAX_MARKERS],
+            valid: [0; MAX_MARKERS],
+        }
+    }
+}
+
+/// Kinds of [`EventFrame`].
+pub mod event_kind {
+    /// A segment closed: `primitive` (or -1), `a` = start frame, `frame` = end frame.
+    pub const SEGMENT_CLOSED: u16 = 1;
+    /// Recognised as `primitive`.
+    pub const PRIMITIVE_RECOGNIZED: u16 = 2;
+    /// New primitive `primitive` under `a`.
+    pub const PRIMITIVE_CREATED: u16 = 3;
+    /// Node `primitive` gained child `a`.
+    pub const NODE_SPLIT: u16 = 4;
+    /// Nodes merged into `primitive` (`a` of them).
+    pub const NODE_MERGED: u16 = 5;
+    /// Transition `primitive` -> `a`.
+    pub const TRANSITION: u16 = 6;
+    /// Early recognition: best `primitive` with share `value` after `a` frames.
+    pub const EARLY_RECOGNITION: u16 = 7;
+}
+
+/// One learner event.
+#[derive(Debug, Clone, Copy, Default, ZeroCopySend)]
+#[repr(C)]
+#[type_name("mneme::EventFrame")]
+pub struct EventFrame {
+    /// [`BUS_VERSION`].
+    pub version: u16,
+    /// [`event_kind`].
+    pub kind: u16,
+    /// Epoch of the learner.
+    pub epoch: u32,
+    /// Frame index (within the epoch) the event belongs to.
+    pub frame: u64,
+    /// Capture time of that frame (ns).
+    pub timestamp_ns: u64,
+    /// Main primitive or node (-1: none).
+    pub primitive: i64,
+    /// Second id or count (see [`event_kind`]).
+    pub a: i64,
+    /// A value (share, distance).
+    pub value: f64,
+}
+
+impl EventFrame {
+    /// The frame of a learner event.
+    pub fn of(event: &mneme_learner::LearnerEvent, epoch: u32, frame: u64, timestamp_ns: u64) -> Self {
+        use mneme_learner::LearnerEvent as E;
+        let id = |x: Option<u64>| x.map_or(-1, |v| v as i64);
+        let (kind, primitive, a, value) = match event {
+            E::SegmentClosed { segment, .. } => {
+                (event_kind::SEGMENT_CLOSED, id(segment.primitive), segment.start as i64, 0.0)
+            }
+            E::PrimitiveRecognized { primitive, distances } => {
+                (event_kind::PRIMITIVE_RECOGNIZED, *primitive as i64, 0, distances.last().copied().unwrap_or(0.0))
+            }
+            E::PrimitiveCreated { primitive, parent } => {
+                (event_kind::PRIMITIVE_CREATED, *primitive as i64, *parent as i64, 0.0)
+            }
+            E::NodeSplit { node, child } => (event_kind::NODE_SPLIT, *node as i64, *child as i64, 0.0),
+            E::NodeMerged { from, into } => (event_kind::NODE_MERGED, *into as i64, from.len() as i64, 0.0),
+            E::TransitionObserved { from, to } => (event_kind::TRANSITION, *from as i64, *to as i64, 0.0),
+            E::EarlyRecognition { frames, ranking } => (
+                event_kind::EARLY_RECOGNITION,
+                ranking.first().map_or(-1, |r| r.0 as i64),
+                *frames as i64,
+                ranking.first().map_or(0.0, |r| r.1),
+            ),
+        };
+        Self { version: BUS_VERSION, kind, epoch, frame, timestamp_ns, primitive, a, value }
+    }
+}
+
+/// Control requests.
+pub mod control {
+    /// Reply with the status.
+    pub const STATUS: u32 = 1;
+    /// Write a snapshot now, then reply with the status.
+    pub const SNAPSHOT: u32 = 2;
+}
+
+/// A request to the daemon.
+#[derive(Debug, Clone, Copy, Default, ZeroCopySend)]
+#[repr(C)]
+#[type_name("mneme::ControlRequest")]
+pub struct ControlRequest {
+    /// [`BUS_VERSION`].
+    pub version: u16,
+    /// Reserved.
+    pub reserved: u16,
+    /// [`control`].
+    pub kind: u32,
+}
+
+/// Reasons a frame is rejected (index into [`StatusReply::rejected`]).
+pub mod reject {
+    /// Unknown payload version.
+    pub const VERSION: usize = 0;
+    /// Wrong number of values for the model.
+    pub const SIZE: usize = 1;
+    /// NaN or infinite value, or a zero quaternion.
+    pub const NON_FINITE: usize = 2;
+    /// Time not after the previous frame's.
+    pub const TIME_BACKWARDS: usize = 3;
+    /// Sequence number already seen.
+    pub const DUPLICATE: usize = 4;
+    /// Number of reasons.
+    pub const COUNT: usize = 5;
+}
+
+/// The daemon's status.
+#[derive(Debug, Clone, Copy, Default, ZeroCopySend)]
+#[repr(C)]
+#[type_name("mneme::StatusReply")]
+pub struct StatusReply {
+    /// [`BUS_VERSION`].
+    pub version: u16,
+    /// Reserved.
+    pub reserved: u16,
+    /// 1 when the request was understood.
+    pub ok: u32,
+    /// Frames received on the poses service.
+    pub received: u64,
+    /// Frames handed to the learner.
+    pub queued: u64,
+    /// Frames the learner has processed.
+    pub learned: u64,
+    /// Frames dropped by the queue policy.
+    pub dropped: u64,
+    /// Rejected frames per [`reject`] reason.
+    pub rejected: [u64; 8],
+    /// Sequence gaps seen (frames missing upstream).
+    pub gaps: u64,
+    /// Gaps long enough to close the open segment.
+    pub long_gaps: u64,
+    /// Frames waiting in the queue.
+    pub queue_len: u64,
+    /// Segments closed.
+    pub segments: u64,
+    /// Primitives in the tree.
+    pub primitives: u64,
+    /// Transitions in the graph.
+    pub edges: u64,
+    /// Snapshots written since start.
+    pub snapshots: u64,
+    /// Sequence number of the last snapshot file (0: none).
+    pub last_snapshot: u64,
+    /// Seconds since start.
+    pub uptime_s: f64,
+}
+
+/// Service names under a prefix.
+#[derive(Debug, Clone)]
+pub struct ServiceNames {
+    /// `<prefix>/poses`.
+    pub poses: String,
+    /// `<prefix>/markers`.
+    pub markers: String,
+    /// `<prefix>/events`.
+    pub events: String,
+    /// `<prefix>/control`.
+    pub control: String,
+}
+
+impl ServiceNames {
+    /// The names under `prefix`.
+    pub fn new(prefix: &str) -> Self {
+        Self {
+            poses: format!("{prefix}/poses"),
+            markers: format!("{prefix}/markers"),
+            events: format!("{prefix}/events"),
+            control: format!("{prefix}/control"),
+        }
+    }
+}
+
+fn name(s: &str) -> Result<ServiceName> {
+    ServiceName::new(s).map_err(BusError::ipc)
+}
+
+/// A node that handles termination signals itself (its `wait` reports them) when `signals`.
+pub fn node(signals: bool) -> Result<Node<ipc::Service>> {
+    // iceoryx2 logs to stdout; keep it to errors unless IOX2_LOG_LEVEL says otherwise.
+    set_log_level_from_env_or(LogLevel::Error);
+    let mode = if signals { SignalHandlingMode::HandleTerminationRequests } else { SignalHandlingMode::Disabled };
+    NodeBuilder::new().signal_handling_mode(mode).create::<ipc::Service>().map_err(BusError::ipc)
+}
+
+/// The poses service (no overflow: a full subscriber makes publishers wait or drop, by their own
+/// back-pressure strategy).
+pub fn pose_service(
+    node: &Node<ipc::Service>,
+    names: &ServiceNames,
+) -> Result<PubSubFactory<ipc::Service, PoseFrame, ()>> {
+    node.service_builder(&name(&names.poses)?)
+        .publish_subscribe::<PoseFrame>()
+        .enable_safe_overflow(false)
+        .subscriber_max_buffer_size(SUBSCRIBER_BUFFER)
+        .max_publishers(8)
+        .max_subscribers(8)
+        .open_or_create()
+        .map_err(BusError::ipc)
+}
+
+/// The events service (overflowing: slow subscribers lose the oldest events, never the daemon).
+pub fn event_service(
+    node: &Node<ipc::Service>,
+    names: &ServiceNames,
+) -> Result<PubSubFactory<ipc::Service, EventFrame, ()>> {
+    node.service_builder(&name(&names.events)?)
+        .publish_subscribe::<EventFrame>()
+        .enable_safe_overflow(true)
+        .subscriber_max_buffer_size(SUBSCRIBER_BUFFER)
+        .max_subscribers(16)
+        .open_or_create()
+        .map_err(BusError::ipc)
+}
+
+/// The control service.
+pub fn control_service(
+    node: &Node<ipc::Service>,
+    names: &ServiceNames,
+) -> Result<ReqResFactory<ipc::Service, ControlRequest, (), StatusReply, ()>> {
+    node.service_builder(&name(&names.control)?)
+        .request_response::<ControlRequest, StatusReply>()
+        .open_or_create()
+        .map_err(BusError::ipc)
+}
+
+/// A publisher of poses that waits for the daemon when its buffer is full (lossless replay).
+pub fn pose_publisher(
+    factory: &PubSubFactory<ipc::Service, PoseFrame, ()>,
+) -> Result<Publisher<ipc::Service, PoseFrame, ()>> {
+    factory
+        .publisher_builder()
+        .backpressure_strategy(BackpressureStrategy::RetryUntilDelivered)
+        .create()
+        .map_err(BusError::ipc)
+}
+
+/// A subscriber of poses.
+pub fn pose_subscriber(
+    factory: &PubSubFactory<ipc::Service, PoseFrame, ()>,
+) -> Result<Subscriber<ipc::Service, PoseFrame, ()>> {
+    factory.subscriber_builder().buffer_size(SUBSCRIBER_BUFFER).create().map_err(BusError::ipc)
+}
+
+/// Sends one control request and waits up to `timeout` for the reply.
+pub fn request_status(prefix: &str, kind: u32, timeout: std::time::Duration) -> Result<StatusReply> {
+    let node = node(false)?;
+    let names = ServiceNames::new(prefix);
+    let service = control_service(&node, &names)?;
+    let client = service.client_builder().create().map_err(BusError::ipc)?;
+    let started = std::time::Instant::now();
+    let pending =
+        client.send_copy(ControlRequest { version: BUS_VERSION, reserved: 0, kind }).map_err(BusError::ipc)?;
+    while started.elapsed() < timeout {
+        if let Some(reply) = pending.receive().map_err(BusError::ipc)? {
+            return Ok(*reply);
+        }
+        std::thread::sleep(std::time::Duration::from_millis(1));
+    }
+    Err(BusError::Ipc(format!("no reply on {} within {timeout:?} (is mnemed running?)", names.control)))
+}

@@ -1,0 +1,117 @@
+"""mnemed beside a (simulated) mocap rig: `mneme publish` streams a recording over iceoryx2 shared
+memory; the daemon's memory equals what `mneme replay` learns from the same recording; kill -9 at
+any moment loses at most what came after the last snapshot and never the stored memory."""
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import time
+
+import cbor2
+import pytest
+from mcap.reader import make_reader
+
+
+def run(*args, check=True):
+    return subprocess.run([str(a) for a in args], capture_output=True, text=True, check=check)
+
+
+def memory_of(path):
+    with open(path, "rb") as f:
+        last = None
+        for _, _, m in make_reader(f).iter_messages(topics=["/mneme/memory"]):
+            last = m.data
+    return cbor2.loads(last)
+
+
+@pytest.fixture(scope="module")
+def recording(tmp_path_factory, mneme_bin, clips):
+    d = tmp_path_factory.mktemp("daemon")
+    picked = [c for c in clips if c.stem.removeprefix("humanoid3d_") in ("walk", "punch", "jump", "kick")]
+    run(mneme_bin, "record", "--from", *picked, "--passes", "2", "--shuffle", "--seed", "7", "--rate", "30",
+        "--out", d / "rec.mcap")
+    return d / "rec.mcap"
+
+
+class Daemon:
+    def __init__(self, mneme_bin, prefix, memory, *extra):
+        self.prefix = prefix
+        self.bin = mneme_bin
+        self.proc = subprocess.Popen(
+            [str(mneme_bin.parent / "mnemed"), "--prefix", prefix, "--memory-dir", str(memory), "--rate", "30",
+             "--policy", "block", "--log", "info", *map(str, extra)],
+            stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+        self.status()  # up
+
+    def status(self, timeout=15.0):
+        start = time.time()
+        while True:
+            res = run(self.bin, "status", "--prefix", self.prefix, "--json", check=False)
+            if res.returncode == 0:
+                return json.loads(res.stdout)
+            assert self.proc.poll() is None, self.proc.stderr.read()
+            assert time.time() - start < timeout, res.stderr
+            time.sleep(0.05)
+
+    def wait_learned(self, n, timeout=30.0):
+        start = time.time()
+        while (s := self.status())["learned"] < n:
+            assert time.time() - start < timeout, s
+            time.sleep(0.05)
+        return s
+
+    def stop(self, sig=signal.SIGTERM):
+        self.proc.send_signal(sig)
+        self.proc.wait(timeout=30)
+        return self.proc.returncode, self.proc.stderr.read()
+
+
+def frames_of(path):
+    with open(path, "rb") as f:
+        return sum(1 for _ in make_reader(f).iter_messages(topics=["/mneme/pose"]))
+
+
+def test_daemon_learns_what_replay_learns(tmp_path, mneme_bin, recording):
+    prefix = f"mneme-py-{os.getpid()}-a"
+    d = Daemon(mneme_bin, prefix, tmp_path / "mem", "--snapshot-every", "0")
+    pub = run(mneme_bin, "publish", recording, "--prefix", prefix, "--speed", "max")
+    n = frames_of(recording)
+    assert f"published {n} poses" in pub.stdout
+    s = d.wait_learned(n)
+    assert s["dropped"] == 0 and sum(s["rejected"].values()) == 0 and s["received"] == n
+    code, log = d.stop()
+    assert code == 0, log
+    snaps = sorted((tmp_path / "mem").glob("snapshot-*.mcap"))
+    assert len(snaps) == 1 and "snapshot 1 written" in log
+    run(mneme_bin, "replay", recording, "--out", tmp_path / "replay.mcap")
+    assert memory_of(snaps[0]) == memory_of(tmp_path / "replay.mcap")  # determinism across the two modes
+
+
+def test_kill_9_loses_at_most_the_frames_since_the_last_snapshot(tmp_path, mneme_bin, recording):
+    prefix = f"mneme-py-{os.getpid()}-b"
+    mem = tmp_path / "mem"
+    d = Daemon(mneme_bin, prefix, mem, "--snapshot-every", "0.3")
+    n = frames_of(recording)
+    publisher = subprocess.Popen([str(mneme_bin), "publish", str(recording), "--prefix", prefix, "--speed", "8"],
+                                 stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    time.sleep(1.5)
+    d.stop(signal.SIGKILL)
+    publisher.kill()  # the publisher dies mid-stream too
+    publisher.wait()
+    snaps = sorted(mem.glob("snapshot-*.mcap"))
+    assert snaps, "periodic snapshots were written before the kill"
+    last = memory_of(snaps[-1])
+    assert 0 < last["counters"]["frames"] < n
+    # A restart restores exactly the newest snapshot, and a new publisher's frames are learned on top.
+    d = Daemon(mneme_bin, prefix, mem, "--snapshot-every", "0")
+    s = d.status()
+    assert s["learned"] == 0
+    run(mneme_bin, "publish", recording, "--prefix", prefix, "--speed", "max")
+    d.wait_learned(n)
+    code, log = d.stop()
+    assert code == 0 and "restored" in log, log
+    final = memory_of(sorted(mem.glob("snapshot-*.mcap"))[-1])
+    assert final["counters"]["frames"] == last["counters"]["frames"] + n
+    assert final["epochs"] == last["epochs"] + 1
