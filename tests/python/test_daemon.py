@@ -115,3 +115,22 @@ def test_kill_9_loses_at_most_the_frames_since_the_last_snapshot(tmp_path, mneme
     final = memory_of(sorted(mem.glob("snapshot-*.mcap"))[-1])
     assert final["counters"]["frames"] == last["counters"]["frames"] + n
     assert final["epochs"] == last["epochs"] + 1
+
+
+def test_marker_frames_are_solved_by_ik_and_learned(tmp_path, mneme_bin, recording):
+    prefix = f"mneme-py-{os.getpid()}-c"
+    d = Daemon(mneme_bin, prefix, tmp_path / "mem", "--snapshot-every", "0")
+    pub = run(mneme_bin, "publish", recording, "--prefix", prefix, "--speed", "max", "--markers")
+    n = frames_of(recording)
+    assert f"published {n} marker frames" in pub.stdout
+    s = d.wait_learned(n)
+    assert sum(s["rejected"].values()) == 0 and s["dropped"] == 0
+    code, log = d.stop()
+    assert code == 0, log
+    memory = memory_of(sorted((tmp_path / "mem").glob("snapshot-*.mcap"))[-1])
+    # IK-solved poses segment like the exact ones, if not identically (on this short recording they
+    # form fewer primitives: velocity features amplify the IK's small errors).
+    run(mneme_bin, "replay", recording, "--out", tmp_path / "exact.mcap")
+    exact = memory_of(tmp_path / "exact.mcap")
+    assert memory["counters"]["frames"] == n
+    assert memory["counters"]["segments"] * 2 >= exact["counters"]["segments"], (memory["counters"], exact["counters"])

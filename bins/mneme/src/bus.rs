@@ -26,6 +26,10 @@ pub struct PublishArgs {
     /// Subject id written into the frames.
     #[arg(long, default_value_t = 0)]
     pub subject: u32,
+    /// Publish the poses' virtual markers (by forward kinematics) on `<prefix>/markers` instead of
+    /// the poses: the daemon solves them back with on-line IK.
+    #[arg(long)]
+    pub markers: bool,
     /// Seconds to wait for a subscriber before giving up.
     #[arg(long, default_value_t = 10.0)]
     pub wait: f64,
@@ -46,8 +50,25 @@ pub fn publish(args: PublishArgs) -> Result<()> {
     let names = ServiceNames::new(&args.prefix);
     let service = mneme_bus::pose_service(&node, &names)?;
     let publisher = mneme_bus::pose_publisher(&service)?;
+    let marker_service = mneme_bus::marker_service(&node, &names)?;
+    let marker_publisher = marker_service
+        .publisher_builder()
+        .backpressure_strategy(mneme_bus::iceoryx2::prelude::BackpressureStrategy::RetryUntilDelivered)
+        .create()
+        .map_err(mneme_bus::BusError::ipc)?;
+    let set = mneme_kinematics::MarkerSet::from_collision_geometry(&model)?;
+    let mut links = vec![mneme_kinematics::nalgebra::Isometry3::identity(); model.links.len()];
+    let mut points = vec![mneme_kinematics::nalgebra::Point3::origin(); set.len()];
+    let valid = vec![true; set.len()];
     let waited = Instant::now();
-    while service.dynamic_config().number_of_subscribers() == 0 {
+    let subscribers = || {
+        if args.markers {
+            marker_service.dynamic_config().number_of_subscribers()
+        } else {
+            service.dynamic_config().number_of_subscribers()
+        }
+    };
+    while subscribers() == 0 {
         if waited.elapsed().as_secs_f64() > args.wait {
             bail!(
                 "no subscriber on {} after {} s (is mnemed running with --prefix {}?)",
@@ -73,8 +94,17 @@ pub fn publish(args: PublishArgs) -> Result<()> {
                     std::thread::sleep(due - now);
                 }
             }
-            let frame = PoseFrame::from_pose(sequence, mneme_mcap::nanos(at)?, args.subject, pose)?;
-            publisher.send_copy(frame).map_err(mneme_bus::BusError::ipc)?;
+            let ns = mneme_mcap::nanos(at)?;
+            if args.markers {
+                model.forward_kinematics(pose, &mut links)?;
+                set.positions(&links, &mut points)?;
+                let xyz: Vec<[f64; 3]> = points.iter().map(|p| [p.x, p.y, p.z]).collect();
+                let frame = mneme_bus::MarkerFrame::new(sequence, ns, args.subject, &xyz, &valid)?;
+                marker_publisher.send_copy(frame).map_err(mneme_bus::BusError::ipc)?;
+            } else {
+                let frame = PoseFrame::from_pose(sequence, ns, args.subject, pose)?;
+                publisher.send_copy(frame).map_err(mneme_bus::BusError::ipc)?;
+            }
             sequence += 1;
         }
         pass += 1;
@@ -83,9 +113,9 @@ pub fn publish(args: PublishArgs) -> Result<()> {
         }
     }
     let secs = started.elapsed().as_secs_f64();
+    let (what, topic) = if args.markers { ("marker frames", &names.markers) } else { ("poses", &names.poses) };
     println!(
-        "published {sequence} poses to {} in {secs:.2} s ({:.0} frames/s)",
-        names.poses,
+        "published {sequence} {what} to {topic} in {secs:.2} s ({:.0} frames/s)",
         sequence as f64 / secs.max(1e-9)
     );
     Ok(())

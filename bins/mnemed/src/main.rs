@@ -1,6 +1,10 @@
 //! `mnemed`: the mneme daemon. It learns motion primitives on-line, for days, from the poses a mocap
 //! rig publishes on iceoryx2 (see `mneme-bus` for the services and payloads).
 //!
+//! Poses arrive on `<prefix>/poses`; marker frames on `<prefix>/markers` are solved to poses of the
+//! bundled humanoid by on-line IK (its default marker set) in the learner thread; both kinds share
+//! one sequence and time line.
+//!
 //! Threads: the ingest thread (main) receives frames, checks them (version, size, finite values,
 //! time order, duplicate and missing sequence numbers), counts every rejection by reason, and hands
 //! good frames to the learner thread through a bounded queue; it never waits for learning unless the
@@ -21,8 +25,9 @@ use std::time::{Duration, Instant};
 
 use anyhow::{Context, Result, bail};
 use clap::{Parser, ValueEnum};
-use mneme_bus::{BUS_VERSION, PoseFrame, ServiceNames, StatusReply, control, reject};
-use mneme_kinematics::{Model, Pose};
+use mneme_bus::{BUS_VERSION, MarkerFrame, PoseFrame, ServiceNames, StatusReply, control, reject};
+use mneme_kinematics::nalgebra::Point3;
+use mneme_kinematics::{IkConfig, IkSolver, MarkerSet, Model, Pose};
 use mneme_learner::{Learner, LearnerConfig, LearnerEvent, PosePipeline};
 use mneme_mcap::SnapshotStore;
 use serde::Deserialize;
@@ -136,6 +141,8 @@ struct Counters {
 #[allow(clippy::large_enum_variant)]
 enum Item {
     Frame(PoseFrame),
+    /// Markers, solved to a pose by on-line IK in the learner thread.
+    Markers(MarkerFrame),
     /// A long gap: close the open segment.
     Break,
 }
@@ -282,6 +289,10 @@ fn learn(
     let publisher = events_service.publisher_builder().create().map_err(mneme_bus::BusError::ipc)?;
     let model: Model = pipeline.model().clone();
     let mut pose = Pose::rest(&model);
+    let markers = MarkerSet::from_collision_geometry(&model)?;
+    let mut solver = IkSolver::new(&model, markers.clone(), IkConfig::default());
+    let mut targets = vec![Point3::origin(); markers.len()];
+    let mut valid = vec![false; markers.len()];
     let mut events: Vec<LearnerEvent> = Vec::with_capacity(64);
     let mut since_flush = 0u64;
     let mut last_save = Instant::now();
@@ -315,10 +326,42 @@ fn learn(
                 }
                 publish(&publisher, &mut events, epoch, frame_index, f.timestamp_ns, &counters, &pipeline);
             }
+            Some(Item::Markers(m)) => {
+                let frame_index = since_flush;
+                let solved = if m.count as usize != markers.len() {
+                    Err(anyhow::anyhow!("{} markers, the marker set has {}", m.count, markers.len()))
+                } else {
+                    for i in 0..markers.len() {
+                        targets[i] = Point3::from(m.positions[i]);
+                        valid[i] = m.valid[i] != 0;
+                    }
+                    solver
+                        .solve(&model, &targets, Some(&valid), &mut pose)
+                        .map_err(|e| anyhow::anyhow!("{e}"))
+                        .and_then(|_| {
+                            pipeline
+                                .push(m.timestamp_ns as f64 * 1e-9, &pose, &mut events)
+                                .map_err(|e| anyhow::anyhow!("{e}"))
+                        })
+                };
+                match solved {
+                    Ok(()) => {
+                        since_flush += 1;
+                        last_time_ns = m.timestamp_ns;
+                        counters.learned.fetch_add(1, Ordering::Relaxed);
+                    }
+                    Err(e) => {
+                        counters.rejected[reject::SIZE].fetch_add(1, Ordering::Relaxed);
+                        tracing::warn!("marker frame {} rejected: {e}", m.sequence);
+                    }
+                }
+                publish(&publisher, &mut events, epoch, frame_index, m.timestamp_ns, &counters, &pipeline);
+            }
             Some(Item::Break) if since_flush > 0 => {
                 pipeline.flush(&mut events)?;
                 publish(&publisher, &mut events, epoch, since_flush, last_time_ns, &counters, &pipeline);
                 since_flush = 0;
+                solver.reset();
             }
             Some(Item::Break) => {}
             None if queue.closed.load(Ordering::Relaxed) && queue.len() == 0 => break,
@@ -396,6 +439,12 @@ fn run(args: Args) -> Result<()> {
     let node = mneme_bus::node(true)?;
     let poses = mneme_bus::pose_service(&node, &names)?;
     let subscriber = mneme_bus::pose_subscriber(&poses)?;
+    let marker_service = mneme_bus::marker_service(&node, &names)?;
+    let marker_subscriber = marker_service
+        .subscriber_builder()
+        .buffer_size(mneme_bus::SUBSCRIBER_BUFFER)
+        .create()
+        .map_err(mneme_bus::BusError::ipc)?;
     let control = mneme_bus::control_service(&node, &names)?;
     let server = control.server_builder().create().map_err(mneme_bus::BusError::ipc)?;
     let queue = Arc::new(FrameQueue::new(s.queue));
@@ -446,6 +495,45 @@ fn run(args: Args) -> Result<()> {
             last_seq = Some(f.sequence);
             last_time = Some(f.timestamp_ns);
             let dropped = queue.push(Item::Frame(*f), s.policy);
+            counters.dropped.fetch_add(dropped, Ordering::Relaxed);
+            let refused = dropped > 0 && s.policy == Policy::DropNewest;
+            counters.queued.fetch_add(u64::from(!refused), Ordering::Relaxed);
+        }
+        while let Some(sample) = marker_subscriber.receive().map_err(mneme_bus::BusError::ipc)? {
+            let m: &MarkerFrame = &sample;
+            counters.received.fetch_add(1, Ordering::Relaxed);
+            let count = m.count as usize;
+            let reason = if m.version != BUS_VERSION {
+                Some(reject::VERSION)
+            } else if count > mneme_bus::MAX_MARKERS {
+                Some(reject::SIZE)
+            } else if (0..count).any(|i| m.valid[i] != 0 && m.positions[i].iter().any(|v| !v.is_finite())) {
+                Some(reject::NON_FINITE)
+            } else if last_seq.is_some_and(|s| m.sequence <= s) {
+                Some(reject::DUPLICATE)
+            } else if last_time.is_some_and(|t| m.timestamp_ns <= t) {
+                Some(reject::TIME_BACKWARDS)
+            } else {
+                None
+            };
+            if let Some(r) = reason {
+                counters.rejected[r].fetch_add(1, Ordering::Relaxed);
+                continue;
+            }
+            if let Some(s) = last_seq
+                && m.sequence > s + 1
+            {
+                counters.gaps.fetch_add(m.sequence - s - 1, Ordering::Relaxed);
+            }
+            if let Some(t) = last_time
+                && m.timestamp_ns - t > gap_ns
+            {
+                counters.long_gaps.fetch_add(1, Ordering::Relaxed);
+                queue.push(Item::Break, Policy::Block);
+            }
+            last_seq = Some(m.sequence);
+            last_time = Some(m.timestamp_ns);
+            let dropped = queue.push(Item::Markers(*m), s.policy);
             counters.dropped.fetch_add(dropped, Ordering::Relaxed);
             let refused = dropped > 0 && s.policy == Policy::DropNewest;
             counters.queued.fetch_add(u64::from(!refused), Ordering::Relaxed);

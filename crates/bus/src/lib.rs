@@ -159,6 +159,25 @@ pub struct MarkerFrame {
     pub valid: [u8; MAX_MARKERS],
 }
 
+impl MarkerFrame {
+    /// A frame of marker positions (`valid` per marker).
+    pub fn new(sequence: u64, timestamp_ns: u64, subject: u32, positions: &[[f64; 3]], valid: &[bool]) -> Result<Self> {
+        if positions.len() > MAX_MARKERS || valid.len() != positions.len() {
+            return Err(BusError::Frame(format!(
+                "{} markers with {} flags, at most {MAX_MARKERS}",
+                positions.len(),
+                valid.len()
+            )));
+        }
+        let mut f = Self { sequence, timestamp_ns, subject, count: positions.len() as u32, ..Self::default() };
+        f.positions[..positions.len()].copy_from_slice(positions);
+        for (o, v) in f.valid.iter_mut().zip(valid) {
+            *o = u8::from(*v);
+        }
+        Ok(f)
+    }
+}
+
 impl Default for MarkerFrame {
     fn default() -> Self {
         Self {
@@ -368,6 +387,21 @@ pub fn pose_service(
 ) -> Result<PubSubFactory<ipc::Service, PoseFrame, ()>> {
     node.service_builder(&name(&names.poses)?)
         .publish_subscribe::<PoseFrame>()
+        .enable_safe_overflow(false)
+        .subscriber_max_buffer_size(SUBSCRIBER_BUFFER)
+        .max_publishers(8)
+        .max_subscribers(8)
+        .open_or_create()
+        .map_err(BusError::ipc)
+}
+
+/// The markers service (same QoS as the poses service).
+pub fn marker_service(
+    node: &Node<ipc::Service>,
+    names: &ServiceNames,
+) -> Result<PubSubFactory<ipc::Service, MarkerFrame, ()>> {
+    node.service_builder(&name(&names.markers)?)
+        .publish_subscribe::<MarkerFrame>()
         .enable_safe_overflow(false)
         .subscriber_max_buffer_size(SUBSCRIBER_BUFFER)
         .max_publishers(8)
