@@ -76,9 +76,15 @@ def frames_of(path):
 def test_daemon_learns_what_replay_learns(tmp_path, mneme_bin, recording):
     prefix = f"mneme-py-{os.getpid()}-a"
     d = Daemon(mneme_bin, prefix, tmp_path / "mem", "--snapshot-every", "0")
+    watcher = subprocess.Popen([str(mneme_bin), "watch", "--prefix", prefix, "--seconds", "20", "--count", "5"],
+                               stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    time.sleep(0.5)  # the watcher subscribes first
     pub = run(mneme_bin, "publish", recording, "--prefix", prefix, "--speed", "max")
     n = frames_of(recording)
     assert f"published {n} poses" in pub.stdout
+    out, err = watcher.communicate(timeout=30)
+    lines = out.splitlines()
+    assert len(lines) == 5 and any("segment frames 0-" in l for l in lines), (out, err)
     s = d.wait_learned(n)
     assert s["dropped"] == 0 and sum(s["rejected"].values()) == 0 and s["received"] == n
     code, log = d.stop()

@@ -175,3 +175,72 @@ pub fn status(args: StatusArgs) -> Result<()> {
     }
     Ok(())
 }
+
+/// Arguments of `mneme watch`.
+#[derive(Args, Debug)]
+pub struct WatchArgs {
+    /// Service prefix of the daemon.
+    #[arg(long, default_value = "mneme")]
+    pub prefix: String,
+    /// Stop after this many events (0: until interrupted).
+    #[arg(long, default_value_t = 0)]
+    pub count: u64,
+    /// Stop after this many seconds (0: until interrupted).
+    #[arg(long, default_value_t = 0.0)]
+    pub seconds: f64,
+}
+
+fn describe(e: &mneme_bus::EventFrame) -> String {
+    use mneme_bus::event_kind as k;
+    let p = |v: i64| if v < 0 { "-".to_string() } else { v.to_string() };
+    match e.kind {
+        k::SEGMENT_CLOSED => format!("segment frames {}-{} -> primitive {}", e.a, e.frame, p(e.primitive)),
+        k::PRIMITIVE_RECOGNIZED => format!("recognised primitive {} (distance {:.3})", e.primitive, e.value),
+        k::PRIMITIVE_CREATED => format!("new primitive {} under {}", e.primitive, e.a),
+        k::NODE_SPLIT => format!("node {} split: child {}", e.primitive, e.a),
+        k::NODE_MERGED => format!("{} nodes merged into {}", e.a, e.primitive),
+        k::TRANSITION => format!("transition {} -> {}", e.primitive, e.a),
+        k::EARLY_RECOGNITION => {
+            format!("after {} frames: primitive {} ({:.0} %)", e.a, p(e.primitive), 100.0 * e.value)
+        }
+        other => format!("unknown event kind {other}"),
+    }
+}
+
+/// Runs `mneme watch`: prints the daemon's events as they happen.
+pub fn watch(args: WatchArgs) -> Result<()> {
+    let node = mneme_bus::node(true)?;
+    let names = ServiceNames::new(&args.prefix);
+    let service = mneme_bus::event_service(&node, &names)?;
+    let subscriber = service
+        .subscriber_builder()
+        .buffer_size(mneme_bus::SUBSCRIBER_BUFFER)
+        .create()
+        .map_err(mneme_bus::BusError::ipc)?;
+    let started = Instant::now();
+    let mut seen = 0u64;
+    use std::io::Write;
+    let mut out = std::io::stdout().lock();
+    while node.wait(Duration::from_millis(1)).is_ok() {
+        while let Some(sample) = subscriber.receive().map_err(mneme_bus::BusError::ipc)? {
+            let e: &mneme_bus::EventFrame = &sample;
+            writeln!(
+                out,
+                "{:>10.3} s  epoch {} frame {:>6}  {}",
+                e.timestamp_ns as f64 * 1e-9,
+                e.epoch,
+                e.frame,
+                describe(e)
+            )?;
+            out.flush()?;
+            seen += 1;
+            if args.count > 0 && seen >= args.count {
+                return Ok(());
+            }
+        }
+        if args.seconds > 0.0 && started.elapsed().as_secs_f64() >= args.seconds {
+            break;
+        }
+    }
+    Ok(())
+}

@@ -62,6 +62,8 @@ enum Command {
     Publish(bus::PublishArgs),
     /// Ask a running mnemed for its status (and optionally a snapshot).
     Status(bus::StatusArgs),
+    /// Print a running mnemed's learner events as they happen.
+    Watch(bus::WatchArgs),
 }
 
 fn main() -> std::process::ExitCode {
@@ -82,6 +84,7 @@ fn main() -> std::process::ExitCode {
         Command::Report(args) => report::run(args),
         Command::Publish(args) => bus::publish(args),
         Command::Status(args) => bus::status(args),
+        Command::Watch(args) => bus::watch(args),
     };
     match result {
         Ok(()) => std::process::ExitCode::SUCCESS,
