@@ -194,7 +194,7 @@ fn describe(e: &mneme_bus::EventFrame) -> String {
     use mneme_bus::event_kind as k;
     let p = |v: i64| if v < 0 { "-".to_string() } else { v.to_string() };
     match e.kind {
-        k::SEGMENT_CLOSED => format!("segment frames {}-{} -> primitive {}", e.a, e.frame, p(e.primitive)),
+        k::SEGMENT_CLOSED => format!("segment frames {}-{} -> primitive {}", e.a, e.b, p(e.primitive)),
         k::PRIMITIVE_RECOGNIZED => format!("recognised primitive {} (distance {:.3})", e.primitive, e.value),
         k::PRIMITIVE_CREATED => format!("new primitive {} under {}", e.primitive, e.a),
         k::NODE_SPLIT => format!("node {} split: child {}", e.primitive, e.a),

@@ -196,7 +196,7 @@ impl Default for MarkerFrame {
 
 /// Kinds of [`EventFrame`].
 pub mod event_kind {
-    /// A segment closed: `primitive` (or -1), `a` = start frame, `frame` = end frame.
+    /// A segment closed: `primitive` (or -1), frames `a` to `b` (exclusive), decided at `frame`.
     pub const SEGMENT_CLOSED: u16 = 1;
     /// Recognised as `primitive`.
     pub const PRIMITIVE_RECOGNIZED: u16 = 2;
@@ -231,6 +231,8 @@ pub struct EventFrame {
     pub primitive: i64,
     /// Second id or count (see [`event_kind`]).
     pub a: i64,
+    /// Third id (see [`event_kind`]; -1 when unused).
+    pub b: i64,
     /// A value (share, distance).
     pub value: f64,
 }
@@ -240,8 +242,10 @@ impl EventFrame {
     pub fn of(event: &mneme_learner::LearnerEvent, epoch: u32, frame: u64, timestamp_ns: u64) -> Self {
         use mneme_learner::LearnerEvent as E;
         let id = |x: Option<u64>| x.map_or(-1, |v| v as i64);
+        let mut b = -1;
         let (kind, primitive, a, value) = match event {
             E::SegmentClosed { segment, .. } => {
+                b = segment.end as i64;
                 (event_kind::SEGMENT_CLOSED, id(segment.primitive), segment.start as i64, 0.0)
             }
             E::PrimitiveRecognized { primitive, distances } => {
@@ -260,7 +264,7 @@ impl EventFrame {
                 ranking.first().map_or(0.0, |r| r.1),
             ),
         };
-        Self { version: BUS_VERSION, kind, epoch, frame, timestamp_ns, primitive, a, value }
+        Self { version: BUS_VERSION, kind, epoch, frame, timestamp_ns, primitive, a, b, value }
     }
 }
 
