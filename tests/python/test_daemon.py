@@ -100,7 +100,7 @@ def test_kill_9_loses_at_most_the_frames_since_the_last_snapshot(tmp_path, mneme
     mem = tmp_path / "mem"
     d = Daemon(mneme_bin, prefix, mem, "--snapshot-every", "0.3")
     n = frames_of(recording)
-    publisher = subprocess.Popen([str(mneme_bin), "publish", str(recording), "--prefix", prefix, "--speed", "8"],
+    publisher = subprocess.Popen([str(mneme_bin), "publish", str(recording), "--prefix", prefix, "--speed", "2"],
                                  stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     time.sleep(1.5)
     d.stop(signal.SIGKILL)
