@@ -307,65 +307,54 @@ fn learn(
     loop {
         let item = queue.pop(Duration::from_millis(20));
         let epoch = pipeline.learner().memory().epochs;
-        match item {
+        // The pose of a frame: as sent, or solved from the markers by on-line IK; with the
+        // rejection reason a failure counts under.
+        let framed = match item {
             Some(Item::Frame(f)) => {
-                let frame_index = since_flush;
-                let pushed = f.to_pose(&model, &mut pose).map_err(|e| anyhow::anyhow!("{e}")).and_then(|()| {
-                    pipeline.push(f.timestamp_ns as f64 * 1e-9, &pose, &mut events).map_err(|e| anyhow::anyhow!("{e}"))
-                });
-                match pushed {
-                    Ok(()) => {
-                        since_flush += 1;
-                        last_time_ns = f.timestamp_ns;
-                        counters.learned.fetch_add(1, Ordering::Relaxed);
-                    }
-                    Err(e) => {
-                        counters.rejected[reject::NON_FINITE].fetch_add(1, Ordering::Relaxed);
-                        tracing::warn!("frame {} rejected by the learner: {e}", f.sequence);
-                    }
-                }
-                publish(&publisher, &mut events, epoch, frame_index, f.timestamp_ns, &counters, &pipeline);
+                let posed = f.to_pose(&model, &mut pose).map_err(|e| e.to_string());
+                Some((f.sequence, f.timestamp_ns, posed, reject::SIZE))
+            }
+            Some(Item::Markers(m)) if m.count as usize != markers.len() => {
+                let wrong = Err(format!("{} markers, the marker set has {}", m.count, markers.len()));
+                Some((m.sequence, m.timestamp_ns, wrong, reject::SIZE))
             }
             Some(Item::Markers(m)) => {
-                let frame_index = since_flush;
-                let solved = if m.count as usize != markers.len() {
-                    Err(anyhow::anyhow!("{} markers, the marker set has {}", m.count, markers.len()))
-                } else {
-                    for i in 0..markers.len() {
-                        targets[i] = Point3::from(m.positions[i]);
-                        valid[i] = m.valid[i] != 0;
-                    }
-                    solver
-                        .solve(&model, &targets, Some(&valid), &mut pose)
-                        .map_err(|e| anyhow::anyhow!("{e}"))
-                        .and_then(|_| {
-                            pipeline
-                                .push(m.timestamp_ns as f64 * 1e-9, &pose, &mut events)
-                                .map_err(|e| anyhow::anyhow!("{e}"))
-                        })
-                };
-                match solved {
-                    Ok(()) => {
-                        since_flush += 1;
-                        last_time_ns = m.timestamp_ns;
-                        counters.learned.fetch_add(1, Ordering::Relaxed);
-                    }
-                    Err(e) => {
-                        counters.rejected[reject::SIZE].fetch_add(1, Ordering::Relaxed);
-                        tracing::warn!("marker frame {} rejected: {e}", m.sequence);
-                    }
+                for i in 0..markers.len() {
+                    targets[i] = Point3::from(m.positions[i]);
+                    valid[i] = m.valid[i] != 0;
                 }
-                publish(&publisher, &mut events, epoch, frame_index, m.timestamp_ns, &counters, &pipeline);
+                let solved =
+                    solver.solve(&model, &targets, Some(&valid), &mut pose).map(|_| ()).map_err(|e| e.to_string());
+                Some((m.sequence, m.timestamp_ns, solved, reject::NON_FINITE))
             }
-            Some(Item::Break) if since_flush > 0 => {
-                pipeline.flush(&mut events)?;
-                publish(&publisher, &mut events, epoch, since_flush, last_time_ns, &counters, &pipeline);
-                since_flush = 0;
-                solver.reset();
+            Some(Item::Break) => {
+                if since_flush > 0 {
+                    pipeline.flush(&mut events)?;
+                    publish(&publisher, &mut events, epoch, since_flush, last_time_ns, &counters, &pipeline);
+                    since_flush = 0;
+                    solver.reset();
+                }
+                None
             }
-            Some(Item::Break) => {}
             None if queue.closed.load(Ordering::Relaxed) && queue.len() == 0 => break,
-            None => {}
+            None => None,
+        };
+        if let Some((sequence, time_ns, posed, reason)) = framed {
+            let frame_index = since_flush;
+            let pushed = posed
+                .and_then(|()| pipeline.push(time_ns as f64 * 1e-9, &pose, &mut events).map_err(|e| e.to_string()));
+            match pushed {
+                Ok(()) => {
+                    since_flush += 1;
+                    last_time_ns = time_ns;
+                    counters.learned.fetch_add(1, Ordering::Relaxed);
+                }
+                Err(e) => {
+                    counters.rejected[reason].fetch_add(1, Ordering::Relaxed);
+                    tracing::warn!("frame {sequence} rejected by the learner: {e}");
+                }
+            }
+            publish(&publisher, &mut events, epoch, frame_index, time_ns, &counters, &pipeline);
         }
         let due = every > 0.0 && last_save.elapsed().as_secs_f64() >= every;
         if due || snapshot_now.swap(false, Ordering::Relaxed) {
@@ -405,6 +394,50 @@ fn publish(
     let memory = pipeline.learner().memory();
     counters.primitives.store(memory.tree.primitives().len() as u64, Ordering::Relaxed);
     counters.edges.store(memory.graph.edges().len() as u64, Ordering::Relaxed);
+}
+
+/// The order checks and queueing shared by pose and marker frames (one sequence and time line).
+struct Ingest<'a> {
+    queue: &'a FrameQueue,
+    counters: &'a Counters,
+    policy: Policy,
+    gap_ns: u64,
+    last_sequence: Option<u64>,
+    last_time: Option<u64>,
+}
+
+impl Ingest<'_> {
+    /// Counts a received frame; rejects it for `content` (a [`reject`] reason found in its payload)
+    /// or for its sequence number or time; else counts missing sequence numbers, closes the segment
+    /// after a long pause, and queues `item()` under the policy.
+    fn admit(&mut self, content: Option<usize>, sequence: u64, time_ns: u64, item: impl FnOnce() -> Item) {
+        let c = self.counters;
+        c.received.fetch_add(1, Ordering::Relaxed);
+        let reason = content
+            .or_else(|| self.last_sequence.is_some_and(|s| sequence <= s).then_some(reject::DUPLICATE))
+            .or_else(|| self.last_time.is_some_and(|t| time_ns <= t).then_some(reject::TIME_BACKWARDS));
+        if let Some(r) = reason {
+            c.rejected[r].fetch_add(1, Ordering::Relaxed);
+            return;
+        }
+        if let Some(s) = self.last_sequence
+            && sequence > s + 1
+        {
+            c.gaps.fetch_add(sequence - s - 1, Ordering::Relaxed);
+        }
+        if let Some(t) = self.last_time
+            && time_ns - t > self.gap_ns
+        {
+            c.long_gaps.fetch_add(1, Ordering::Relaxed);
+            self.queue.push(Item::Break, Policy::Block);
+        }
+        self.last_sequence = Some(sequence);
+        self.last_time = Some(time_ns);
+        let dropped = self.queue.push(item(), self.policy);
+        c.dropped.fetch_add(dropped, Ordering::Relaxed);
+        let refused = dropped > 0 && self.policy == Policy::DropNewest;
+        c.queued.fetch_add(u64::from(!refused), Ordering::Relaxed);
+    }
 }
 
 fn run(args: Args) -> Result<()> {
@@ -456,87 +489,43 @@ fn run(args: Args) -> Result<()> {
         std::thread::Builder::new().name("learner".into()).spawn(move || learn(pipeline, q, c, f, store, n, every))?
     };
     tracing::info!("listening on {} (control {}, events {})", names.poses, names.control, names.events);
-    let gap_ns = (s.gap * 1e9) as u64;
-    let (mut last_seq, mut last_time): (Option<u64>, Option<u64>) = (None, None);
+    let mut ingest = Ingest {
+        queue: &queue,
+        counters: &counters,
+        policy: s.policy,
+        gap_ns: (s.gap * 1e9) as u64,
+        last_sequence: None,
+        last_time: None,
+    };
     let mut last_status = Instant::now();
     let n_values = 7 + model.num_values;
     while node.wait(Duration::from_micros(200)).is_ok() {
         while let Some(sample) = subscriber.receive().map_err(mneme_bus::BusError::ipc)? {
             let f: &PoseFrame = &sample;
-            counters.received.fetch_add(1, Ordering::Relaxed);
-            let reason = if f.version != BUS_VERSION {
+            let content = if f.version != BUS_VERSION {
                 Some(reject::VERSION)
             } else if f.len as usize != n_values {
                 Some(reject::SIZE)
             } else if f.values[..n_values].iter().any(|v| !v.is_finite()) || f.values[3..7].iter().all(|v| *v == 0.0) {
                 Some(reject::NON_FINITE)
-            } else if last_seq.is_some_and(|s| f.sequence <= s) {
-                Some(reject::DUPLICATE)
-            } else if last_time.is_some_and(|t| f.timestamp_ns <= t) {
-                Some(reject::TIME_BACKWARDS)
             } else {
                 None
             };
-            if let Some(r) = reason {
-                counters.rejected[r].fetch_add(1, Ordering::Relaxed);
-                continue;
-            }
-            if let Some(s) = last_seq
-                && f.sequence > s + 1
-            {
-                counters.gaps.fetch_add(f.sequence - s - 1, Ordering::Relaxed);
-            }
-            if let Some(t) = last_time
-                && f.timestamp_ns - t > gap_ns
-            {
-                counters.long_gaps.fetch_add(1, Ordering::Relaxed);
-                queue.push(Item::Break, Policy::Block);
-            }
-            last_seq = Some(f.sequence);
-            last_time = Some(f.timestamp_ns);
-            let dropped = queue.push(Item::Frame(*f), s.policy);
-            counters.dropped.fetch_add(dropped, Ordering::Relaxed);
-            let refused = dropped > 0 && s.policy == Policy::DropNewest;
-            counters.queued.fetch_add(u64::from(!refused), Ordering::Relaxed);
+            ingest.admit(content, f.sequence, f.timestamp_ns, || Item::Frame(*f));
         }
         while let Some(sample) = marker_subscriber.receive().map_err(mneme_bus::BusError::ipc)? {
             let m: &MarkerFrame = &sample;
-            counters.received.fetch_add(1, Ordering::Relaxed);
             let count = m.count as usize;
-            let reason = if m.version != BUS_VERSION {
+            let content = if m.version != BUS_VERSION {
                 Some(reject::VERSION)
             } else if count > mneme_bus::MAX_MARKERS {
                 Some(reject::SIZE)
             } else if (0..count).any(|i| m.valid[i] != 0 && m.positions[i].iter().any(|v| !v.is_finite())) {
                 Some(reject::NON_FINITE)
-            } else if last_seq.is_some_and(|s| m.sequence <= s) {
-                Some(reject::DUPLICATE)
-            } else if last_time.is_some_and(|t| m.timestamp_ns <= t) {
-                Some(reject::TIME_BACKWARDS)
             } else {
                 None
             };
-            if let Some(r) = reason {
-                counters.rejected[r].fetch_add(1, Ordering::Relaxed);
-                continue;
-            }
-            if let Some(s) = last_seq
-                && m.sequence > s + 1
-            {
-                counters.gaps.fetch_add(m.sequence - s - 1, Ordering::Relaxed);
-            }
-            if let Some(t) = last_time
-                && m.timestamp_ns - t > gap_ns
-            {
-                counters.long_gaps.fetch_add(1, Ordering::Relaxed);
-                queue.push(Item::Break, Policy::Block);
-            }
-            last_seq = Some(m.sequence);
-            last_time = Some(m.timestamp_ns);
-            let dropped = queue.push(Item::Markers(*m), s.policy);
-            counters.dropped.fetch_add(dropped, Ordering::Relaxed);
-            let refused = dropped > 0 && s.policy == Policy::DropNewest;
-            counters.queued.fetch_add(u64::from(!refused), Ordering::Relaxed);
+            ingest.admit(content, m.sequence, m.timestamp_ns, || Item::Markers(*m));
         }
         while let Some(request) = server.receive().map_err(mneme_bus::BusError::ipc)? {
             let kind = request.kind;
