@@ -174,7 +174,9 @@ impl FrameQueue {
         if q.len() >= self.capacity {
             match policy {
                 Policy::DropOldest => {
-                    q.pop_front();
+                    // The oldest frame, never a queued segment break.
+                    let oldest = q.iter().position(|it| !matches!(it, Item::Break)).unwrap_or(0);
+                    q.remove(oldest);
                     dropped = 1;
                 }
                 Policy::DropNewest => return 1,
@@ -579,5 +581,53 @@ fn main() -> std::process::ExitCode {
             eprintln!("mnemed: error: {e:#}");
             std::process::ExitCode::FAILURE
         }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn settings_load_from_toml_with_a_learner_table_and_reject_unknown_keys() {
+        let s: Settings = toml::from_str(
+            "prefix = \"lab\"\nrate = 120.0\npolicy = \"drop-newest\"\nqueue = 16\n[learner]\nconsolidate_every = 3\n[learner.tree]\nmin_cluster = 4\n",
+        )
+        .unwrap();
+        assert_eq!((s.prefix.as_str(), s.rate, s.policy, s.queue), ("lab", 120.0, Policy::DropNewest, 16));
+        assert_eq!(s.learner.consolidate_every, 3);
+        assert_eq!(s.learner.tree.min_cluster, 4);
+        assert_eq!(s.gap, Settings::default().gap, "absent keys keep their defaults");
+        assert!(toml::from_str::<Settings>("prefx = \"typo\"\n").is_err());
+        assert!(toml::from_str::<Settings>("[learner]\nconsolidate_evry = 3\n").is_err());
+        // Flags override the file.
+        let dir = std::env::temp_dir().join(format!("mnemed-settings-{}", std::process::id()));
+        std::fs::write(&dir, "prefix = \"lab\"\nqueue = 16\n").unwrap();
+        let args = Args::parse_from(["mnemed", "--config", dir.to_str().unwrap(), "--queue", "32"]);
+        let s = settings(&args).unwrap();
+        assert_eq!((s.prefix.as_str(), s.queue), ("lab", 32));
+        std::fs::remove_file(&dir).unwrap();
+        let bad = Args::parse_from(["mnemed", "--rate", "0"]);
+        assert!(settings(&bad).is_err());
+    }
+
+    #[test]
+    fn the_queue_applies_its_policy() {
+        let frame = || Item::Frame(PoseFrame::default());
+        let q = FrameQueue::new(2);
+        assert_eq!(q.push(frame(), Policy::DropOldest), 0);
+        assert_eq!(q.push(frame(), Policy::DropOldest), 0);
+        assert_eq!(q.push(frame(), Policy::DropOldest), 1);
+        assert_eq!(q.len(), 2);
+        assert_eq!(q.push(frame(), Policy::DropNewest), 1);
+        assert_eq!(q.len(), 2);
+        assert!(q.pop(Duration::from_millis(1)).is_some());
+        assert!(q.pop(Duration::from_millis(1)).is_some());
+        assert!(q.pop(Duration::from_millis(1)).is_none());
+        // A queued break survives drop-oldest.
+        q.push(Item::Break, Policy::DropOldest);
+        q.push(frame(), Policy::DropOldest);
+        q.push(frame(), Policy::DropOldest);
+        assert!(matches!(q.pop(Duration::from_millis(1)), Some(Item::Break)));
     }
 }
