@@ -60,13 +60,7 @@ pub fn run(args: LearnArgs) -> Result<()> {
             Learner::from_memory(memory)?
         }
         None => {
-            let mut config = match &args.config {
-                Some(path) => {
-                    let text = std::fs::read_to_string(path).with_context(|| format!("reading {}", path.display()))?;
-                    LearnerConfig::from_toml(&text).map_err(|e| anyhow::anyhow!("{}: {e}", path.display()))?
-                }
-                None => LearnerConfig::default(),
-            };
+            let mut config = load_config(args.config.as_deref())?;
             config.rate = data.rate;
             Learner::new(dim, data.channels.clone(), config)?
         }
@@ -191,4 +185,15 @@ pub(crate) fn memory_report(memory: &Memory, frames: usize, rate: f64, labels: &
         "graph": {"edges": edges},
         "counters": memory.counters,
     })
+}
+
+/// The learner configuration in a TOML file (absent keys keep their defaults), or the defaults.
+pub(crate) fn load_config(path: Option<&std::path::Path>) -> Result<LearnerConfig> {
+    match path {
+        Some(path) => {
+            let text = std::fs::read_to_string(path).with_context(|| format!("reading {}", path.display()))?;
+            LearnerConfig::from_toml(&text).map_err(|e| anyhow::anyhow!("{}: {e}", path.display()))
+        }
+        None => Ok(LearnerConfig::default()),
+    }
 }

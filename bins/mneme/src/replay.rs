@@ -9,7 +9,7 @@ use std::time::Instant;
 
 use anyhow::{Context, Result, bail};
 use clap::Args;
-use mneme_learner::{Learner, LearnerConfig, LearnerEvent, Memory, PosePipeline};
+use mneme_learner::{Learner, LearnerEvent, Memory, PosePipeline};
 use mneme_mcap::messages::{EventMessage, GroundTruthSegment, SegmentMessage, Stamp};
 use mneme_mcap::{McapWriter, PoseRecording, WriterOptions, decode_snapshot, nanos, read_mcap, read_recording};
 use serde_json::json;
@@ -123,13 +123,7 @@ pub fn run(args: ReplayArgs) -> Result<()> {
             Learner::from_memory(memory)?
         }
         None => {
-            let mut config = match &args.config {
-                Some(path) => {
-                    let text = std::fs::read_to_string(path).with_context(|| format!("reading {}", path.display()))?;
-                    LearnerConfig::from_toml(&text).map_err(|e| anyhow::anyhow!("{}: {e}", path.display()))?
-                }
-                None => LearnerConfig::default(),
-            };
+            let mut config = crate::learn::load_config(args.config.as_deref())?;
             config.rate = rec.rate;
             let channels = PosePipeline::spec(&model).names;
             Learner::new(dim, channels, config)?

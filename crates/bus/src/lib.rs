@@ -383,14 +383,14 @@ pub fn node(signals: bool) -> Result<Node<ipc::Service>> {
     NodeBuilder::new().signal_handling_mode(mode).create::<ipc::Service>().map_err(BusError::ipc)
 }
 
-/// The poses service (no overflow: a full subscriber makes publishers wait or drop, by their own
-/// back-pressure strategy).
-pub fn pose_service(
+/// An input service (poses, markers): no overflow, so a full subscriber makes publishers wait or
+/// drop, by their own back-pressure strategy.
+fn input_service<T: std::fmt::Debug + ZeroCopySend>(
     node: &Node<ipc::Service>,
-    names: &ServiceNames,
-) -> Result<PubSubFactory<ipc::Service, PoseFrame, ()>> {
-    node.service_builder(&name(&names.poses)?)
-        .publish_subscribe::<PoseFrame>()
+    service: &str,
+) -> Result<PubSubFactory<ipc::Service, T, ()>> {
+    node.service_builder(&name(service)?)
+        .publish_subscribe::<T>()
         .enable_safe_overflow(false)
         .subscriber_max_buffer_size(SUBSCRIBER_BUFFER)
         .max_publishers(8)
@@ -399,19 +399,20 @@ pub fn pose_service(
         .map_err(BusError::ipc)
 }
 
-/// The markers service (same QoS as the poses service).
+/// The poses service (see [`input_service`]).
+pub fn pose_service(
+    node: &Node<ipc::Service>,
+    names: &ServiceNames,
+) -> Result<PubSubFactory<ipc::Service, PoseFrame, ()>> {
+    input_service(node, &names.poses)
+}
+
+/// The markers service (the same QoS as the poses service).
 pub fn marker_service(
     node: &Node<ipc::Service>,
     names: &ServiceNames,
 ) -> Result<PubSubFactory<ipc::Service, MarkerFrame, ()>> {
-    node.service_builder(&name(&names.markers)?)
-        .publish_subscribe::<MarkerFrame>()
-        .enable_safe_overflow(false)
-        .subscriber_max_buffer_size(SUBSCRIBER_BUFFER)
-        .max_publishers(8)
-        .max_subscribers(8)
-        .open_or_create()
-        .map_err(BusError::ipc)
+    input_service(node, &names.markers)
 }
 
 /// The events service (overflowing: slow subscribers lose the oldest events, never the daemon).

@@ -76,8 +76,6 @@ pub struct SnapshotInfo {
 struct Visual {
     link_names: Vec<String>,
     root_link: String,
-    /// Model axes to Foxglove's Z-up world.
-    to_world: UnitQuaternion<f64>,
     links: Vec<Isometry3<f64>>,
 }
 
@@ -88,6 +86,15 @@ pub struct McapWriter<W: Write + Seek> {
     sequences: HashMap<u16, u32>,
     buf: Vec<u8>,
     visual: Option<Visual>,
+}
+
+/// Rotation from the model's axes to Foxglove's Z-up world: +90 degrees about x for a Y-up model.
+fn to_world(model: &Model) -> UnitQuaternion<f64> {
+    if model.up.y > 0.5 {
+        UnitQuaternion::from_axis_angle(&Vector3::x_axis(), std::f64::consts::FRAC_PI_2)
+    } else {
+        UnitQuaternion::identity()
+    }
 }
 
 fn vec3(v: &Vector3<f64>) -> foxglove::Vector3 {
@@ -200,16 +207,9 @@ impl<W: Write + Seek> McapWriter<W> {
             media_type: "application/xml".into(),
             data: std::borrow::Cow::Borrowed(urdf.as_bytes()),
         })?;
-        // Foxglove's world is Z-up: rotate a Y-up model by +90 degrees about x.
-        let to_world = if model.up.y > 0.5 {
-            UnitQuaternion::from_axis_angle(&Vector3::x_axis(), std::f64::consts::FRAC_PI_2)
-        } else {
-            UnitQuaternion::identity()
-        };
         self.visual = Some(Visual {
             link_names: model.links.iter().map(|l| l.name.clone()).collect(),
             root_link: model.links[0].name.clone(),
-            to_world,
             links: vec![Isometry3::identity(); model.links.len()],
         });
         Ok(())
@@ -266,13 +266,14 @@ impl<W: Write + Seek> McapWriter<W> {
         model.forward_kinematics(pose, &mut visual.links)?;
         let timestamp = Time::from_nanos(log_time);
         let root = visual.links[0];
+        let to_world = to_world(model);
         let mut transforms = Vec::with_capacity(visual.links.len());
         transforms.push(FrameTransform {
             timestamp,
             parent_frame_id: topics::WORLD_FRAME,
             child_frame_id: &visual.root_link,
-            translation: vec3(&(visual.to_world * root.translation.vector)),
-            rotation: quat(&(visual.to_world * root.rotation)),
+            translation: vec3(&(to_world * root.translation.vector)),
+            rotation: quat(&(to_world * root.rotation)),
         });
         for joint in &model.joints {
             let local = visual.links[joint.parent_link].inv_mul(&visual.links[joint.child_link]);
@@ -329,11 +330,7 @@ impl<W: Write + Seek> McapWriter<W> {
             "json",
             BTreeMap::new,
         )?;
-        let to_world = if model.up.y > 0.5 {
-            UnitQuaternion::from_axis_angle(&Vector3::x_axis(), std::f64::consts::FRAC_PI_2)
-        } else {
-            UnitQuaternion::identity()
-        };
+        let to_world = to_world(model);
         let d = 0.04 * model.scale.max(1e-9) / 0.25;
         let spheres = positions
             .iter()
