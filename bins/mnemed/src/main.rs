@@ -472,6 +472,11 @@ fn run(args: Args) -> Result<()> {
     let pipeline = PosePipeline::new(model.clone(), learner)?;
     let names = ServiceNames::new(&s.prefix);
     let node = mneme_bus::node(true)?;
+    // Shared memory of processes that died (kill -9, power loss) stays behind: remove it.
+    let cleaned = node.try_cleanup_dead_nodes();
+    if cleaned.cleanups + cleaned.failed_cleanups > 0 {
+        tracing::info!("removed {} dead nodes ({} could not be removed)", cleaned.cleanups, cleaned.failed_cleanups);
+    }
     let poses = mneme_bus::pose_service(&node, &names)?;
     let subscriber = mneme_bus::pose_subscriber(&poses)?;
     let marker_service = mneme_bus::marker_service(&node, &names)?;
