@@ -4,7 +4,8 @@
 //! [`kinematics`] (URDF models, poses, features, clips, FK and IK) and [`eval`] (evaluation streams
 //! built from real clips, stream file formats, metrics), [`hmm`] (Gaussian and categorical HMMs) and
 //! [`segment`] (on-line segmentation), [`tree`] and [`graph`] (the primitive tree and motion graph),
-//! [`learner`] (the on-line pipeline and its memory) and [`mcap`] (recordings and snapshots).
+//! [`learner`] (the on-line pipeline and its memory), [`mcap`] (recordings and snapshots) and
+//! [`playback`] (a rapier humanoid that performs motion).
 
 pub use mneme_eval as eval;
 pub use mneme_graph as graph;
@@ -12,6 +13,7 @@ pub use mneme_hmm as hmm;
 pub use mneme_kinematics as kinematics;
 pub use mneme_learner as learner;
 pub use mneme_mcap as mcap;
+pub use mneme_playback as playback;
 pub use mneme_segment as segment;
 pub use mneme_tree as tree;
 
