@@ -21,12 +21,13 @@ fn main() {
     if let Some(d) = env("DAMPING") {
         config.gains.damping = d;
     }
+    if let Some(i) = env("PGS") {
+        config.pgs_iterations = i as usize;
+    }
     if let Some(i) = env("ITERS") {
         config.solver_iterations = i as usize;
     }
-    if std::env::var("NO_INERTIAL").is_ok() {
-        config.inertial_forces = false;
-    }
+
     for clip in mneme::fixture_clips(&model, &names).unwrap() {
         let reference = Reference::from_clip(&model, &clip.clip).unwrap();
         let t = std::time::Instant::now();

@@ -2,7 +2,8 @@
 //!
 //! Subcommands build evaluation streams from real clips (`stream`), train and score HMMs on feature
 //! files (`hmm`), segment and learn from feature streams (`segment`, `score`, `learn`), record,
-//! replay and inspect MCAP files (`record`, `replay`, `inspect`), and run the main job on the
+//! replay and inspect MCAP files (`record`, `replay`, `inspect`), perform motion on the physics
+//! humanoid (`play`), and run the main job on the
 //! bundled data (`demo`). The binary owns argument parsing, logging and exit codes; all the work is
 //! done by the library crates.
 
@@ -12,6 +13,7 @@ mod hmm;
 mod inputs;
 mod inspect;
 mod learn;
+mod play;
 mod record;
 mod replay;
 mod report;
@@ -56,6 +58,9 @@ enum Command {
     /// Show what an MCAP file holds: channels, counts, time range, damage, and a memory's tree and
     /// graph.
     Inspect(inspect::InspectArgs),
+    /// Perform a recorded clip or motion generated from a memory on the physics humanoid (rapier),
+    /// print the tracking error and real-time factor, and write the simulation as MCAP.
+    Play(play::PlayArgs),
     /// Render a replay result as one self-contained HTML page with SVG figures.
     Report(report::ReportArgs),
     /// Stream a recording's poses into a running mnemed at the recorded rate (or as fast as it takes them).
@@ -82,6 +87,7 @@ fn main() -> std::process::ExitCode {
         Command::Replay(args) => replay::run(args),
         Command::Inspect(args) => inspect::run(args),
         Command::Report(args) => report::run(args),
+        Command::Play(args) => play::run(args),
         Command::Publish(args) => bus::publish(args),
         Command::Status(args) => bus::status(args),
         Command::Watch(args) => bus::watch(args),

@@ -18,7 +18,7 @@ use serde::{Deserialize, Serialize};
 use thiserror::Error;
 
 pub use mneme_graph::{Trajectory, WalkMode, generate};
-pub use poses::PosePipeline;
+pub use poses::{GeneratedMotion, PosePipeline};
 
 mod poses;
 

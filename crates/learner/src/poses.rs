@@ -4,9 +4,61 @@
 //! Time must increase strictly; a pose at the same or an earlier time, or a bad pose (wrong size,
 //! non-finite), is rejected with an error and leaves the pipeline unchanged.
 
-use mneme_kinematics::{FeatureExtractor, FeatureSpec, Model, Pose};
+use mneme_kinematics::{FeatureDecoder, FeatureExtractor, FeatureSpec, Model, Pose};
+use mneme_tree::NodeId;
 
-use crate::{Learner, LearnerError, LearnerEvent, Result};
+use crate::{Learner, LearnerError, LearnerEvent, Memory, Result, WalkMode};
+
+/// Motion generated from the memory as joint-space poses of a model.
+#[derive(Debug, Clone)]
+pub struct GeneratedMotion {
+    /// Frame rate (Hz): the tree's rate.
+    pub rate: f64,
+    /// One pose per frame, starting at the origin with heading zero.
+    pub poses: Vec<Pose>,
+    /// Primitive generating each frame.
+    pub primitives: Vec<NodeId>,
+    /// The primitives walked, in order.
+    pub walk: Vec<NodeId>,
+}
+
+impl Memory {
+    /// Generates `steps` primitives from `start` along the motion graph (see [`Memory::generate`])
+    /// and decodes the features into poses of `model`, which must be the model the memory learned
+    /// from through a [`PosePipeline`].
+    pub fn generate_poses(
+        &self,
+        model: &Model,
+        start: NodeId,
+        steps: usize,
+        mode: WalkMode,
+        blend: f64,
+    ) -> Result<GeneratedMotion> {
+        let spec = PosePipeline::spec(model);
+        if spec.dim() != self.dim {
+            return Err(LearnerError::Memory(format!(
+                "the memory has {} channels, poses of {} give {}",
+                self.dim,
+                model.name,
+                spec.dim()
+            )));
+        }
+        let walk = self.graph.walk(start, steps, mode)?;
+        let trajectory = self.generate(start, steps, mode, blend)?;
+        let mut decoder = FeatureDecoder::new(model, spec);
+        let dt = 1.0 / trajectory.rate;
+        let mut pose = Pose::rest(model);
+        let mut poses = Vec::with_capacity(trajectory.len());
+        for (i, row) in trajectory.frames.chunks_exact(self.dim).enumerate() {
+            decoder
+                .push(model, row, if i == 0 { 0.0 } else { dt }, &mut pose)
+                .map_err(|e| LearnerError::Memory(format!("decoding generated frame {i}: {e}")))?;
+            pose.normalize(model);
+            poses.push(pose.clone());
+        }
+        Ok(GeneratedMotion { rate: trajectory.rate, poses, primitives: trajectory.primitive, walk })
+    }
+}
 
 /// Poses to features to the learner (see the module docs).
 pub struct PosePipeline {

@@ -16,6 +16,9 @@
 //! | `/mneme/ground_truth` | `mneme.GroundTruthSegment` | json | labelled stretches of a built stream (metadata `labels`) |
 //! | `/mneme/events` | `mneme.LearnerEvent` | json | learner events, externally tagged |
 //! | `/labels` | `foxglove.SceneUpdate` | json | the current primitive as text above the humanoid |
+//! | `/mneme/reference/pose` | `mneme.PoseFrame` | json | physics playback: the reference the simulation tracks (simulated poses are on `/mneme/pose` and `/tf`) |
+//! | `/mneme/playback` | `mneme.PlaybackStep` | json | physics playback: per-joint tracking error, root error, links on the ground (metadata `joints`) |
+//! | `/mneme/playback/events` | `mneme.PlaybackEvent` | json | physics playback: contact changes and falls |
 //! | `/mneme/memory` | `mneme.Memory` | cbor | the whole learner memory, with a `mneme.snapshot` metadata record (format, memory version, bytes, CRC-32) |
 //!
 //! JSON schemas use schema encoding `jsonschema`. The Foxglove ones have Foxglove's titles and
@@ -84,6 +87,12 @@ pub mod topics {
     pub const LABELS: &str = "/labels";
     /// Memory snapshots.
     pub const MEMORY: &str = "/mneme/memory";
+    /// The reference of a physics playback.
+    pub const REFERENCE_POSE: &str = "/mneme/reference/pose";
+    /// Per-frame tracking of a physics playback.
+    pub const PLAYBACK: &str = "/mneme/playback";
+    /// Contact and fall events of a physics playback.
+    pub const PLAYBACK_EVENTS: &str = "/mneme/playback/events";
     /// The fixed frame (Z up).
     pub const WORLD_FRAME: &str = "world";
 }

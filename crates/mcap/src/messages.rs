@@ -140,6 +140,62 @@ fn schema(title: &str, description: &str, properties: Value) -> Value {
     json!({"title": title, "description": description, "type": "object", "properties": properties, "required": required})
 }
 
+/// `mneme.PlaybackStep` on `/mneme/playback`: tracking of one physics playback frame.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct PlaybackStep {
+    /// Time of the frame.
+    pub timestamp: Stamp,
+    /// Frame index.
+    pub index: u64,
+    /// Error of each moving joint (rad; channel metadata `joints` names them).
+    pub joint_errors: Vec<f64>,
+    /// Mean of `joint_errors`.
+    pub mean_error: f64,
+    /// Distance between simulated and reference root position (m).
+    pub root_error: f64,
+    /// Links touching the ground.
+    pub contacts: Vec<String>,
+}
+
+/// `mneme.PlaybackEvent` on `/mneme/playback/events`: a contact change or a fall.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct PlaybackEventMessage {
+    /// Time of the event.
+    pub timestamp: Stamp,
+    /// `contact_begin`, `contact_end` or `fall`.
+    pub kind: String,
+    /// The link, for contact events.
+    pub link: Option<String>,
+    /// How far the root was below its reference (m), for falls.
+    pub drop: Option<f64>,
+}
+
+/// Schema of `mneme.PlaybackStep`.
+pub fn playback_step_schema() -> Value {
+    schema(
+        "mneme.PlaybackStep",
+        "Tracking of one physics playback frame: per-joint errors (rad), their mean, the root position error (m) and the links on the ground",
+        json!({
+            "timestamp": stamp(), "index": {"type": "integer", "minimum": 0},
+            "joint_errors": numbers(None), "mean_error": {"type": "number"}, "root_error": {"type": "number"},
+            "contacts": {"type": "array", "items": {"type": "string"}},
+        }),
+    )
+}
+
+/// Schema of `mneme.PlaybackEvent`.
+pub fn playback_event_schema() -> Value {
+    schema(
+        "mneme.PlaybackEvent",
+        "A physics playback event: a link starts or stops touching the ground, or the humanoid falls",
+        json!({
+            "timestamp": stamp(),
+            "kind": {"type": "string", "enum": ["contact_begin", "contact_end", "fall"]},
+            "link": {"type": ["string", "null"]}, "drop": {"type": ["number", "null"]},
+        }),
+    )
+}
+
 /// Schema of `mneme.PoseFrame`.
 pub fn pose_schema() -> Value {
     schema(

@@ -219,35 +219,46 @@ impl<W: Write + Seek> McapWriter<W> {
     /// transforms on `/tf` (`world` -> root link -> every link, by forward kinematics).
     pub fn write_pose(&mut self, model: &Model, log_time: u64, index: u64, pose: &Pose) -> Result<()> {
         pose.validate(model)?;
-        let layout = || {
-            let joints: Vec<Value> = model
-                .joints
-                .iter()
-                .filter(|j| j.kind.num_values() > 0)
-                .map(|j| {
-                    serde_json::json!({"joint": j.name, "kind": format!("{:?}", j.kind).split([' ', '{']).next().unwrap_or(""),
-                                 "offset": j.value_offset, "count": j.kind.num_values()})
-                })
-                .collect();
-            BTreeMap::from([
-                ("model".to_string(), model.name.clone()),
-                ("layout".to_string(), Value::Array(joints).to_string()),
-                ("up".to_string(), format!("{} {} {}", model.up.x, model.up.y, model.up.z)),
-            ])
-        };
+        let layout = || pose_layout(model);
         let ch = self.channel(topics::POSE, "mneme.PoseFrame", messages::pose_schema, "json", layout)?;
-        let r = pose.root.rotation;
-        let frame = PoseFrame {
-            timestamp: Stamp::from_nanos(log_time),
-            index,
-            root_position: pose.root.translation.vector.into(),
-            root_orientation: [r.w, r.i, r.j, r.k],
-            values: pose.values.clone(),
-        };
+        let frame = pose_frame(log_time, index, pose);
         self.put_json(ch, log_time, &frame)?;
         if self.visual.is_some() {
             self.write_transforms(model, log_time, pose)?;
         }
+        Ok(())
+    }
+
+    /// Writes the reference pose of a physics playback on `/mneme/reference/pose` (same message and
+    /// layout metadata as `/mneme/pose`, no transforms).
+    pub fn write_reference_pose(&mut self, model: &Model, log_time: u64, index: u64, pose: &Pose) -> Result<()> {
+        pose.validate(model)?;
+        let layout = || pose_layout(model);
+        let ch = self.channel(topics::REFERENCE_POSE, "mneme.PoseFrame", messages::pose_schema, "json", layout)?;
+        let frame = pose_frame(log_time, index, pose);
+        self.put_json(ch, log_time, &frame)?;
+        Ok(())
+    }
+
+    /// Writes one playback tracking frame on `/mneme/playback` (`joints` names the errors; used once).
+    pub fn write_playback_step(&mut self, step: &messages::PlaybackStep, joints: &[String]) -> Result<()> {
+        let meta = || BTreeMap::from([("joints".to_string(), serde_json::to_string(joints).unwrap_or_default())]);
+        let ch =
+            self.channel(topics::PLAYBACK, "mneme.PlaybackStep", messages::playback_step_schema, "json", meta)?;
+        self.put_json(ch, step.timestamp.nanos(), step)?;
+        Ok(())
+    }
+
+    /// Writes one playback event on `/mneme/playback/events`.
+    pub fn write_playback_event(&mut self, event: &messages::PlaybackEventMessage) -> Result<()> {
+        let ch = self.channel(
+            topics::PLAYBACK_EVENTS,
+            "mneme.PlaybackEvent",
+            messages::playback_event_schema,
+            "json",
+            BTreeMap::new,
+        )?;
+        self.put_json(ch, event.timestamp.nanos(), event)?;
         Ok(())
     }
 
@@ -479,5 +490,34 @@ fn entity(
         triangles: [],
         texts,
         models: [],
+    }
+}
+
+/// Channel metadata of a pose channel: model name, value layout and up axis.
+fn pose_layout(model: &Model) -> BTreeMap<String, String> {
+    let joints: Vec<Value> = model
+        .joints
+        .iter()
+        .filter(|j| j.kind.num_values() > 0)
+        .map(|j| {
+            serde_json::json!({"joint": j.name, "kind": format!("{:?}", j.kind).split([' ', '{']).next().unwrap_or(""),
+                         "offset": j.value_offset, "count": j.kind.num_values()})
+        })
+        .collect();
+    BTreeMap::from([
+        ("model".to_string(), model.name.clone()),
+        ("layout".to_string(), Value::Array(joints).to_string()),
+        ("up".to_string(), format!("{} {} {}", model.up.x, model.up.y, model.up.z)),
+    ])
+}
+
+fn pose_frame(log_time: u64, index: u64, pose: &Pose) -> PoseFrame {
+    let r = pose.root.rotation;
+    PoseFrame {
+        timestamp: Stamp::from_nanos(log_time),
+        index,
+        root_position: pose.root.translation.vector.into(),
+        root_orientation: [r.w, r.i, r.j, r.k],
+        values: pose.values.clone(),
     }
 }

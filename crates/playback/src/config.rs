@@ -12,8 +12,9 @@ use crate::error::{PlaybackError, Result};
 pub enum RootMode {
     /// The root is pinned where the reference starts; only the joints move.
     Fixed,
-    /// The root follows the reference root trajectory exactly; the limbs feel its motion through
-    /// inertial (fictitious) forces when [`PlaybackConfig::inertial_forces`] is on.
+    /// The root follows the reference root trajectory: it is a free body driven by stiff motors
+    /// without force limit ([`PlaybackConfig::root_gains`]), so the limbs feel its accelerations
+    /// as they would in an inertial frame.
     #[default]
     Kinematic,
     /// Full dynamics on a ground plane: nothing holds the root, the humanoid may fall.
@@ -58,6 +59,13 @@ impl Default for JointGains {
 }
 
 impl JointGains {
+    /// The kinematic root's servo: critically damped at 60 Hz with a force limit (1e9) that never
+    /// binds, so the root follows the reference within about `acceleration / stiffness`.
+    pub fn root_servo() -> Self {
+        let omega = 2.0 * std::f64::consts::PI * 60.0;
+        Self { stiffness: omega * omega, damping: 2.0 * omega, max_torque: 1e9 }
+    }
+
     fn validate(&self, name: &str) -> Result<()> {
         let ok = |v: f64| v.is_finite() && v >= 0.0;
         if !(ok(self.stiffness) && ok(self.damping) && self.max_torque.is_finite() && self.max_torque > 0.0) {
@@ -89,7 +97,7 @@ impl Default for FallRule {
 
 /// Everything that shapes a playback run.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-#[serde(default)]
+#[serde(default, deny_unknown_fields)]
 pub struct PlaybackConfig {
     /// Physics rate (Hz), independent of the trajectory's rate.
     pub rate: f64,
@@ -105,12 +113,16 @@ pub struct PlaybackConfig {
     pub ground: Option<bool>,
     /// Contacts between links that are not joined directly (adjacent links never collide).
     pub self_collision: bool,
-    /// Kinematic root only: apply the fictitious forces of the moving root frame to the links.
-    pub inertial_forces: bool,
+    /// Kinematic root only: gains of the six root motors (`max_torque` bounds force and torque).
+    pub root_gains: JointGains,
     /// Rapier's solver iterations (substeps) per step. One is the default: at 240 Hz that is
     /// already rapier's usual 60 Hz × 4 substeps, and every substep rebuilds the dense mass matrix,
     /// which dominates the step time.
     pub solver_iterations: usize,
+    /// Projected Gauss-Seidel sweeps inside each solver iteration. They converge the coupled
+    /// motor constraints (a stiff root servo and the joint motors share one mass matrix) without
+    /// another mass-matrix rebuild, so they are cheap where extra solver iterations are not.
+    pub pgs_iterations: usize,
     /// Ground friction coefficient.
     pub friction: f64,
     /// Free-root fall rule.
@@ -127,8 +139,9 @@ impl Default for PlaybackConfig {
             gravity: 9.81,
             ground: None,
             self_collision: false,
-            inertial_forces: true,
+            root_gains: JointGains::root_servo(),
             solver_iterations: 1,
+            pgs_iterations: 8,
             friction: 0.9,
             fall: FallRule::default(),
         }
@@ -136,6 +149,13 @@ impl Default for PlaybackConfig {
 }
 
 impl PlaybackConfig {
+    /// Parses a TOML document with any of the fields (the rest keep their defaults) and validates it.
+    pub fn from_toml(text: &str) -> Result<Self> {
+        let config: Self = toml::from_str(text).map_err(|e| PlaybackError::Config(e.to_string()))?;
+        config.validate()?;
+        Ok(config)
+    }
+
     /// Gains for the joint called `name`.
     pub fn gains_for(&self, name: &str) -> JointGains {
         self.joint_gains.get(name).copied().unwrap_or(self.gains)
@@ -160,10 +180,14 @@ impl PlaybackConfig {
         if self.solver_iterations == 0 || self.solver_iterations > 100 {
             return Err(PlaybackError::Config("solver_iterations must be in 1..=100".into()));
         }
+        if self.pgs_iterations == 0 || self.pgs_iterations > 100 {
+            return Err(PlaybackError::Config("pgs_iterations must be in 1..=100".into()));
+        }
         if !(self.fall.root_drop > 0.0 && self.fall.duration >= 0.0 && self.fall.root_drop.is_finite()) {
             return Err(PlaybackError::Config("fall rule needs root_drop > 0 and duration >= 0".into()));
         }
         self.gains.validate("default")?;
+        self.root_gains.validate("root")?;
         for (name, g) in &self.joint_gains {
             g.validate(name)?;
         }

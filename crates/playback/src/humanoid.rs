@@ -86,7 +86,7 @@ pub struct Humanoid {
     joints: Vec<SimJoint>,
     root: RigidBodyHandle,
     root_mode: RootMode,
-    inertial_forces: bool,
+    root_gains: crate::config::JointGains,
     ground: Option<ColliderHandle>,
     up: Vector3<f64>,
     dt: f64,
@@ -117,6 +117,7 @@ impl Humanoid {
         world.gravity = v(&(-config.gravity * model.up.into_inner()));
         world.integration_parameters.dt = 1.0 / config.rate;
         world.integration_parameters.num_solver_iterations = config.solver_iterations;
+        world.integration_parameters.num_internal_pgs_iterations = config.pgs_iterations;
 
         // Group links into bodies through fixed joints.
         let n = model.links.len();
@@ -177,10 +178,8 @@ impl Humanoid {
             let builder = if owner_link == 0 {
                 match config.root {
                     RootMode::Fixed => RigidBodyBuilder::fixed(),
-                    // A fixed body re-placed every step (see `step`): a kinematic body would also carry a
-                    // velocity into the links, which are already moved with it.
-                    RootMode::Kinematic => RigidBodyBuilder::fixed(),
-                    RootMode::Free => RigidBodyBuilder::dynamic(),
+                    // Servoed by root motors (see `set_root_motors`).
+                    RootMode::Kinematic | RootMode::Free => RigidBodyBuilder::dynamic(),
                 }
             } else {
                 RigidBodyBuilder::dynamic()
@@ -292,7 +291,7 @@ impl Humanoid {
             joints,
             root: body_of_link[0].expect("root body"),
             root_mode: config.root,
-            inertial_forces: config.inertial_forces,
+            root_gains: config.root_gains,
             ground,
             up: model.up.into_inner(),
             dt: 1.0 / config.rate,
@@ -314,7 +313,7 @@ impl Humanoid {
         if let Some(rb) = self.world.bodies.get_mut(self.root) {
             rb.set_position(iso(&root_pose), true);
         }
-        let root_dofs = if self.root_mode == RootMode::Free { 6 } else { 0 };
+        let root_dofs = if self.root_mode == RootMode::Fixed { 0 } else { 6 };
         let Some(mbody) = self.world.multibody_joints.get_multibody_mut(self.mb) else {
             return Err(PlaybackError::Model("lost the multibody".into()));
         };
@@ -382,25 +381,37 @@ impl Humanoid {
     /// The root follows `target` in kinematic mode; the motors aim at the target's joint values
     /// and velocities. A non-finite state is an error and the humanoid must not be stepped again.
     pub fn step(&mut self, model: &Model, target: &ReferenceState) -> Result<()> {
-        if self.root_mode == RootMode::Kinematic {
-            let root_pose = target.pose.root * self.link_body[0].1.inverse();
-            // Rapier's multibody writes its own root pose into the root body's next position
-            // during the step, so a kinematic target never moves a multibody root: re-place the
-            // (fixed) root body itself; the step's forward kinematics reads it and the links
-            // follow in joint space. The root's motion reaches the links through
-            // `apply_inertial_forces`.
-            if let Some(rb) = self.world.bodies.get_mut(self.root) {
-                rb.set_position(iso(&root_pose), false);
-            }
-        }
         self.set_motors(model, target);
-        if self.root_mode == RootMode::Kinematic && self.inertial_forces {
-            self.apply_inertial_forces(target);
+        if self.root_mode == RootMode::Kinematic {
+            self.set_root_motors(target);
         }
         self.world.step();
         self.time += self.dt;
         self.steps += 1;
         self.check_finite()
+    }
+
+    /// Drives the free root towards the reference root pose and velocity with the six root motors,
+    /// on the true position and rotation errors (world axes, like the free joint's coordinates).
+    fn set_root_motors(&mut self, target: &ReferenceState) {
+        let wanted = target.pose.root * self.link_body[0].1.inverse();
+        let current = ison(self.world.bodies[self.root].position());
+        let g = self.root_gains;
+        let Some(mbody) = self.world.multibody_joints.get_multibody_mut(self.mb) else { return };
+        let Some(root) = mbody.link_mut(0) else { return };
+        let coords = root.joint.coords();
+        let dp = wanted.translation.vector - current.translation.vector;
+        let dr = (wanted.rotation * current.rotation.inverse()).scaled_axis();
+        // The root body's velocity is that of its origin: the reference root's plus ω × offset.
+        let offset = wanted.translation.vector - target.pose.root.translation.vector;
+        let lin = target.root_linear + target.root_angular.cross(&offset);
+        let data = &mut root.joint.data;
+        let axes = [JointAxis::LinX, JointAxis::LinY, JointAxis::LinZ, JointAxis::AngX, JointAxis::AngY, JointAxis::AngZ];
+        for (k, axis) in axes.into_iter().enumerate() {
+            let (error, vel) = if k < 3 { (dp[k], lin[k]) } else { (dr[k - 3], target.root_angular[k - 3]) };
+            data.set_motor(axis, coords[k] + error, vel, g.stiffness, g.damping);
+            data.set_motor_max_force(axis, g.max_torque);
+        }
     }
 
     fn set_motors(&mut self, model: &Model, target: &ReferenceState) {
@@ -457,44 +468,6 @@ impl Humanoid {
         }
     }
 
-    /// Fictitious forces of the root's moving frame, applied to every non-root body.
-    ///
-    /// Rapier moves a kinematic multibody root by re-placing it: the links' velocities stay
-    /// relative to the root and its acceleration never reaches them. In the root frame each body
-    /// feels `F = −m (a₀ + α × r + ω × (ω × r) + 2 ω × v)` and the torque that turns its relative
-    /// Euler equations into the inertial ones, `τ = −(I (α + ω × ω_r) + ω_b × I ω_b − ω_r × I ω_r)`
-    /// with `ω_b = ω + ω_r` (r from the root origin, v and ω_r relative, all in world axes).
-    fn apply_inertial_forces(&mut self, target: &ReferenceState) {
-        let p0 = target.pose.root.translation.vector;
-        let (a0, w, alpha) = (target.root_linear_acc, target.root_angular, target.root_angular_acc);
-        for &h in &self.bodies {
-            if h == self.root {
-                continue;
-            }
-            let Some(rb) = self.world.bodies.get_mut(h) else { continue };
-            rb.reset_forces(false);
-            let m = rb.mass();
-            let r = vn(rb.center_of_mass()) - p0;
-            let vrel = vn(rb.linvel());
-            let wr = vn(rb.angvel());
-            let f = -m * (a0 + alpha.cross(&r) + w.cross(&w.cross(&r)) + 2.0 * w.cross(&vrel));
-            let mp = &rb.mass_properties().local_mprops;
-            let rot = qn(rb.rotation() * mp.principal_inertia_local_frame);
-            let inv = mp.inv_principal_inertia;
-            let diag = Vector3::new(
-                if inv.x > 0.0 { 1.0 / inv.x } else { 0.0 },
-                if inv.y > 0.0 { 1.0 / inv.y } else { 0.0 },
-                if inv.z > 0.0 { 1.0 / inv.z } else { 0.0 },
-            );
-            let r3 = rot.to_rotation_matrix();
-            let iw = r3.matrix() * Matrix3::from_diagonal(&diag) * r3.matrix().transpose();
-            let wb = w + wr;
-            let tau = -(iw * (alpha + w.cross(&wr)) + wb.cross(&(iw * wb)) - wr.cross(&(iw * wr)));
-            rb.add_force(v(&f), false);
-            rb.add_torque(v(&tau), false);
-        }
-    }
-
     fn check_finite(&self) -> Result<()> {
         let bad = |what: String| PlaybackError::Diverged { time: self.time, step: self.steps, what };
         for &h in &self.bodies {
@@ -545,6 +518,19 @@ impl Humanoid {
         self.bodies.iter().fold((0.0f64, 0.0f64), |(l, a), h| {
             let rb = &self.world.bodies[*h];
             (l.max(rb.linvel().length()), a.max(rb.angvel().length()))
+        })
+    }
+
+    /// The fastest joint: its model joint index and its speed (rad/s; m/s for prismatic).
+    pub fn fastest_joint(&self) -> (usize, f64) {
+        let Some(mbody) = self.world.multibody_joints.get_multibody(self.mb) else { return (0, 0.0) };
+        let v = mbody.generalized_velocity();
+        self.joints.iter().fold((0, 0.0), |best, sj| {
+            let Some(link) = mbody.link(sj.link) else { return best };
+            let a = link.assembly_id();
+            let n = if sj.kind == SimJointKind::Spherical { 3 } else { 1 };
+            let speed = v.rows(a, n).norm();
+            if speed > best.1 { (sj.joint, speed) } else { best }
         })
     }
 
