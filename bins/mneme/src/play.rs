@@ -62,7 +62,7 @@ struct Source {
     walk: Option<Vec<u64>>,
 }
 
-fn load_clip(model: &Model, path: &PathBuf) -> Result<Source> {
+fn load_clip(model: &Model, path: &std::path::Path) -> Result<Source> {
     let is_mcap = path.extension().is_some_and(|e| e.eq_ignore_ascii_case("mcap"));
     let reference = if is_mcap {
         let rec = crate::replay::load_recording(path, model)?;
@@ -75,7 +75,7 @@ fn load_clip(model: &Model, path: &PathBuf) -> Result<Source> {
     Ok(Source { description: path.display().to_string(), reference, primitives: None, walk: None })
 }
 
-fn generated(model: &Model, args: &PlayArgs, memory_path: &PathBuf) -> Result<Source> {
+fn generated(model: &Model, args: &PlayArgs, memory_path: &std::path::Path) -> Result<Source> {
     let memory = crate::replay::load_memory(memory_path)?;
     let steps = args.generate.unwrap_or(10);
     if steps == 0 {

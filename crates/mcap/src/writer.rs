@@ -243,8 +243,7 @@ impl<W: Write + Seek> McapWriter<W> {
     /// Writes one playback tracking frame on `/mneme/playback` (`joints` names the errors; used once).
     pub fn write_playback_step(&mut self, step: &messages::PlaybackStep, joints: &[String]) -> Result<()> {
         let meta = || BTreeMap::from([("joints".to_string(), serde_json::to_string(joints).unwrap_or_default())]);
-        let ch =
-            self.channel(topics::PLAYBACK, "mneme.PlaybackStep", messages::playback_step_schema, "json", meta)?;
+        let ch = self.channel(topics::PLAYBACK, "mneme.PlaybackStep", messages::playback_step_schema, "json", meta)?;
         self.put_json(ch, step.timestamp.nanos(), step)?;
         Ok(())
     }

@@ -129,7 +129,10 @@ impl Humanoid {
                 offset[j.child_link] = offset[j.parent_link] * j.origin;
             } else {
                 if matches!(j.kind, JointKind::Floating) {
-                    return Err(PlaybackError::Model(format!("joint '{}' is floating: only the root may float", j.name)));
+                    return Err(PlaybackError::Model(format!(
+                        "joint '{}' is floating: only the root may float",
+                        j.name
+                    )));
                 }
                 owner[j.child_link] = j.child_link;
             }
@@ -184,7 +187,8 @@ impl Humanoid {
             } else {
                 RigidBodyBuilder::dynamic()
             };
-            let rb = builder.pose(iso(&link_poses[owner_link])).additional_mass_properties(mass).can_sleep(false).build();
+            let rb =
+                builder.pose(iso(&link_poses[owner_link])).additional_mass_properties(mass).can_sleep(false).build();
             let handle = world.bodies.insert(rb);
             let mut colliders = Vec::new();
             for &l in &members {
@@ -233,9 +237,8 @@ impl Humanoid {
             let (parent_body, parent_offset) = link_body[j.parent_link];
             let child_body = link_body[j.child_link].0;
             // Rapier's first free axis is X: turn the frames so that X is the joint axis.
-            let turn = UnitQuaternion::rotation_between(&Vector3::x(), &axis).unwrap_or_else(|| {
-                UnitQuaternion::from_axis_angle(&Vector3::z_axis(), std::f64::consts::PI)
-            });
+            let turn = UnitQuaternion::rotation_between(&Vector3::x(), &axis)
+                .unwrap_or_else(|| UnitQuaternion::from_axis_angle(&Vector3::z_axis(), std::f64::consts::PI));
             let turn = Isometry3::from_parts(Translation3::identity(), turn);
             let (frame1, frame2) = match kind {
                 SimJointKind::Spherical => (parent_offset * j.origin, Isometry3::identity()),
@@ -269,7 +272,8 @@ impl Humanoid {
             return Err(PlaybackError::Model("the root link is not part of the multibody".into()));
         };
         for (sj, h) in joints.iter_mut().zip(&handles) {
-            let (_, link) = world.multibody_joints.get(*h).ok_or_else(|| PlaybackError::Model("lost a joint".into()))?;
+            let (_, link) =
+                world.multibody_joints.get(*h).ok_or_else(|| PlaybackError::Model("lost a joint".into()))?;
             sj.link = link;
         }
         let ground = if config.has_ground() {
@@ -406,7 +410,8 @@ impl Humanoid {
         let offset = wanted.translation.vector - target.pose.root.translation.vector;
         let lin = target.root_linear + target.root_angular.cross(&offset);
         let data = &mut root.joint.data;
-        let axes = [JointAxis::LinX, JointAxis::LinY, JointAxis::LinZ, JointAxis::AngX, JointAxis::AngY, JointAxis::AngZ];
+        let axes =
+            [JointAxis::LinX, JointAxis::LinY, JointAxis::LinZ, JointAxis::AngX, JointAxis::AngY, JointAxis::AngZ];
         for (k, axis) in axes.into_iter().enumerate() {
             let (error, vel) = if k < 3 { (dp[k], lin[k]) } else { (dr[k - 3], target.root_angular[k - 3]) };
             data.set_motor(axis, coords[k] + error, vel, g.stiffness, g.damping);
@@ -455,13 +460,7 @@ impl Humanoid {
                             - std::f64::consts::PI;
                     }
                     let data = &mut link.joint.data;
-                    data.set_motor(
-                        axis,
-                        wanted,
-                        target.joint_velocity[j.dof_offset],
-                        g.stiffness,
-                        g.damping,
-                    );
+                    data.set_motor(axis, wanted, target.joint_velocity[j.dof_offset], g.stiffness, g.damping);
                     data.set_motor_max_force(axis, g.max_torque);
                 }
             }
@@ -473,7 +472,10 @@ impl Humanoid {
         for &h in &self.bodies {
             let rb = &self.world.bodies[h];
             let p = rb.position();
-            let ok = p.translation.is_finite() && p.rotation.is_finite() && rb.linvel().is_finite() && rb.angvel().is_finite();
+            let ok = p.translation.is_finite()
+                && p.rotation.is_finite()
+                && rb.linvel().is_finite()
+                && rb.angvel().is_finite();
             if !ok {
                 return Err(bad(format!("body {h:?} has a non-finite pose or velocity")));
             }

@@ -168,8 +168,11 @@ pub fn play(model: &Model, reference: &Reference, config: &PlaybackConfig) -> Re
             }
             if now != *before {
                 let name = model.links[link].name.clone();
-                let kind =
-                    if now { PlaybackEventKind::ContactBegin { link: name } } else { PlaybackEventKind::ContactEnd { link: name } };
+                let kind = if now {
+                    PlaybackEventKind::ContactBegin { link: name }
+                } else {
+                    PlaybackEventKind::ContactEnd { link: name }
+                };
                 events.push(PlaybackEvent { time, kind });
                 *before = now;
             }
