@@ -59,11 +59,13 @@ impl Default for JointGains {
 }
 
 impl JointGains {
-    /// The kinematic root's servo: critically damped at 60 Hz with a force limit (1e9) that never
-    /// binds, so the root follows the reference within about `acceleration / stiffness`.
+    /// The kinematic root's servo: critically damped at 60 Hz, so the root follows the reference
+    /// within about `acceleration / stiffness`. Its limit (20 kN, 20 kN·m) is about 45 g on the
+    /// bundled 45 kg humanoid, above what the clips ask (peak 285 m/s² in `roll`), and keeps a jump
+    /// in the reference (a loop seam, a glitch in decoded motion) from flinging the body.
     pub fn root_servo() -> Self {
         let omega = 2.0 * std::f64::consts::PI * 60.0;
-        Self { stiffness: omega * omega, damping: 2.0 * omega, max_torque: 1e9 }
+        Self { stiffness: omega * omega, damping: 2.0 * omega, max_torque: 2e4 }
     }
 
     fn validate(&self, name: &str) -> Result<()> {

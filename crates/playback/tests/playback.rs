@@ -219,3 +219,25 @@ fn bad_input_is_a_typed_error() {
     massless.links[5].inertial = None;
     assert!(matches!(play(&massless, &reference, &PlaybackConfig::default()), Err(PlaybackError::Model(_))));
 }
+
+#[test]
+fn a_jump_in_the_reference_root_is_followed_without_blowing_up() {
+    // A loop seam or a glitch in decoded motion: the reference root jumps 1.5 m in one step. The
+    // root servo's force limit turns that into a hard but finite pull.
+    let model = bundled_humanoid().unwrap();
+    let pose = clip(&model, "walk").poses[0].clone();
+    let mut moved = pose.clone();
+    moved.root.translation.vector.x += 1.5;
+    let reference = Reference::new(
+        &model,
+        vec![0.0, 0.5, 0.5 + 1.0 / 240.0, 2.0],
+        vec![pose.clone(), pose, moved.clone(), moved.clone()],
+    )
+    .unwrap();
+    let r = play(&model, &reference, &PlaybackConfig::default()).unwrap();
+    let last = &r.frames.last().unwrap().pose;
+    let off = (last.root.translation.vector - moved.root.translation.vector).norm();
+    eprintln!("after the jump: max speed {:.1} m/s, root {off:.4} m off at the end", r.max_linear_speed);
+    assert!(off < 0.01, "the root settles back on the reference");
+    assert!(r.max_linear_speed < 100.0);
+}
