@@ -8,7 +8,9 @@
 //! stream to recognise the second pass, and finally takes the product's path: the stream's poses
 //! become an MCAP recording, the learner replays it for two epochs as the daemon would, and the
 //! result (segments, events, the humanoid with its primitives, the memory), a memory snapshot and an
-//! HTML report are written; it prints the primitives and transitions it found.
+//! HTML report are written; it prints the primitives and transitions it found. Last, ten primitives
+//! generated from the learned motion graph are performed by the physics humanoid and written as a
+//! playback MCAP.
 
 use std::path::PathBuf;
 use std::time::Instant;
@@ -233,6 +235,23 @@ on-line learning from the recording, 2 epochs (`mneme replay`: poses -> features
     );
     let report = out.join("report.html");
     crate::report::run(crate::report::ReportArgs { result, out: report, channels: 4 })?;
+    println!(
+        "\nphysics playback (`mneme play`): ten primitives generated from the learned motion graph, performed by the rapier humanoid (root following the generated root motion):"
+    );
+    crate::play::run(crate::play::PlayArgs {
+        clip: None,
+        memory: Some(out.join("memory")),
+        generate: Some(10),
+        start: None,
+        seed: Some(1),
+        blend: 0.3,
+        root: "kinematic".into(),
+        rate: None,
+        config: None,
+        out: out.join("play.mcap"),
+        mcap_rate: 60.0,
+        json: Some(out.join("play.json")),
+    })?;
     Ok(())
 }
 
