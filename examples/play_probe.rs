@@ -21,6 +21,9 @@ fn main() {
     if let Some(d) = env("DAMPING") {
         config.gains.damping = d;
     }
+    if std::env::var("SELF_COLLISION").is_ok() {
+        config.self_collision = true;
+    }
     if let Some(i) = env("PGS") {
         config.pgs_iterations = i as usize;
     }

@@ -140,7 +140,7 @@ impl Default for PlaybackConfig {
             joint_gains: BTreeMap::new(),
             gravity: 9.81,
             ground: None,
-            self_collision: false,
+            self_collision: true,
             root_gains: JointGains::root_servo(),
             solver_iterations: 1,
             pgs_iterations: 8,

@@ -241,3 +241,15 @@ fn a_jump_in_the_reference_root_is_followed_without_blowing_up() {
     assert!(off < 0.01, "the root settles back on the reference");
     assert!(r.max_linear_speed < 100.0);
 }
+
+#[test]
+fn self_collision_between_non_adjacent_links_is_simulated() {
+    // In `punch` the arms meet the body: with self-collision on they are stopped, off they pass.
+    let model = bundled_humanoid().unwrap();
+    let reference = Reference::from_clip(&model, &clip(&model, "punch")).unwrap();
+    let on = play(&model, &reference, &PlaybackConfig::default()).unwrap();
+    let off = play(&model, &reference, &PlaybackConfig { self_collision: false, ..Default::default() }).unwrap();
+    eprintln!("punch mean RMS: self-collision on {:.4}, off {:.4} rad", on.mean_rms, off.mean_rms);
+    assert!(on.mean_rms > off.mean_rms + 0.005, "contacts between links change the motion");
+    assert!(on.mean_rms < 0.1);
+}
