@@ -83,6 +83,12 @@ fn humanoid(c: &mut Criterion) {
             PlaybackConfig { root: RootMode::Kinematic, solver_iterations: iters, ..Default::default() },
         ));
     }
+    for root in [RootMode::Fixed, RootMode::Kinematic] {
+        configs.push((
+            format!("{}_no_self_collision", format!("{root:?}").to_lowercase()),
+            PlaybackConfig { root, self_collision: false, ..Default::default() },
+        ));
+    }
     configs.push((
         "kinematic_1_pgs_sweep".into(),
         PlaybackConfig { root: RootMode::Kinematic, pgs_iterations: 1, ..Default::default() },
