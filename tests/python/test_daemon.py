@@ -140,3 +140,36 @@ def test_marker_frames_are_solved_by_ik_and_learned(tmp_path, mneme_bin, recordi
     exact = memory_of(tmp_path / "exact.mcap")
     assert memory["counters"]["frames"] == n
     assert memory["counters"]["segments"] * 2 >= exact["counters"]["segments"], (memory["counters"], exact["counters"])
+
+
+def test_generate_request_performs_learned_motion_on_the_physics_humanoid(tmp_path, mneme_bin, clips):
+    prefix = f"mneme-py-{os.getpid()}-d"
+    picked = [c for c in clips if c.stem.removeprefix("humanoid3d_") in ("walk", "punch", "jump", "kick", "run")]
+    recording = tmp_path / "rec.mcap"
+    run(mneme_bin, "record", "--from", *picked, "--passes", "8", "--shuffle", "--seed", "8", "--rate", "30",
+        "--out", recording)
+    mem = tmp_path / "mem"
+    d = Daemon(mneme_bin, prefix, mem, "--snapshot-every", "0")
+    # Nothing learned yet: a clear refusal, and the daemon carries on.
+    early = run(mneme_bin, "generate", "--prefix", prefix, "--json", check=False)
+    assert early.returncode != 0 and "no transitions learned yet" in early.stderr
+    n = frames_of(recording)
+    run(mneme_bin, "publish", recording, "--prefix", prefix, "--speed", "max")
+    assert d.wait_learned(n)["edges"] > 0
+    res = run(mneme_bin, "generate", "--prefix", prefix, "--steps", "6", "--seed", "3", "--json")
+    reply = json.loads(res.stdout)
+    assert reply["status"] == 0 and 1 <= reply["walk_len"] <= 6, reply
+    assert reply["mean_rms"] < 0.15 and reply["steps"] == round(reply["duration_s"] * 240)
+    path = reply["path"]
+    assert path.startswith(str(mem / "generated")), path
+    with open(path, "rb") as f:
+        topics = {c.topic for _, c, _ in make_reader(f).iter_messages()}
+    assert {"/mneme/pose", "/tf", "/mneme/reference/pose", "/mneme/playback", "/labels"} <= topics
+    # The same request on the same memory gives the same walk and tracking.
+    again = json.loads(run(mneme_bin, "generate", "--prefix", prefix, "--steps", "6", "--seed", "3", "--json").stdout)
+    assert again["walk"] == reply["walk"] and again["mean_rms"] == reply["mean_rms"]
+    bad = run(mneme_bin, "generate", "--prefix", prefix, "--start", "987654", check=False)
+    assert bad.returncode != 0 and "unknown primitive 987654" in bad.stderr
+    assert d.status()["learned"] == n  # ingest and learning carried on
+    code, log = d.stop()
+    assert code == 0 and "generate request" in log, log

@@ -176,6 +176,81 @@ pub fn status(args: StatusArgs) -> Result<()> {
     Ok(())
 }
 
+/// Arguments of `mneme generate`.
+#[derive(Args, Debug)]
+pub struct GenerateArgs {
+    /// Service prefix of the daemon.
+    #[arg(long, default_value = "mneme")]
+    pub prefix: String,
+    /// Primitives to generate.
+    #[arg(long, default_value_t = 10)]
+    pub steps: u32,
+    /// Start primitive (default: the one with the most observed transitions out).
+    #[arg(long)]
+    pub start: Option<u64>,
+    /// Sample the walk with this seed (default: most probable transitions).
+    #[arg(long)]
+    pub seed: Option<u64>,
+    /// Root mode of the physics playback: fixed, kinematic or free.
+    #[arg(long, default_value = "kinematic")]
+    pub root: String,
+    /// Seconds to wait for the reply.
+    #[arg(long, default_value_t = 120.0)]
+    pub timeout: f64,
+    /// Print JSON.
+    #[arg(long)]
+    pub json: bool,
+}
+
+/// Runs `mneme generate`: asks a running mnemed to generate motion from its current memory and
+/// perform it on the physics humanoid; prints the walk, the tracking and where the MCAP is.
+pub fn generate(args: GenerateArgs) -> Result<()> {
+    use mneme_bus::{GenerateRequest, generate_status, root_mode};
+    let root = match args.root.as_str() {
+        "fixed" => root_mode::FIXED,
+        "kinematic" => root_mode::KINEMATIC,
+        "free" => root_mode::FREE,
+        other => anyhow::bail!("unknown root mode '{other}' (fixed, kinematic, free)"),
+    };
+    let request = GenerateRequest {
+        steps: args.steps,
+        start: args.start.unwrap_or(u64::MAX),
+        seed: args.seed.unwrap_or(u64::MAX),
+        root,
+        ..Default::default()
+    };
+    let r = mneme_bus::request_generate(&args.prefix, request, Duration::from_secs_f64(args.timeout.max(0.1)))?;
+    let walk: Vec<u64> = r.walk[..(r.walk_len as usize).min(mneme_bus::MAX_WALK)].to_vec();
+    let (path, message) = (mneme_bus::text(&r.path), mneme_bus::text(&r.message));
+    if args.json {
+        let doc = serde_json::json!({
+            "status": r.status, "walk": walk, "walk_len": r.walk_len, "steps": r.steps, "duration_s": r.duration_s,
+            "mean_rms": r.mean_rms, "root_rms": r.root_rms,
+            "fell_at_s": if r.fell_at_s >= 0.0 { Some(r.fell_at_s) } else { None },
+            "realtime_factor": r.realtime_factor, "path": path, "message": message,
+        });
+        println!("{}", serde_json::to_string_pretty(&doc)?);
+    }
+    if r.status != generate_status::OK {
+        anyhow::bail!("the daemon could not generate: {message}");
+    }
+    if !args.json {
+        let ids: Vec<String> = walk.iter().map(|p| p.to_string()).collect();
+        println!("walk ({} primitives): {}", r.walk_len, ids.join(" -> "));
+        println!(
+            "played {:.2} s ({} steps, {:.1}x real time): mean joint rms {:.4} rad, root rms {:.4} m, {}",
+            r.duration_s,
+            r.steps,
+            r.realtime_factor,
+            r.mean_rms,
+            r.root_rms,
+            if r.fell_at_s >= 0.0 { format!("fell at {:.2} s", r.fell_at_s) } else { "no fall".into() }
+        );
+        println!("wrote {path}");
+    }
+    Ok(())
+}
+
 /// Arguments of `mneme watch`.
 #[derive(Args, Debug)]
 pub struct WatchArgs {

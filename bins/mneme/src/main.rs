@@ -69,6 +69,8 @@ enum Command {
     Status(bus::StatusArgs),
     /// Print a running mnemed's learner events as they happen.
     Watch(bus::WatchArgs),
+    /// Ask a running mnemed to generate motion from its memory and perform it on the physics humanoid.
+    Generate(bus::GenerateArgs),
 }
 
 fn main() -> std::process::ExitCode {
@@ -91,6 +93,7 @@ fn main() -> std::process::ExitCode {
         Command::Publish(args) => bus::publish(args),
         Command::Status(args) => bus::status(args),
         Command::Watch(args) => bus::watch(args),
+        Command::Generate(args) => bus::generate(args),
     };
     match result {
         Ok(()) => std::process::ExitCode::SUCCESS,

@@ -7,8 +7,7 @@ use anyhow::{Context, Result, bail};
 use clap::Args;
 use mneme_kinematics::{Clip, Model, bundled_humanoid};
 use mneme_learner::WalkMode;
-use mneme_mcap::messages::{PlaybackEventMessage, PlaybackStep, Stamp};
-use mneme_mcap::{McapWriter, WriterOptions, nanos};
+use mneme_mcap::{McapWriter, WriterOptions, write_playback};
 use mneme_playback::{PlaybackConfig, PlaybackEventKind, PlaybackResult, Reference, RootMode, play};
 use serde_json::json;
 
@@ -81,21 +80,9 @@ fn generated(model: &Model, args: &PlayArgs, memory_path: &std::path::Path) -> R
     if steps == 0 {
         bail!("--generate needs at least one primitive");
     }
-    let start = match args.start {
+    let start = match args.start.or_else(|| memory.busiest_primitive()) {
         Some(s) => s,
-        None => {
-            let mut best: Option<(u64, u64)> = None;
-            for e in memory.graph.edges() {
-                let out = memory.graph.out_count(e.from);
-                if best.is_none_or(|(_, n)| out > n) {
-                    best = Some((e.from, out));
-                }
-            }
-            match best {
-                Some((id, _)) => id,
-                None => bail!("{} has no observed transitions to generate from", memory_path.display()),
-            }
-        }
+        None => bail!("{} has no observed transitions to generate from", memory_path.display()),
     };
     let mode = args.seed.map_or(WalkMode::MostProbable, WalkMode::Sampled);
     let motion = memory
@@ -205,80 +192,7 @@ fn print_summary(source: &Source, r: &PlaybackResult, wall: f64, duration: f64) 
 fn write_mcap(model: &Model, args: &PlayArgs, source: &Source, r: &PlaybackResult) -> Result<()> {
     let file = std::fs::File::create(&args.out).with_context(|| format!("creating {}", args.out.display()))?;
     let mut w = McapWriter::new(std::io::BufWriter::new(file), WriterOptions::default())?;
-    w.add_robot(model, 0)?;
-    let joints: Vec<String> = r.tracking.iter().map(|t| t.joint.clone()).collect();
-    let every = ((r.rate / args.mcap_rate).round() as usize).max(1);
-    let mut reference = mneme_kinematics::Pose::rest(model);
-    let mut errors = Vec::with_capacity(joints.len());
-    let mut contacts: Vec<String> = Vec::new();
-    let mut event = 0;
-    let mut last_label: Option<u64> = None;
-    let frame_of = |t: f64| {
-        let times = source.reference.times();
-        times.partition_point(|&x| x <= t).saturating_sub(1)
-    };
-    for (i, frame) in r.frames.iter().enumerate() {
-        while event < r.events.len() && r.events[event].time <= frame.time + 1e-12 {
-            let e = &r.events[event];
-            let (kind, link, drop) = match &e.kind {
-                PlaybackEventKind::ContactBegin { link } => {
-                    contacts.push(link.clone());
-                    ("contact_begin", Some(link.clone()), None)
-                }
-                PlaybackEventKind::ContactEnd { link } => {
-                    contacts.retain(|l| l != link);
-                    ("contact_end", Some(link.clone()), None)
-                }
-                PlaybackEventKind::Fall { drop } => ("fall", None, Some(*drop)),
-            };
-            w.write_playback_event(&PlaybackEventMessage {
-                timestamp: Stamp::from_nanos(nanos(e.time)?),
-                kind: kind.into(),
-                link,
-                drop,
-            })?;
-            event += 1;
-        }
-        if i % every != 0 {
-            continue;
-        }
-        let t = nanos(frame.time)?;
-        let index = (i / every) as u64;
-        w.write_pose(model, t, index, &frame.pose)?;
-        source.reference.sample(model, source.reference.start() + frame.time, &mut reference);
-        w.write_reference_pose(model, t, index, &reference)?;
-        errors.clear();
-        for (ji, j) in model.moving_joints() {
-            errors.push(match j.kind {
-                mneme_kinematics::JointKind::Spherical | mneme_kinematics::JointKind::Floating => {
-                    mneme_playback::rotation_distance(
-                        &frame.pose.joint_rotation(model, ji),
-                        &reference.joint_rotation(model, ji),
-                    )
-                }
-                _ => (frame.pose.values[j.value_offset] - reference.values[j.value_offset]).abs(),
-            });
-        }
-        let root_error = (frame.pose.root.translation.vector - reference.root.translation.vector).norm();
-        w.write_playback_step(
-            &PlaybackStep {
-                timestamp: Stamp::from_nanos(t),
-                index,
-                joint_errors: errors.clone(),
-                mean_error: frame.mean_error,
-                root_error,
-                contacts: contacts.clone(),
-            },
-            &joints,
-        )?;
-        if let Some(primitives) = &source.primitives {
-            let p = primitives[frame_of(source.reference.start() + frame.time).min(primitives.len() - 1)];
-            if last_label != Some(p) {
-                w.write_label(t, &format!("primitive {p}"), Some(p))?;
-                last_label = Some(p);
-            }
-        }
-    }
+    write_playback(&mut w, model, &source.reference, r, source.primitives.as_deref(), args.mcap_rate)?;
     w.finish()?.into_inner().map_err(|e| anyhow::anyhow!("flushing {}: {}", args.out.display(), e.error()))?;
     Ok(())
 }

@@ -14,21 +14,31 @@
 //! what is queued, close the open segment, write a snapshot, exit 0. On start the newest valid
 //! snapshot in the memory directory is restored (or an empty memory made at `rate`).
 //!
+//! Generate requests (`<prefix>/generate`) are handed to the learner thread, which gives a copy of
+//! the memory to a generator thread: it walks the motion graph, performs the motion on the physics
+//! humanoid (`mneme-playback`) and writes a playback MCAP under `<memory_dir>/generated/`; the
+//! reply (walk, tracking, path) goes back through the ingest thread. Neither ingest nor learning
+//! waits for it.
+//!
 //! Settings: embedded defaults, then a TOML file (`--config`, same keys, plus a `[learner]` table of
 //! `LearnerConfig`), then flags.
 
 use std::collections::VecDeque;
 use std::path::PathBuf;
 use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
+use std::sync::mpsc::{Receiver, Sender};
 use std::sync::{Arc, Condvar, Mutex};
 use std::time::{Duration, Instant};
 
 use anyhow::{Context, Result, bail};
 use clap::{Parser, ValueEnum};
-use mneme_bus::{BUS_VERSION, MarkerFrame, PoseFrame, ServiceNames, StatusReply, control, reject};
+use mneme_bus::{
+    BUS_VERSION, GenerateReply, GenerateRequest, MarkerFrame, PoseFrame, ServiceNames, StatusReply, control,
+    generate_status, reject, root_mode,
+};
 use mneme_kinematics::nalgebra::Point3;
 use mneme_kinematics::{IkConfig, IkSolver, MarkerSet, Model, Pose};
-use mneme_learner::{Learner, LearnerConfig, LearnerEvent, PosePipeline};
+use mneme_learner::{Learner, LearnerConfig, LearnerEvent, Memory, PosePipeline, WalkMode};
 use mneme_mcap::SnapshotStore;
 use serde::Deserialize;
 
@@ -277,6 +287,10 @@ fn status(c: &Counters, queue: &FrameQueue, started: Instant) -> StatusReply {
 }
 
 /// The learner thread: queue -> pose pipeline -> events and snapshots.
+/// A generate request on its way: its id at the ingest thread and what was asked.
+type GenerateJob = (u64, GenerateRequest);
+
+#[allow(clippy::too_many_arguments)]
 fn learn(
     mut pipeline: PosePipeline,
     queue: Arc<FrameQueue>,
@@ -285,6 +299,8 @@ fn learn(
     store: SnapshotStore,
     names: ServiceNames,
     every: f64,
+    jobs: Receiver<GenerateJob>,
+    generator: Sender<(u64, GenerateRequest, Box<Memory>)>,
 ) -> Result<()> {
     let node = mneme_bus::node(false)?;
     let events_service = mneme_bus::event_service(&node, &names)?;
@@ -307,6 +323,10 @@ fn learn(
         Ok(())
     };
     loop {
+        while let Ok((id, request)) = jobs.try_recv() {
+            // A copy of the memory as it is now; the generator thread does the rest.
+            let _ = generator.send((id, request, Box::new(pipeline.learner().memory().clone())));
+        }
         let item = queue.pop(Duration::from_millis(20));
         let epoch = pipeline.learner().memory().epochs;
         // The pose of a frame: as sent, or solved from the markers by on-line IK; with the
@@ -371,6 +391,84 @@ fn learn(
     }
     save(&pipeline, &counters)?;
     Ok(())
+}
+
+/// Generates the motion a request asks for from `memory`, performs it on the physics humanoid and
+/// writes the playback MCAP under `dir`; every failure becomes a reply with a message.
+fn generate(
+    model: &Model,
+    memory: &Memory,
+    request: &GenerateRequest,
+    dir: &std::path::Path,
+    id: u64,
+) -> GenerateReply {
+    let mut reply = GenerateReply::default();
+    let fail = |mut reply: GenerateReply, status: u32, message: String| {
+        tracing::warn!("generate request {id}: {message}");
+        reply.status = status;
+        mneme_bus::set_text(&mut reply.message, &message);
+        reply
+    };
+    let root = match request.root {
+        root_mode::FIXED => mneme_playback::RootMode::Fixed,
+        root_mode::KINEMATIC => mneme_playback::RootMode::Kinematic,
+        root_mode::FREE => mneme_playback::RootMode::Free,
+        other => return fail(reply, generate_status::BAD_REQUEST, format!("unknown root mode {other}")),
+    };
+    if request.version != BUS_VERSION || request.steps == 0 || request.steps > 1000 {
+        let message =
+            format!("version {} (expected {BUS_VERSION}), steps {} (1..=1000)", request.version, request.steps);
+        return fail(reply, generate_status::BAD_REQUEST, message);
+    }
+    let start = if request.start == u64::MAX { memory.busiest_primitive() } else { Some(request.start) };
+    let Some(start) = start else {
+        return fail(reply, generate_status::NOTHING_LEARNED, "no transitions learned yet".into());
+    };
+    if !memory.graph.primitives().any(|p| p == start) {
+        return fail(reply, generate_status::BAD_REQUEST, format!("unknown primitive {start}"));
+    }
+    let mode = if request.seed == u64::MAX { WalkMode::MostProbable } else { WalkMode::Sampled(request.seed) };
+    let run = || -> Result<(mneme_learner::GeneratedMotion, mneme_playback::Reference, mneme_playback::PlaybackResult, f64, PathBuf)> {
+        let motion = memory.generate_poses(model, start, request.steps as usize, mode, 0.3)?;
+        let reference = mneme_playback::Reference::at_rate(model, motion.rate, motion.poses.clone())?;
+        let config = mneme_playback::PlaybackConfig { root, ..Default::default() };
+        let started = Instant::now();
+        let result = mneme_playback::play(model, &reference, &config)?;
+        let wall = started.elapsed().as_secs_f64();
+        std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
+        let stamp = std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).map(|d| d.as_millis()).unwrap_or(0);
+        let path = dir.join(format!("generated-{stamp}-{id}.mcap"));
+        let file = std::fs::File::create(&path).with_context(|| format!("creating {}", path.display()))?;
+        let mut w = mneme_mcap::McapWriter::new(std::io::BufWriter::new(file), mneme_mcap::WriterOptions::default())?;
+        mneme_mcap::write_playback(&mut w, model, &reference, &result, Some(&motion.primitives), 60.0)?;
+        w.finish()?.into_inner().map_err(|e| anyhow::anyhow!("flushing {}: {}", path.display(), e.error()))?;
+        Ok((motion, reference, result, wall, path))
+    };
+    match run() {
+        Ok((motion, reference, result, wall, path)) => {
+            reply.status = generate_status::OK;
+            reply.walk_len = motion.walk.len() as u32;
+            for (slot, p) in reply.walk.iter_mut().zip(&motion.walk) {
+                *slot = *p;
+            }
+            reply.steps = result.frames.len() as u64;
+            reply.duration_s = reference.duration();
+            reply.mean_rms = result.mean_rms;
+            reply.root_rms = result.root_rms;
+            reply.fell_at_s = result.fell_at.unwrap_or(-1.0);
+            reply.realtime_factor = reference.duration() / wall.max(1e-9);
+            mneme_bus::set_text(&mut reply.path, &path.display().to_string());
+            tracing::info!(
+                "generate request {id}: {} primitives, {:.1} s, mean joint RMS {:.4} rad, written to {}",
+                motion.walk.len(),
+                reference.duration(),
+                result.mean_rms,
+                path.display()
+            );
+            reply
+        }
+        Err(e) => fail(reply, generate_status::FAILED, format!("{e:#}")),
+    }
 }
 
 fn publish(
@@ -487,15 +585,42 @@ fn run(args: Args) -> Result<()> {
         .map_err(mneme_bus::BusError::ipc)?;
     let control = mneme_bus::control_service(&node, &names)?;
     let server = control.server_builder().create().map_err(mneme_bus::BusError::ipc)?;
+    let generate_service = mneme_bus::generate_service(&node, &names)?;
+    let generate_server = generate_service.server_builder().create().map_err(mneme_bus::BusError::ipc)?;
     let queue = Arc::new(FrameQueue::new(s.queue));
     let counters = Arc::new(Counters::default());
     let snapshot_now = Arc::new(AtomicBool::new(false));
+    let (job_tx, job_rx) = std::sync::mpsc::channel::<GenerateJob>();
+    let (memory_tx, memory_rx) = std::sync::mpsc::channel::<(u64, GenerateRequest, Box<Memory>)>();
+    let (reply_tx, reply_rx) = std::sync::mpsc::channel::<(u64, GenerateReply)>();
     let learner_thread = {
         let (q, c, f, n, every) =
             (queue.clone(), counters.clone(), snapshot_now.clone(), names.clone(), s.snapshot_every);
-        std::thread::Builder::new().name("learner".into()).spawn(move || learn(pipeline, q, c, f, store, n, every))?
+        std::thread::Builder::new()
+            .name("learner".into())
+            .spawn(move || learn(pipeline, q, c, f, store, n, every, job_rx, memory_tx))?
     };
-    tracing::info!("listening on {} (control {}, events {})", names.poses, names.control, names.events);
+    // The generator: one request at a time, each on its own copy of the memory.
+    {
+        let (model, dir) = (model.clone(), s.memory_dir.join("generated"));
+        std::thread::Builder::new().name("generator".into()).spawn(move || {
+            for (id, request, memory) in memory_rx {
+                let reply = generate(&model, &memory, &request, &dir, id);
+                if reply_tx.send((id, reply)).is_err() {
+                    break;
+                }
+            }
+        })?;
+    }
+    let mut pending_generate = Vec::new();
+    let mut next_generate_id = 0u64;
+    tracing::info!(
+        "listening on {} (control {}, generate {}, events {})",
+        names.poses,
+        names.control,
+        names.generate,
+        names.events
+    );
     let mut ingest = Ingest {
         queue: &queue,
         counters: &counters,
@@ -544,6 +669,21 @@ fn run(args: Args) -> Result<()> {
                 u32::from(request.version == BUS_VERSION && (kind == control::STATUS || kind == control::SNAPSHOT));
             if let Err(e) = request.send_copy(reply) {
                 tracing::warn!("status reply not sent: {e:?}");
+            }
+        }
+        while let Some(request) = generate_server.receive().map_err(mneme_bus::BusError::ipc)? {
+            next_generate_id += 1;
+            let job = *request.payload();
+            if job_tx.send((next_generate_id, job)).is_ok() {
+                pending_generate.push((next_generate_id, request));
+            }
+        }
+        while let Ok((id, reply)) = reply_rx.try_recv() {
+            if let Some(i) = pending_generate.iter().position(|(p, _)| *p == id) {
+                let (_, request) = pending_generate.swap_remove(i);
+                if let Err(e) = request.send_copy(reply) {
+                    tracing::warn!("generate reply not sent: {e:?}");
+                }
             }
         }
         if s.status_every > 0.0 && last_status.elapsed().as_secs_f64() >= s.status_every {

@@ -9,6 +9,7 @@
 //! | `<prefix>/markers` | publish-subscribe | [`MarkerFrame`] (`mneme::MarkerFrame`) | mocap -> daemon |
 //! | `<prefix>/events` | publish-subscribe | [`EventFrame`] (`mneme::EventFrame`) | daemon -> any number of subscribers |
 //! | `<prefix>/control` | request-response | [`ControlRequest`] -> [`StatusReply`] | client <-> daemon |
+//! | `<prefix>/generate` | request-response | [`GenerateRequest`] -> [`GenerateReply`] | client <-> daemon: generate motion from the motion graph and perform it on the physics humanoid |
 //!
 //! Every payload starts with `version` ([`BUS_VERSION`]); a frame of another version is rejected and
 //! counted. Pose values are laid out as root position (3), root orientation (w, x, y, z), then the
@@ -346,6 +347,140 @@ pub struct StatusReply {
     pub uptime_s: f64,
 }
 
+/// Most primitives a [`GenerateReply`] lists (a longer walk is truncated in the reply, not in the file).
+pub const MAX_WALK: usize = 64;
+/// Bytes of the text fields of a [`GenerateReply`] (UTF-8, NUL-padded).
+pub const TEXT_BYTES: usize = 256;
+
+/// Outcomes of a generate request ([`GenerateReply::status`]).
+pub mod generate_status {
+    /// Generated, played and written.
+    pub const OK: u32 = 0;
+    /// Unknown version or out-of-range fields.
+    pub const BAD_REQUEST: u32 = 1;
+    /// The memory has no transitions to walk yet.
+    pub const NOTHING_LEARNED: u32 = 2;
+    /// Generation, playback or writing failed (see the message).
+    pub const FAILED: u32 = 3;
+}
+
+/// Root modes of a generate request (see `mneme_playback::RootMode`).
+pub mod root_mode {
+    /// Pinned pelvis.
+    pub const FIXED: u32 = 0;
+    /// Pelvis servoed along the generated root motion.
+    pub const KINEMATIC: u32 = 1;
+    /// Free on the ground.
+    pub const FREE: u32 = 2;
+}
+
+/// Generate `steps` primitives from the motion graph and perform them on the physics humanoid.
+#[derive(Debug, Clone, Copy, ZeroCopySend)]
+#[repr(C)]
+#[type_name("mneme::GenerateRequest")]
+pub struct GenerateRequest {
+    /// [`BUS_VERSION`].
+    pub version: u16,
+    /// Reserved.
+    pub reserved: u16,
+    /// [`root_mode`].
+    pub root: u32,
+    /// Primitives to generate (1..=1000).
+    pub steps: u32,
+    /// Reserved.
+    pub reserved2: u32,
+    /// Start primitive; `u64::MAX` for the one with the most observed transitions out.
+    pub start: u64,
+    /// Seed of a sampled walk; `u64::MAX` to follow the most probable transitions.
+    pub seed: u64,
+}
+
+impl Default for GenerateRequest {
+    fn default() -> Self {
+        Self {
+            version: BUS_VERSION,
+            reserved: 0,
+            root: root_mode::KINEMATIC,
+            steps: 10,
+            reserved2: 0,
+            start: u64::MAX,
+            seed: u64::MAX,
+        }
+    }
+}
+
+/// What a generate request produced.
+#[derive(Debug, Clone, Copy, ZeroCopySend)]
+#[repr(C)]
+#[type_name("mneme::GenerateReply")]
+pub struct GenerateReply {
+    /// [`BUS_VERSION`].
+    pub version: u16,
+    /// Reserved.
+    pub reserved: u16,
+    /// [`generate_status`].
+    pub status: u32,
+    /// Primitives walked (the first [`MAX_WALK`] are in `walk`).
+    pub walk_len: u32,
+    /// Reserved.
+    pub reserved2: u32,
+    /// The primitives walked.
+    pub walk: [u64; MAX_WALK],
+    /// Physics steps simulated.
+    pub steps: u64,
+    /// Duration of the generated motion (s).
+    pub duration_s: f64,
+    /// Mean over joints of the per-joint tracking RMS (rad).
+    pub mean_rms: f64,
+    /// Root position tracking RMS (m).
+    pub root_rms: f64,
+    /// Time of the first fall (s), negative when there was none.
+    pub fell_at_s: f64,
+    /// Simulated time over wall time.
+    pub realtime_factor: f64,
+    /// The playback MCAP written (UTF-8, NUL-padded).
+    pub path: [u8; TEXT_BYTES],
+    /// What went wrong, for a failed request (UTF-8, NUL-padded).
+    pub message: [u8; TEXT_BYTES],
+}
+
+impl Default for GenerateReply {
+    fn default() -> Self {
+        Self {
+            version: BUS_VERSION,
+            reserved: 0,
+            status: generate_status::FAILED,
+            walk_len: 0,
+            reserved2: 0,
+            walk: [0; MAX_WALK],
+            steps: 0,
+            duration_s: 0.0,
+            mean_rms: 0.0,
+            root_rms: 0.0,
+            fell_at_s: -1.0,
+            realtime_factor: 0.0,
+            path: [0; TEXT_BYTES],
+            message: [0; TEXT_BYTES],
+        }
+    }
+}
+
+/// Writes `text` into a NUL-padded field, cut at a character boundary if too long.
+pub fn set_text(field: &mut [u8; TEXT_BYTES], text: &str) {
+    let mut end = text.len().min(TEXT_BYTES);
+    while !text.is_char_boundary(end) {
+        end -= 1;
+    }
+    field.fill(0);
+    field[..end].copy_from_slice(&text.as_bytes()[..end]);
+}
+
+/// Reads a NUL-padded text field.
+pub fn text(field: &[u8; TEXT_BYTES]) -> String {
+    let end = field.iter().position(|&b| b == 0).unwrap_or(TEXT_BYTES);
+    String::from_utf8_lossy(&field[..end]).into_owned()
+}
+
 /// Service names under a prefix.
 #[derive(Debug, Clone)]
 pub struct ServiceNames {
@@ -357,6 +492,8 @@ pub struct ServiceNames {
     pub events: String,
     /// `<prefix>/control`.
     pub control: String,
+    /// `<prefix>/generate`.
+    pub generate: String,
 }
 
 impl ServiceNames {
@@ -367,6 +504,7 @@ impl ServiceNames {
             markers: format!("{prefix}/markers"),
             events: format!("{prefix}/events"),
             control: format!("{prefix}/control"),
+            generate: format!("{prefix}/generate"),
         }
     }
 }
@@ -438,6 +576,35 @@ pub fn control_service(
         .request_response::<ControlRequest, StatusReply>()
         .open_or_create()
         .map_err(BusError::ipc)
+}
+
+/// The generate service (request-response; a request may take seconds: the daemon answers when the
+/// motion has been generated, played and written).
+pub fn generate_service(
+    node: &Node<ipc::Service>,
+    names: &ServiceNames,
+) -> Result<ReqResFactory<ipc::Service, GenerateRequest, (), GenerateReply, ()>> {
+    node.service_builder(&name(&names.generate)?)
+        .request_response::<GenerateRequest, GenerateReply>()
+        .open_or_create()
+        .map_err(BusError::ipc)
+}
+
+/// Sends one generate request and waits up to `timeout` for the reply.
+pub fn request_generate(prefix: &str, request: GenerateRequest, timeout: std::time::Duration) -> Result<GenerateReply> {
+    let node = node(false)?;
+    let names = ServiceNames::new(prefix);
+    let service = generate_service(&node, &names)?;
+    let client = service.client_builder().create().map_err(BusError::ipc)?;
+    let started = std::time::Instant::now();
+    let pending = client.send_copy(request).map_err(BusError::ipc)?;
+    while started.elapsed() < timeout {
+        if let Some(reply) = pending.receive().map_err(BusError::ipc)? {
+            return Ok(*reply);
+        }
+        std::thread::sleep(std::time::Duration::from_millis(2));
+    }
+    Err(BusError::Ipc(format!("no reply on {} within {timeout:?} (is mnemed running?)", names.generate)))
 }
 
 /// A publisher of poses that waits for the daemon when its buffer is full (lossless replay).

@@ -23,6 +23,19 @@ pub struct GeneratedMotion {
 }
 
 impl Memory {
+    /// The primitive with the most observed transitions out (ties: the lowest id): where generation
+    /// starts when the caller names none. `None` before any transition was seen.
+    pub fn busiest_primitive(&self) -> Option<NodeId> {
+        let mut best: Option<(NodeId, u64)> = None;
+        for p in self.graph.primitives() {
+            let n = self.graph.out_count(p);
+            if n > 0 && best.is_none_or(|(_, m)| n > m) {
+                best = Some((p, n));
+            }
+        }
+        best.map(|(p, _)| p)
+    }
+
     /// Generates `steps` primitives from `start` along the motion graph (see [`Memory::generate`])
     /// and decodes the features into poses of `model`, which must be the model the memory learned
     /// from through a [`PosePipeline`].

@@ -31,6 +31,7 @@
 
 pub mod foxglove;
 pub mod messages;
+mod playback;
 mod reader;
 mod recording;
 mod snapshot;
@@ -41,6 +42,7 @@ use std::path::Path;
 
 use thiserror::Error;
 
+pub use playback::write_playback;
 pub use reader::{AttachmentInfo, ChannelInfo, Damage, McapContents, StoredMessage, read_mcap};
 pub use recording::{GroundTruth, PoseRecording, read_recording, write_recording};
 pub use snapshot::{
