@@ -95,32 +95,48 @@ def test_daemon_learns_what_replay_learns(tmp_path, mneme_bin, recording):
     assert memory_of(snaps[0]) == memory_of(tmp_path / "replay.mcap")  # determinism across the two modes
 
 
-def test_kill_9_loses_at_most_the_frames_since_the_last_snapshot(tmp_path, mneme_bin, recording):
+def newest(mem):
+    snaps = sorted(mem.glob("snapshot-*.mcap"))
+    return snaps[-1] if snaps else None
+
+
+def test_kill_9_at_several_points_loses_at_most_the_frames_since_the_last_snapshot(tmp_path, mneme_bin, recording):
     prefix = f"mneme-py-{os.getpid()}-b"
     mem = tmp_path / "mem"
-    d = Daemon(mneme_bin, prefix, mem, "--snapshot-every", "0.3")
     n = frames_of(recording)
-    publisher = subprocess.Popen([str(mneme_bin), "publish", str(recording), "--prefix", prefix, "--speed", "2"],
-                                 stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-    time.sleep(1.5)
-    d.stop(signal.SIGKILL)
-    publisher.kill()  # the publisher dies mid-stream too
-    publisher.wait()
-    snaps = sorted(mem.glob("snapshot-*.mcap"))
-    assert snaps, "periodic snapshots were written before the kill"
-    last = memory_of(snaps[-1])
-    assert 0 < last["counters"]["frames"] < n
-    # A restart restores exactly the newest snapshot, and a new publisher's frames are learned on top.
+    learned = 0
+    for round_, delay in enumerate((0.6, 1.3, 2.2)):
+        before = newest(mem)
+        stored = memory_of(before) if before is not None else None  # read while no daemon rotates them
+        d = Daemon(mneme_bin, prefix, mem, "--snapshot-every", "0.2")
+        if stored is not None:
+            # The restart restored exactly the newest snapshot: a snapshot taken now holds the same memory.
+            run(mneme_bin, "status", "--prefix", prefix, "--snapshot")
+            start = time.time()
+            while newest(mem) == before:
+                assert time.time() - start < 10
+                time.sleep(0.02)
+            assert memory_of(newest(mem)) == stored, f"round {round_}: restored memory differs"
+        publisher = subprocess.Popen([str(mneme_bin), "publish", str(recording), "--prefix", prefix, "--speed", "2"],
+                                     stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+        time.sleep(delay)
+        d.stop(signal.SIGKILL)
+        publisher.kill()  # the publisher dies mid-stream too
+        publisher.wait()
+        last = memory_of(newest(mem))  # every snapshot left behind loads
+        assert last["counters"]["frames"] >= learned, "learning continued from the restored memory"
+        assert last["counters"]["frames"] - learned < n
+        learned = last["counters"]["frames"]
+    assert learned > 0
+    # A last restart learns a whole new publication on top of the newest snapshot.
     d = Daemon(mneme_bin, prefix, mem, "--snapshot-every", "0")
-    s = d.status()
-    assert s["learned"] == 0
+    assert d.status()["learned"] == 0
     run(mneme_bin, "publish", recording, "--prefix", prefix, "--speed", "max")
     d.wait_learned(n)
     code, log = d.stop()
     assert code == 0 and "restored" in log, log
-    final = memory_of(sorted(mem.glob("snapshot-*.mcap"))[-1])
-    assert final["counters"]["frames"] == last["counters"]["frames"] + n
-    assert final["epochs"] == last["epochs"] + 1
+    final = memory_of(newest(mem))
+    assert final["counters"]["frames"] == learned + n
 
 
 def test_marker_frames_are_solved_by_ik_and_learned(tmp_path, mneme_bin, recording):

@@ -82,7 +82,6 @@ pub struct Humanoid {
     /// Rigid body of each model link (merged through fixed joints) and the link's frame in it.
     link_body: Vec<(RigidBodyHandle, Isometry3<f64>)>,
     bodies: Vec<RigidBodyHandle>,
-    body_colliders: Vec<Vec<ColliderHandle>>,
     joints: Vec<SimJoint>,
     root: RigidBodyHandle,
     root_mode: RootMode,
@@ -142,7 +141,6 @@ impl Humanoid {
         let groups = InteractionGroups::new(HUMANOID_GROUP, filter, InteractionTestMode::And);
         let mut body_of_link: Vec<Option<RigidBodyHandle>> = vec![None; n];
         let mut bodies = Vec::new();
-        let mut body_colliders = Vec::new();
         let mut skipped_shapes = 0;
         for owner_link in (0..n).filter(|&l| owner[l] == l) {
             let members: Vec<usize> = (0..n).filter(|&l| owner[l] == owner_link).collect();
@@ -190,7 +188,6 @@ impl Humanoid {
             let rb =
                 builder.pose(iso(&link_poses[owner_link])).additional_mass_properties(mass).can_sleep(false).build();
             let handle = world.bodies.insert(rb);
-            let mut colliders = Vec::new();
             for &l in &members {
                 for c in &model.links[l].collisions {
                     let Some(shape) = collider_for(&c.shape) else {
@@ -205,14 +202,13 @@ impl Humanoid {
                         .friction(config.friction)
                         .collision_groups(groups)
                         .build();
-                    colliders.push(world.colliders.insert_with_parent(col, handle, &mut world.bodies));
+                    world.colliders.insert_with_parent(col, handle, &mut world.bodies);
                 }
             }
             for &l in &members {
                 body_of_link[l] = Some(handle);
             }
             bodies.push(handle);
-            body_colliders.push(colliders);
         }
         let link_body: Vec<(RigidBodyHandle, Isometry3<f64>)> =
             (0..n).map(|l| (body_of_link[l].expect("every link has a body"), offset[l])).collect();
@@ -291,7 +287,6 @@ impl Humanoid {
             mb,
             link_body,
             bodies,
-            body_colliders,
             joints,
             root: body_of_link[0].expect("root body"),
             root_mode: config.root,
@@ -542,26 +537,22 @@ impl Humanoid {
         p.translation.vector.dot(&self.up)
     }
 
-    /// For each body (indexed like the model links that own one), whether it touches the ground.
-    /// Writes one flag per model link (merged links share their body's flag).
+    /// Whether each model link's body touches the ground (links merged into one body share its
+    /// flag), into `out`. Allocates nothing once `out` has grown.
     pub fn ground_contacts(&self, out: &mut Vec<bool>) {
         out.clear();
         out.resize(self.link_body.len(), false);
         let Some(g) = self.ground else { return };
-        let mut touching: Vec<RigidBodyHandle> = Vec::new();
         for pair in self.world.narrow_phase.contact_pairs_with(g) {
             if !pair.has_any_active_contact() {
                 continue;
             }
             let other = if pair.collider1 == g { pair.collider2 } else { pair.collider1 };
-            if let Some(b) = self.world.colliders.get(other).and_then(|c| c.parent()) {
-                touching.push(b);
+            let Some(body) = self.world.colliders.get(other).and_then(|c| c.parent()) else { continue };
+            for (flag, (h, _)) in out.iter_mut().zip(&self.link_body) {
+                *flag |= *h == body;
             }
         }
-        for (flag, (h, _)) in out.iter_mut().zip(&self.link_body) {
-            *flag = touching.contains(h);
-        }
-        let _ = &self.body_colliders;
     }
 }
 

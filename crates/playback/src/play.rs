@@ -219,6 +219,4 @@ pub fn play(model: &Model, reference: &Reference, config: &PlaybackConfig) -> Re
 fn zero_root_motion(target: &mut ReferenceState) {
     target.root_linear.fill(0.0);
     target.root_angular.fill(0.0);
-    target.root_linear_acc.fill(0.0);
-    target.root_angular_acc.fill(0.0);
 }

@@ -2,9 +2,7 @@
 //!
 //! Between frames the pose is interpolated (slerp for rotations, lerp otherwise, as pybullet does
 //! for DeepMimic clips). Velocities are central differences over one physics step, so they equal
-//! the slope of the interpolated trajectory; the root's acceleration uses a difference over one
-//! trajectory frame, which spreads the kinks of a piecewise-linear trajectory over a frame instead
-//! of turning them into one-step spikes.
+//! the slope of the interpolated trajectory.
 
 use mneme_kinematics::{Clip, JointKind, Model, Pose};
 use nalgebra::Vector3;
@@ -16,7 +14,6 @@ use crate::error::{PlaybackError, Result};
 pub struct Reference {
     times: Vec<f64>,
     poses: Vec<Pose>,
-    frame_interval: f64,
 }
 
 /// The reference state at one instant in the simulator's conventions.
@@ -31,10 +28,6 @@ pub struct ReferenceState {
     pub root_linear: Vector3<f64>,
     /// Root angular velocity (world, rad/s).
     pub root_angular: Vector3<f64>,
-    /// Root linear acceleration (world, m/s²).
-    pub root_linear_acc: Vector3<f64>,
-    /// Root angular acceleration (world, rad/s²).
-    pub root_angular_acc: Vector3<f64>,
 }
 
 impl ReferenceState {
@@ -45,8 +38,6 @@ impl ReferenceState {
             joint_velocity: vec![0.0; model.num_dofs],
             root_linear: Vector3::zeros(),
             root_angular: Vector3::zeros(),
-            root_linear_acc: Vector3::zeros(),
-            root_angular_acc: Vector3::zeros(),
         }
     }
 }
@@ -56,15 +47,13 @@ impl ReferenceState {
 pub struct ReferenceScratch {
     a: Pose,
     b: Pose,
-    c: Pose,
-    d: Pose,
 }
 
 impl ReferenceScratch {
     /// Scratch for `model`.
     pub fn new(model: &Model) -> Self {
         let p = Pose::rest(model);
-        Self { a: p.clone(), b: p.clone(), c: p.clone(), d: p }
+        Self { a: p.clone(), b: p }
     }
 }
 
@@ -91,8 +80,7 @@ impl Reference {
             p.validate(model).map_err(|e| PlaybackError::Reference(format!("frame {i}: {e}")))?;
             p.normalize(model);
         }
-        let frame_interval = (times[times.len() - 1] - times[0]) / (times.len() - 1) as f64;
-        Ok(Self { times, poses, frame_interval })
+        Ok(Self { times, poses })
     }
 
     /// The clip's frames as a reference (times from zero).
@@ -154,25 +142,13 @@ impl Reference {
         Pose::interpolate(model, &self.poses[i - 1], &self.poses[i], s, out);
     }
 
-    /// Pose, velocities and root acceleration at `t`; `h` is the physics step (s).
+    /// Pose and velocities at `t`; `h` is the physics step (s).
     pub fn state(&self, model: &Model, t: f64, h: f64, scratch: &mut ReferenceScratch, out: &mut ReferenceState) {
         self.sample(model, t, &mut out.pose);
         // Velocities from t ± h/2, so they are the slope of the interpolated segment.
         self.sample(model, t - 0.5 * h, &mut scratch.a);
         self.sample(model, t + 0.5 * h, &mut scratch.b);
         velocities(model, &scratch.a, &scratch.b, h, out);
-        // Root acceleration from velocities one frame interval apart.
-        let big = self.frame_interval.max(h);
-        let (lin0, ang0) = self.root_velocity(model, t - 0.5 * big, h, &mut scratch.c, &mut scratch.d);
-        let (lin1, ang1) = self.root_velocity(model, t + 0.5 * big, h, &mut scratch.c, &mut scratch.d);
-        out.root_linear_acc = (lin1 - lin0) / big;
-        out.root_angular_acc = (ang1 - ang0) / big;
-    }
-
-    fn root_velocity(&self, model: &Model, t: f64, h: f64, a: &mut Pose, b: &mut Pose) -> (Vector3<f64>, Vector3<f64>) {
-        self.sample(model, t - 0.5 * h, a);
-        self.sample(model, t + 0.5 * h, b);
-        root_twist(a, b, h)
     }
 }
 
