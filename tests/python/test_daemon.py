@@ -171,7 +171,20 @@ def test_generate_request_performs_learned_motion_on_the_physics_humanoid(tmp_pa
     assert early.returncode != 0 and "no transitions learned yet" in early.stderr
     n = frames_of(recording)
     run(mneme_bin, "publish", recording, "--prefix", prefix, "--speed", "max")
-    assert d.wait_learned(n)["edges"] > 0
+    status = d.wait_learned(n)
+    assert status["edges"] > 0
+    # Queries answer from the memory as it is: the tree, the graph, one primitive.
+    tree = json.loads(run(mneme_bin, "query", "--prefix", prefix, "tree").stdout)
+    leaves = [node["id"] for node in tree if node["primitive"]]
+    assert len(leaves) == status["primitives"] and all(node["states"] for node in tree if node["primitive"])
+    graph = json.loads(run(mneme_bin, "query", "--prefix", prefix, "graph").stdout)
+    assert len(graph["edges"]) == status["edges"] and set(graph["primitives"]) <= set(leaves)
+    busiest = max(graph["primitives"], key=lambda p: sum(e["count"] for e in graph["edges"] if e["from"] == p))
+    prim = json.loads(run(mneme_bin, "query", "--prefix", prefix, "primitive", busiest).stdout)
+    assert prim["node"]["id"] == busiest and prim["segments"] > 0 and prim["mean_frames"] > 0
+    assert abs(sum(p for _, p in prim["successors"]) - 1.0) < 1e-9
+    missing = run(mneme_bin, "query", "--prefix", prefix, "primitive", "987654", check=False)
+    assert missing.returncode != 0 and "no primitive 987654" in missing.stderr
     res = run(mneme_bin, "generate", "--prefix", prefix, "--steps", "6", "--seed", "3", "--json")
     reply = json.loads(res.stdout)
     assert reply["status"] == 0 and 1 <= reply["walk_len"] <= 6, reply

@@ -176,6 +176,56 @@ pub fn status(args: StatusArgs) -> Result<()> {
     Ok(())
 }
 
+/// What `mneme query` asks.
+#[derive(clap::Subcommand, Debug)]
+pub enum QueryWhat {
+    /// One primitive (or tree node): its place in the tree, successors, predecessors, segments.
+    Primitive {
+        /// Its id (as `mneme learn` and the events report it).
+        id: u64,
+    },
+    /// Every node of the clustering tree.
+    Tree,
+    /// The motion graph: primitives and transitions.
+    Graph,
+}
+
+/// Arguments of `mneme query`.
+#[derive(Args, Debug)]
+pub struct QueryArgs {
+    /// Service prefix of the daemon.
+    #[arg(long, default_value = "mneme")]
+    pub prefix: String,
+    /// What to ask.
+    #[command(subcommand)]
+    pub what: QueryWhat,
+}
+
+/// Runs `mneme query`: prints the daemon's answer (JSON).
+pub fn query(args: QueryArgs) -> Result<()> {
+    use mneme_bus::{QueryRequest, query, query_status};
+    let (kind, id) = match args.what {
+        QueryWhat::Primitive { id } => (query::PRIMITIVE, id),
+        QueryWhat::Tree => (query::TREE, 0),
+        QueryWhat::Graph => (query::GRAPH, 0),
+    };
+    let request = QueryRequest { version: mneme_bus::BUS_VERSION, reserved: 0, kind, id };
+    let reply = mneme_bus::request_query(&args.prefix, request, Duration::from_secs(10))?;
+    let text = reply.text();
+    match reply.status {
+        query_status::OK => {
+            let doc: serde_json::Value = serde_json::from_str(&text)?;
+            println!("{}", serde_json::to_string_pretty(&doc)?);
+            Ok(())
+        }
+        query_status::TRUNCATED => {
+            println!("{text}");
+            anyhow::bail!("the answer did not fit in {} bytes and was cut", mneme_bus::QUERY_BYTES)
+        }
+        _ => anyhow::bail!("{text}"),
+    }
+}
+
 /// Arguments of `mneme generate`.
 #[derive(Args, Debug)]
 pub struct GenerateArgs {

@@ -155,21 +155,7 @@ pub(crate) fn memory_report(memory: &Memory, frames: usize, rate: f64, labels: &
         .filter(|r| r.epoch == last_epoch)
         .map(|r| json!({"start": r.start, "end": r.end, "primitive": r.primitive, "node": r.node}))
         .collect();
-    let nodes: Vec<_> = tree
-        .nodes()
-        .values()
-        .map(|n| {
-            json!({
-                "id": n.id,
-                "parent": n.parent,
-                "children": n.children,
-                "exemplars": n.exemplars.len(),
-                "subtree_exemplars": tree.subtree_exemplars(n.id),
-                "depth": n.depth,
-                "primitive": tree.is_primitive(n.id),
-            })
-        })
-        .collect();
+    let nodes = memory.tree_summary();
     let edges: Vec<_> = memory
         .graph
         .edges()

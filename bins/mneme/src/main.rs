@@ -69,6 +69,8 @@ enum Command {
     Status(bus::StatusArgs),
     /// Print a running mnemed's learner events as they happen.
     Watch(bus::WatchArgs),
+    /// Ask a running mnemed about its memory: a primitive, the tree or the graph (JSON).
+    Query(bus::QueryArgs),
     /// Ask a running mnemed to generate motion from its memory and perform it on the physics humanoid.
     Generate(bus::GenerateArgs),
 }
@@ -94,6 +96,7 @@ fn main() -> std::process::ExitCode {
         Command::Status(args) => bus::status(args),
         Command::Watch(args) => bus::watch(args),
         Command::Generate(args) => bus::generate(args),
+        Command::Query(args) => bus::query(args),
     };
     match result {
         Ok(()) => std::process::ExitCode::SUCCESS,

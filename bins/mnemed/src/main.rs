@@ -14,7 +14,8 @@
 //! what is queued, close the open segment, write a snapshot, exit 0. On start the newest valid
 //! snapshot in the memory directory is restored (or an empty memory made at `rate`).
 //!
-//! Generate requests (`<prefix>/generate`) are handed to the learner thread, which gives a copy of
+//! Queries (`<prefix>/query`: a primitive, the tree, the graph) are answered by the learner thread
+//! from its memory between frames, as compact JSON. Generate requests (`<prefix>/generate`) are handed to the learner thread, which gives a copy of
 //! the memory to a generator thread: it walks the motion graph, performs the motion on the physics
 //! humanoid (`mneme-playback`) and writes a playback MCAP under `<memory_dir>/generated/`; the
 //! reply (walk, tracking, path) goes back through the ingest thread. Neither ingest nor learning
@@ -33,8 +34,8 @@ use std::time::{Duration, Instant};
 use anyhow::{Context, Result, bail};
 use clap::{Parser, ValueEnum};
 use mneme_bus::{
-    BUS_VERSION, GenerateReply, GenerateRequest, MarkerFrame, PoseFrame, ServiceNames, StatusReply, control,
-    generate_status, reject, root_mode,
+    BUS_VERSION, GenerateReply, GenerateRequest, MarkerFrame, PoseFrame, QueryReply, QueryRequest, ServiceNames,
+    StatusReply, control, generate_status, query, query_status, reject, root_mode,
 };
 use mneme_kinematics::nalgebra::Point3;
 use mneme_kinematics::{IkConfig, IkSolver, MarkerSet, Model, Pose};
@@ -287,8 +288,36 @@ fn status(c: &Counters, queue: &FrameQueue, started: Instant) -> StatusReply {
 }
 
 /// The learner thread: queue -> pose pipeline -> events and snapshots.
-/// A generate request on its way: its id at the ingest thread and what was asked.
-type GenerateJob = (u64, GenerateRequest);
+/// A request the learner thread answers from its memory, with its id at the ingest thread.
+enum Job {
+    /// Hand a copy of the memory to the generator.
+    Generate(u64, GenerateRequest),
+    /// Answer from the memory now (a small JSON document).
+    Query(u64, QueryRequest),
+}
+
+/// The answer to a query, from the memory as it is.
+fn answer(memory: &Memory, request: &QueryRequest) -> QueryReply {
+    if request.version != BUS_VERSION {
+        return QueryReply::with_text(
+            query_status::BAD_REQUEST,
+            &format!("version {} (expected {BUS_VERSION})", request.version),
+        );
+    }
+    let doc = match request.kind {
+        query::PRIMITIVE => match memory.primitive_summary(request.id) {
+            Some(p) => serde_json::to_string(&p),
+            None => return QueryReply::with_text(query_status::UNKNOWN_ID, &format!("no primitive {}", request.id)),
+        },
+        query::TREE => serde_json::to_string(&memory.tree_summary()),
+        query::GRAPH => serde_json::to_string(&memory.graph_summary()),
+        other => return QueryReply::with_text(query_status::BAD_REQUEST, &format!("unknown query kind {other}")),
+    };
+    match doc {
+        Ok(text) => QueryReply::with_text(query_status::OK, &text),
+        Err(e) => QueryReply::with_text(query_status::BAD_REQUEST, &e.to_string()),
+    }
+}
 
 #[allow(clippy::too_many_arguments)]
 fn learn(
@@ -299,8 +328,9 @@ fn learn(
     store: SnapshotStore,
     names: ServiceNames,
     every: f64,
-    jobs: Receiver<GenerateJob>,
+    jobs: Receiver<Job>,
     generator: Sender<(u64, GenerateRequest, Box<Memory>)>,
+    answers: Sender<(u64, Box<QueryReply>)>,
 ) -> Result<()> {
     let node = mneme_bus::node(false)?;
     let events_service = mneme_bus::event_service(&node, &names)?;
@@ -323,9 +353,16 @@ fn learn(
         Ok(())
     };
     loop {
-        while let Ok((id, request)) = jobs.try_recv() {
-            // A copy of the memory as it is now; the generator thread does the rest.
-            let _ = generator.send((id, request, Box::new(pipeline.learner().memory().clone())));
+        while let Ok(job) = jobs.try_recv() {
+            match job {
+                // A copy of the memory as it is now; the generator thread does the rest.
+                Job::Generate(id, request) => {
+                    let _ = generator.send((id, request, Box::new(pipeline.learner().memory().clone())));
+                }
+                Job::Query(id, request) => {
+                    let _ = answers.send((id, Box::new(answer(pipeline.learner().memory(), &request))));
+                }
+            }
         }
         let item = queue.pop(Duration::from_millis(20));
         let epoch = pipeline.learner().memory().epochs;
@@ -590,7 +627,10 @@ fn run(args: Args) -> Result<()> {
     let queue = Arc::new(FrameQueue::new(s.queue));
     let counters = Arc::new(Counters::default());
     let snapshot_now = Arc::new(AtomicBool::new(false));
-    let (job_tx, job_rx) = std::sync::mpsc::channel::<GenerateJob>();
+    let query_service = mneme_bus::query_service(&node, &names)?;
+    let query_server = query_service.server_builder().create().map_err(mneme_bus::BusError::ipc)?;
+    let (job_tx, job_rx) = std::sync::mpsc::channel::<Job>();
+    let (answer_tx, answer_rx) = std::sync::mpsc::channel::<(u64, Box<QueryReply>)>();
     let (memory_tx, memory_rx) = std::sync::mpsc::channel::<(u64, GenerateRequest, Box<Memory>)>();
     let (reply_tx, reply_rx) = std::sync::mpsc::channel::<(u64, GenerateReply)>();
     let learner_thread = {
@@ -598,7 +638,7 @@ fn run(args: Args) -> Result<()> {
             (queue.clone(), counters.clone(), snapshot_now.clone(), names.clone(), s.snapshot_every);
         std::thread::Builder::new()
             .name("learner".into())
-            .spawn(move || learn(pipeline, q, c, f, store, n, every, job_rx, memory_tx))?
+            .spawn(move || learn(pipeline, q, c, f, store, n, every, job_rx, memory_tx, answer_tx))?
     };
     // The generator: one request at a time, each on its own copy of the memory.
     {
@@ -613,11 +653,13 @@ fn run(args: Args) -> Result<()> {
         })?;
     }
     let mut pending_generate = Vec::new();
-    let mut next_generate_id = 0u64;
+    let mut pending_query = Vec::new();
+    let mut next_job_id = 0u64;
     tracing::info!(
-        "listening on {} (control {}, generate {}, events {})",
+        "listening on {} (control {}, query {}, generate {}, events {})",
         names.poses,
         names.control,
+        names.query,
         names.generate,
         names.events
     );
@@ -672,10 +714,23 @@ fn run(args: Args) -> Result<()> {
             }
         }
         while let Some(request) = generate_server.receive().map_err(mneme_bus::BusError::ipc)? {
-            next_generate_id += 1;
-            let job = *request.payload();
-            if job_tx.send((next_generate_id, job)).is_ok() {
-                pending_generate.push((next_generate_id, request));
+            next_job_id += 1;
+            if job_tx.send(Job::Generate(next_job_id, *request.payload())).is_ok() {
+                pending_generate.push((next_job_id, request));
+            }
+        }
+        while let Some(request) = query_server.receive().map_err(mneme_bus::BusError::ipc)? {
+            next_job_id += 1;
+            if job_tx.send(Job::Query(next_job_id, *request.payload())).is_ok() {
+                pending_query.push((next_job_id, request));
+            }
+        }
+        while let Ok((id, reply)) = answer_rx.try_recv() {
+            if let Some(i) = pending_query.iter().position(|(p, _)| *p == id) {
+                let (_, request) = pending_query.swap_remove(i);
+                if let Err(e) = request.send_copy(*reply) {
+                    tracing::warn!("query reply not sent: {e:?}");
+                }
             }
         }
         while let Ok((id, reply)) = reply_rx.try_recv() {

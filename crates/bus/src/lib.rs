@@ -9,6 +9,7 @@
 //! | `<prefix>/markers` | publish-subscribe | [`MarkerFrame`] (`mneme::MarkerFrame`) | mocap -> daemon |
 //! | `<prefix>/events` | publish-subscribe | [`EventFrame`] (`mneme::EventFrame`) | daemon -> any number of subscribers |
 //! | `<prefix>/control` | request-response | [`ControlRequest`] -> [`StatusReply`] | client <-> daemon |
+//! | `<prefix>/query` | request-response | [`QueryRequest`] -> [`QueryReply`] | client <-> daemon: a primitive, the tree or the graph as JSON |
 //! | `<prefix>/generate` | request-response | [`GenerateRequest`] -> [`GenerateReply`] | client <-> daemon: generate motion from the motion graph and perform it on the physics humanoid |
 //!
 //! Every payload starts with `version` ([`BUS_VERSION`]); a frame of another version is rejected and
@@ -347,6 +348,88 @@ pub struct StatusReply {
     pub uptime_s: f64,
 }
 
+/// Bytes of the JSON document of a [`QueryReply`].
+pub const QUERY_BYTES: usize = 65536;
+
+/// What a [`QueryRequest`] asks for.
+pub mod query {
+    /// One primitive (or any tree node) by id: `mneme_learner::PrimitiveSummary`.
+    pub const PRIMITIVE: u32 = 1;
+    /// Every tree node: a list of `mneme_learner::NodeSummary`.
+    pub const TREE: u32 = 2;
+    /// The motion graph: `mneme_learner::GraphSummary`.
+    pub const GRAPH: u32 = 3;
+}
+
+/// Outcomes of a query ([`QueryReply::status`]).
+pub mod query_status {
+    /// The document is complete.
+    pub const OK: u32 = 0;
+    /// Unknown version or kind.
+    pub const BAD_REQUEST: u32 = 1;
+    /// No node with that id.
+    pub const UNKNOWN_ID: u32 = 2;
+    /// The document did not fit in [`super::QUERY_BYTES`] and was cut.
+    pub const TRUNCATED: u32 = 3;
+}
+
+/// A question about the daemon's memory.
+#[derive(Debug, Clone, Copy, Default, ZeroCopySend)]
+#[repr(C)]
+#[type_name("mneme::QueryRequest")]
+pub struct QueryRequest {
+    /// [`BUS_VERSION`].
+    pub version: u16,
+    /// Reserved.
+    pub reserved: u16,
+    /// [`query`].
+    pub kind: u32,
+    /// The primitive, for [`query::PRIMITIVE`].
+    pub id: u64,
+}
+
+/// The answer: a JSON document (UTF-8) in `json[..len]`.
+#[derive(Debug, Clone, Copy, ZeroCopySend)]
+#[repr(C)]
+#[type_name("mneme::QueryReply")]
+pub struct QueryReply {
+    /// [`BUS_VERSION`].
+    pub version: u16,
+    /// Reserved.
+    pub reserved: u16,
+    /// [`query_status`].
+    pub status: u32,
+    /// Bytes used in `json`.
+    pub len: u32,
+    /// Reserved.
+    pub reserved2: u32,
+    /// The document (an error message when `status` is not OK or TRUNCATED).
+    pub json: [u8; QUERY_BYTES],
+}
+
+impl QueryReply {
+    /// A reply holding `text` (cut to [`QUERY_BYTES`], with status TRUNCATED, when longer).
+    pub fn with_text(status: u32, text: &str) -> Self {
+        let mut reply =
+            Self { version: BUS_VERSION, reserved: 0, status, len: 0, reserved2: 0, json: [0; QUERY_BYTES] };
+        let mut end = text.len().min(QUERY_BYTES);
+        while !text.is_char_boundary(end) {
+            end -= 1;
+        }
+        if end < text.len() && status == query_status::OK {
+            reply.status = query_status::TRUNCATED;
+        }
+        reply.json[..end].copy_from_slice(&text.as_bytes()[..end]);
+        reply.len = end as u32;
+        reply
+    }
+
+    /// The text it holds.
+    pub fn text(&self) -> String {
+        String::from_utf8_lossy(&self.json[..(self.len as usize).min(QUERY_BYTES)]).into_owned()
+    }
+}
+
 /// Most primitives a [`GenerateReply`] lists (a longer walk is truncated in the reply, not in the file).
 pub const MAX_WALK: usize = 64;
 /// Bytes of the text fields of a [`GenerateReply`] (UTF-8, NUL-padded).
@@ -494,6 +577,8 @@ pub struct ServiceNames {
     pub control: String,
     /// `<prefix>/generate`.
     pub generate: String,
+    /// `<prefix>/query`.
+    pub query: String,
 }
 
 impl ServiceNames {
@@ -505,6 +590,7 @@ impl ServiceNames {
             events: format!("{prefix}/events"),
             control: format!("{prefix}/control"),
             generate: format!("{prefix}/generate"),
+            query: format!("{prefix}/query"),
         }
     }
 }
@@ -588,6 +674,34 @@ pub fn generate_service(
         .request_response::<GenerateRequest, GenerateReply>()
         .open_or_create()
         .map_err(BusError::ipc)
+}
+
+/// The query service (request-response).
+pub fn query_service(
+    node: &Node<ipc::Service>,
+    names: &ServiceNames,
+) -> Result<ReqResFactory<ipc::Service, QueryRequest, (), QueryReply, ()>> {
+    node.service_builder(&name(&names.query)?)
+        .request_response::<QueryRequest, QueryReply>()
+        .open_or_create()
+        .map_err(BusError::ipc)
+}
+
+/// Sends one query and waits up to `timeout` for the reply.
+pub fn request_query(prefix: &str, request: QueryRequest, timeout: std::time::Duration) -> Result<QueryReply> {
+    let node = node(false)?;
+    let names = ServiceNames::new(prefix);
+    let service = query_service(&node, &names)?;
+    let client = service.client_builder().create().map_err(BusError::ipc)?;
+    let started = std::time::Instant::now();
+    let pending = client.send_copy(request).map_err(BusError::ipc)?;
+    while started.elapsed() < timeout {
+        if let Some(reply) = pending.receive().map_err(BusError::ipc)? {
+            return Ok(*reply);
+        }
+        std::thread::sleep(std::time::Duration::from_millis(1));
+    }
+    Err(BusError::Ipc(format!("no reply on {} within {timeout:?} (is mnemed running?)", names.query)))
 }
 
 /// Sends one generate request and waits up to `timeout` for the reply.

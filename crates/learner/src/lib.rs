@@ -19,8 +19,10 @@ use thiserror::Error;
 
 pub use mneme_graph::{Trajectory, WalkMode, generate};
 pub use poses::{GeneratedMotion, PosePipeline};
+pub use summary::{GraphSummary, NodeSummary, PrimitiveSummary};
 
 mod poses;
+mod summary;
 
 /// Version of the [`Memory`] format.
 pub const MEMORY_VERSION: u32 = 1;
