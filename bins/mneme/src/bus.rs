@@ -33,6 +33,10 @@ pub struct PublishArgs {
     /// Seconds to wait for a subscriber before giving up.
     #[arg(long, default_value_t = 10.0)]
     pub wait: f64,
+    /// Stamp every frame with the wall-clock time of its sending (ns since the Unix epoch) instead
+    /// of its recorded time, so that the daemon measures publish-to-ingest latency.
+    #[arg(long)]
+    pub stamp_now: bool,
 }
 
 /// Runs `mneme publish`.
@@ -94,7 +98,11 @@ pub fn publish(args: PublishArgs) -> Result<()> {
                     std::thread::sleep(due - now);
                 }
             }
-            let ns = mneme_mcap::nanos(at)?;
+            let ns = if args.stamp_now {
+                std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH)?.as_nanos() as u64
+            } else {
+                mneme_mcap::nanos(at)?
+            };
             if args.markers {
                 model.forward_kinematics(pose, &mut links)?;
                 set.positions(&links, &mut points)?;
@@ -149,6 +157,9 @@ pub fn status(args: StatusArgs) -> Result<()> {
             "gaps": s.gaps, "long_gaps": s.long_gaps, "queue_len": s.queue_len, "segments": s.segments,
             "primitives": s.primitives, "edges": s.edges, "snapshots": s.snapshots,
             "last_snapshot": s.last_snapshot, "uptime_s": s.uptime_s,
+            "latency": {"samples": s.latency_samples, "p50_ns": s.latency_p50_ns, "p99_ns": s.latency_p99_ns,
+                        "p999_ns": s.latency_p999_ns, "max_ns": s.latency_max_ns},
+            "rss_bytes": s.rss_bytes,
         });
         println!("{}", serde_json::to_string_pretty(&doc)?);
     } else {

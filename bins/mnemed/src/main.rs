@@ -77,6 +77,9 @@ struct Settings {
     gap: f64,
     /// Seconds between status log lines (0: none).
     status_every: f64,
+    /// Longest sleep of the ingest loop between polls of the input services (µs): the bound on
+    /// the latency it adds to a frame, traded against the CPU the polling costs.
+    poll_us: u64,
     /// Learner parameters for an empty memory (`rate` is taken from above).
     learner: LearnerConfig,
 }
@@ -93,6 +96,7 @@ impl Default for Settings {
             policy: Policy::DropOldest,
             gap: 0.5,
             status_every: 10.0,
+            poll_us: 200,
             learner: LearnerConfig::default(),
         }
     }
@@ -103,7 +107,7 @@ impl Default for Settings {
 #[command(name = "mnemed", version, about)]
 struct Args {
     /// TOML settings (keys: prefix, memory_dir, rate, snapshot_every, keep_snapshots, queue, policy,
-    /// gap, status_every, and a [learner] table).
+    /// gap, status_every, poll_us, and a [learner] table).
     #[arg(long)]
     config: Option<PathBuf>,
     /// Service prefix.
@@ -127,6 +131,12 @@ struct Args {
     /// Gap (s) that closes the open segment.
     #[arg(long)]
     gap: Option<f64>,
+    /// Seconds between status log lines (0: none).
+    #[arg(long)]
+    status_every: Option<f64>,
+    /// Longest sleep between polls of the input services (µs).
+    #[arg(long)]
+    poll_us: Option<u64>,
     /// Log filter.
     #[arg(long, default_value = "info", env = "MNEME_LOG")]
     log: String,
@@ -253,14 +263,95 @@ fn settings(args: &Args) -> Result<Settings> {
     if let Some(v) = args.gap {
         s.gap = v;
     }
+    if let Some(v) = args.status_every {
+        s.status_every = v;
+    }
+    if let Some(v) = args.poll_us {
+        s.poll_us = v;
+    }
     let positive = |v: f64| v.is_finite() && v > 0.0;
-    if !positive(s.rate) || !positive(s.gap) || s.queue == 0 {
-        bail!("settings: rate and gap must be positive and the queue non-empty");
+    if !positive(s.rate) || !positive(s.gap) || s.queue == 0 || s.poll_us == 0 || s.poll_us > 100_000 {
+        bail!("settings: rate and gap must be positive, the queue non-empty and poll_us in 1..=100000");
     }
     Ok(s)
 }
 
-fn status(c: &Counters, queue: &FrameQueue, started: Instant) -> StatusReply {
+/// Publish-to-ingest latencies in 1/8-octave buckets (≤ 12.5 % resolution) from 1 ns to 2⁶⁴ ns;
+/// recording allocates nothing.
+struct LatencyHistogram {
+    buckets: Vec<u64>,
+    count: u64,
+    max: u64,
+}
+
+impl LatencyHistogram {
+    const SUB: u32 = 8;
+
+    fn new() -> Self {
+        Self { buckets: vec![0; (64 * Self::SUB) as usize], count: 0, max: 0 }
+    }
+
+    /// Values below 8 ns have a bucket each; above, each octave `[2^k, 2^(k+1))` has 8.
+    fn bucket(ns: u64) -> usize {
+        if ns < 8 {
+            return ns as usize;
+        }
+        let octave = 63 - ns.leading_zeros(); // >= 3
+        let fraction = (ns >> (octave - 3)) & 7;
+        8 + ((octave - 3) * Self::SUB) as usize + fraction as usize
+    }
+
+    /// Upper edge of a bucket (ns).
+    fn upper(bucket: usize) -> u64 {
+        if bucket < 8 {
+            return bucket as u64;
+        }
+        let (octave, fraction) = (3 + (bucket as u32 - 8) / Self::SUB, (bucket as u64 - 8) % Self::SUB as u64);
+        let base = 1u128 << octave;
+        (base + base / Self::SUB as u128 * (fraction as u128 + 1) - 1).min(u64::MAX as u128) as u64
+    }
+
+    fn record(&mut self, ns: u64) {
+        self.buckets[Self::bucket(ns)] += 1;
+        self.count += 1;
+        self.max = self.max.max(ns);
+    }
+
+    /// The `q` quantile (0..=1), as the upper edge of its bucket (never above the maximum seen).
+    fn quantile(&self, q: f64) -> u64 {
+        if self.count == 0 {
+            return 0;
+        }
+        let rank = ((q * self.count as f64).ceil() as u64).clamp(1, self.count);
+        let mut seen = 0;
+        for (i, &n) in self.buckets.iter().enumerate() {
+            seen += n;
+            if seen >= rank {
+                return Self::upper(i).min(self.max);
+            }
+        }
+        self.max
+    }
+}
+
+/// Nanoseconds since the Unix epoch.
+fn wall_ns() -> u64 {
+    std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).map(|d| d.as_nanos() as u64).unwrap_or(0)
+}
+
+/// Resident memory from /proc/self/status (`VmRSS`), 0 where that is not available.
+fn rss_bytes() -> u64 {
+    std::fs::read_to_string("/proc/self/status")
+        .ok()
+        .and_then(|s| {
+            s.lines()
+                .find_map(|l| l.strip_prefix("VmRSS:"))
+                .and_then(|v| v.trim().trim_end_matches("kB").trim().parse::<u64>().ok())
+        })
+        .map_or(0, |kb| kb * 1024)
+}
+
+fn status(c: &Counters, queue: &FrameQueue, started: Instant, latency: &LatencyHistogram) -> StatusReply {
     let g = |a: &AtomicU64| a.load(Ordering::Relaxed);
     let mut rejected = [0u64; 8];
     for (r, a) in rejected.iter_mut().zip(&c.rejected) {
@@ -284,6 +375,12 @@ fn status(c: &Counters, queue: &FrameQueue, started: Instant) -> StatusReply {
         snapshots: g(&c.snapshots),
         last_snapshot: g(&c.last_snapshot),
         uptime_s: started.elapsed().as_secs_f64(),
+        latency_samples: latency.count,
+        latency_p50_ns: latency.quantile(0.5),
+        latency_p99_ns: latency.quantile(0.99),
+        latency_p999_ns: latency.quantile(0.999),
+        latency_max_ns: latency.max,
+        rss_bytes: rss_bytes(),
     }
 }
 
@@ -672,10 +769,20 @@ fn run(args: Args) -> Result<()> {
         last_time: None,
     };
     let mut last_status = Instant::now();
+    let mut latency = LatencyHistogram::new();
+    // A frame stamped with a wall-clock time (within a minute of ours) measures the latency.
+    let record_latency = |h: &mut LatencyHistogram, stamp: u64| {
+        let now = wall_ns();
+        if stamp <= now && now - stamp < 60_000_000_000 {
+            h.record(now - stamp);
+        }
+    };
     let n_values = 7 + model.num_values;
-    while node.wait(Duration::from_micros(200)).is_ok() {
+    let poll = Duration::from_micros(s.poll_us);
+    while node.wait(poll).is_ok() {
         while let Some(sample) = subscriber.receive().map_err(mneme_bus::BusError::ipc)? {
             let f: &PoseFrame = &sample;
+            record_latency(&mut latency, f.timestamp_ns);
             let content = if f.version != BUS_VERSION {
                 Some(reject::VERSION)
             } else if f.len as usize != n_values {
@@ -689,6 +796,7 @@ fn run(args: Args) -> Result<()> {
         }
         while let Some(sample) = marker_subscriber.receive().map_err(mneme_bus::BusError::ipc)? {
             let m: &MarkerFrame = &sample;
+            record_latency(&mut latency, m.timestamp_ns);
             let count = m.count as usize;
             let content = if m.version != BUS_VERSION {
                 Some(reject::VERSION)
@@ -706,7 +814,7 @@ fn run(args: Args) -> Result<()> {
             if request.version == BUS_VERSION && kind == control::SNAPSHOT {
                 snapshot_now.store(true, Ordering::Relaxed);
             }
-            let mut reply = status(&counters, &queue, started);
+            let mut reply = status(&counters, &queue, started, &latency);
             reply.ok =
                 u32::from(request.version == BUS_VERSION && (kind == control::STATUS || kind == control::SNAPSHOT));
             if let Err(e) = request.send_copy(reply) {
@@ -742,16 +850,19 @@ fn run(args: Args) -> Result<()> {
             }
         }
         if s.status_every > 0.0 && last_status.elapsed().as_secs_f64() >= s.status_every {
-            let st = status(&counters, &queue, started);
+            let st = status(&counters, &queue, started, &latency);
             tracing::info!(
-                "status: {} received, {} learned, {} dropped, {} rejected, {} segments, {} primitives, queue {}",
+                "status: {} received, {} learned, {} dropped, {} rejected, {} segments, {} primitives, queue {}, latency p50 {} ns p99 {} ns, rss {:.1} MB",
                 st.received,
                 st.learned,
                 st.dropped,
                 st.rejected.iter().sum::<u64>(),
                 st.segments,
                 st.primitives,
-                st.queue_len
+                st.queue_len,
+                st.latency_p50_ns,
+                st.latency_p99_ns,
+                st.rss_bytes as f64 / 1e6
             );
             last_status = Instant::now();
         }
@@ -765,7 +876,7 @@ fn run(args: Args) -> Result<()> {
         Ok(r) => r?,
         Err(_) => bail!("the learner thread panicked"),
     }
-    let st = status(&counters, &queue, started);
+    let st = status(&counters, &queue, started, &latency);
     tracing::info!("stopped: {} received, {} learned, {} snapshots", st.received, st.learned, st.snapshots);
     Ok(())
 }
@@ -809,6 +920,25 @@ mod tests {
         std::fs::remove_file(&dir).unwrap();
         let bad = Args::parse_from(["mnemed", "--rate", "0"]);
         assert!(settings(&bad).is_err());
+    }
+
+    #[test]
+    fn latency_histogram_quantiles_are_within_a_bucket() {
+        let mut h = LatencyHistogram::new();
+        assert_eq!(h.quantile(0.5), 0);
+        for ns in 1..=10_000u64 {
+            h.record(ns * 10);
+        }
+        for (q, exact) in [(0.5, 50_000.0), (0.99, 99_000.0), (0.999, 99_900.0)] {
+            let got = h.quantile(q) as f64;
+            assert!(got >= exact && got <= exact * 1.126, "q {q}: {got} vs {exact}");
+        }
+        assert_eq!(h.quantile(1.0), 100_000, "capped at the maximum");
+        for ns in [1u64, 2, 3, 7, 8, 9, 1 << 40, u64::MAX] {
+            let b = LatencyHistogram::bucket(ns);
+            assert!(LatencyHistogram::upper(b) >= ns, "{ns} above its bucket's edge");
+            assert!(b == 0 || LatencyHistogram::upper(b - 1) < ns, "{ns} belongs to a lower bucket");
+        }
     }
 
     #[test]

@@ -346,6 +346,19 @@ pub struct StatusReply {
     pub last_snapshot: u64,
     /// Seconds since start.
     pub uptime_s: f64,
+    /// Frames whose timestamp was a wall-clock time (within a minute of the daemon's clock), the
+    /// ones the latency percentiles are measured on (`mneme publish --stamp-now` sends such).
+    pub latency_samples: u64,
+    /// Publish-to-ingest latency, median (ns; upper edge of a 1/8-octave bucket).
+    pub latency_p50_ns: u64,
+    /// 99th percentile (ns).
+    pub latency_p99_ns: u64,
+    /// 99.9th percentile (ns).
+    pub latency_p999_ns: u64,
+    /// Largest latency seen (ns).
+    pub latency_max_ns: u64,
+    /// Resident memory of the daemon (bytes, from /proc/self/status; 0 where unavailable).
+    pub rss_bytes: u64,
 }
 
 /// Bytes of the JSON document of a [`QueryReply`].
