@@ -4,7 +4,7 @@ queue policy, sampling the daemon's status: frames received, learned and dropped
 resident memory, and publish-to-ingest latency (p50 / p99 / p99.9, from wall-clock stamps that
 `mneme publish --stamp-now` puts in every frame).
 
-    python3 benches/daemon_soak.py [--rate 1000] [--minutes 10] [--markers] [--sample 30]
+    python3 benches/daemon_soak.py [--rate 1000] [--minutes 10] [--markers] [--sample 30] [--poll-us 200]
 
 The recording is built from real clips (`mneme record`) at the requested rate and looped.
 """
@@ -43,6 +43,7 @@ def main() -> None:
     ap.add_argument("--minutes", type=float, default=10.0)
     ap.add_argument("--markers", action="store_true", help="publish virtual markers; the daemon solves IK")
     ap.add_argument("--sample", type=float, default=30.0, help="seconds between status samples")
+    ap.add_argument("--poll-us", type=int, default=None, help="the daemon's --poll-us (default: its own)")
     args = ap.parse_args()
     subprocess.run(["cargo", "build", "--release", "--quiet", "-p", "mneme-cli", "-p", "mnemed"], cwd=ROOT, check=True)
     clips = [ROOT / f"fixtures/motions/humanoid3d_{n}.txt" for n in ("walk", "punch", "jump", "kick", "run", "spin")]
@@ -52,7 +53,8 @@ def main() -> None:
         run(BIN / "mneme", "record", "--from", *clips, "--passes", "3", "--shuffle", "--seed", "1",
             "--rate", args.rate, "--out", rec)
         daemon = subprocess.Popen([str(BIN / "mnemed"), "--prefix", prefix, "--memory-dir", str(pathlib.Path(tmp) / "mem"),
-                                   "--rate", str(args.rate), "--status-every", "0"],
+                                   "--rate", str(args.rate), "--status-every", "0",
+                                   *(["--poll-us", str(args.poll_us)] if args.poll_us else [])],
                                   stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
         status(prefix)
         pub = [str(BIN / "mneme"), "publish", str(rec), "--prefix", prefix, "--speed", "1.0", "--loop", "--stamp-now"]
