@@ -334,6 +334,12 @@ impl LatencyHistogram {
     }
 }
 
+/// Takes the request waiting under `id` out of `pending` (requests answered by another thread).
+fn take_pending<T>(pending: &mut Vec<(u64, T)>, id: u64) -> Option<T> {
+    let i = pending.iter().position(|(p, _)| *p == id)?;
+    Some(pending.swap_remove(i).1)
+}
+
 /// Nanoseconds since the Unix epoch.
 fn wall_ns() -> u64 {
     std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).map(|d| d.as_nanos() as u64).unwrap_or(0)
@@ -834,19 +840,17 @@ fn run(args: Args) -> Result<()> {
             }
         }
         while let Ok((id, reply)) = answer_rx.try_recv() {
-            if let Some(i) = pending_query.iter().position(|(p, _)| *p == id) {
-                let (_, request) = pending_query.swap_remove(i);
-                if let Err(e) = request.send_copy(*reply) {
-                    tracing::warn!("query reply not sent: {e:?}");
-                }
+            if let Some(request) = take_pending(&mut pending_query, id)
+                && let Err(e) = request.send_copy(*reply)
+            {
+                tracing::warn!("query reply not sent: {e:?}");
             }
         }
         while let Ok((id, reply)) = reply_rx.try_recv() {
-            if let Some(i) = pending_generate.iter().position(|(p, _)| *p == id) {
-                let (_, request) = pending_generate.swap_remove(i);
-                if let Err(e) = request.send_copy(reply) {
-                    tracing::warn!("generate reply not sent: {e:?}");
-                }
+            if let Some(request) = take_pending(&mut pending_generate, id)
+                && let Err(e) = request.send_copy(reply)
+            {
+                tracing::warn!("generate reply not sent: {e:?}");
             }
         }
         if s.status_every > 0.0 && last_status.elapsed().as_secs_f64() >= s.status_every {

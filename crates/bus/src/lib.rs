@@ -666,15 +666,24 @@ pub fn event_service(
         .map_err(BusError::ipc)
 }
 
+/// A request-response service of the daemon by name, with both sides' types.
+fn request_response<Req, Res>(
+    node: &Node<ipc::Service>,
+    service: &str,
+) -> Result<ReqResFactory<ipc::Service, Req, (), Res, ()>>
+where
+    Req: std::fmt::Debug + ZeroCopySend + 'static,
+    Res: std::fmt::Debug + ZeroCopySend + 'static,
+{
+    node.service_builder(&name(service)?).request_response::<Req, Res>().open_or_create().map_err(BusError::ipc)
+}
+
 /// The control service.
 pub fn control_service(
     node: &Node<ipc::Service>,
     names: &ServiceNames,
 ) -> Result<ReqResFactory<ipc::Service, ControlRequest, (), StatusReply, ()>> {
-    node.service_builder(&name(&names.control)?)
-        .request_response::<ControlRequest, StatusReply>()
-        .open_or_create()
-        .map_err(BusError::ipc)
+    request_response(node, &names.control)
 }
 
 /// The generate service (request-response; a request may take seconds: the daemon answers when the
@@ -683,10 +692,7 @@ pub fn generate_service(
     node: &Node<ipc::Service>,
     names: &ServiceNames,
 ) -> Result<ReqResFactory<ipc::Service, GenerateRequest, (), GenerateReply, ()>> {
-    node.service_builder(&name(&names.generate)?)
-        .request_response::<GenerateRequest, GenerateReply>()
-        .open_or_create()
-        .map_err(BusError::ipc)
+    request_response(node, &names.generate)
 }
 
 /// The query service (request-response).
@@ -694,18 +700,19 @@ pub fn query_service(
     node: &Node<ipc::Service>,
     names: &ServiceNames,
 ) -> Result<ReqResFactory<ipc::Service, QueryRequest, (), QueryReply, ()>> {
-    node.service_builder(&name(&names.query)?)
-        .request_response::<QueryRequest, QueryReply>()
-        .open_or_create()
-        .map_err(BusError::ipc)
+    request_response(node, &names.query)
 }
 
-/// Sends one query and waits up to `timeout` for the reply.
-pub fn request_query(prefix: &str, request: QueryRequest, timeout: std::time::Duration) -> Result<QueryReply> {
+/// Sends `request` on the request-response service `service` and waits up to `timeout` for the
+/// one reply.
+fn request_once<Req, Res>(service: &str, request: Req, timeout: std::time::Duration) -> Result<Res>
+where
+    Req: std::fmt::Debug + ZeroCopySend + Copy + 'static,
+    Res: std::fmt::Debug + ZeroCopySend + Copy + 'static,
+{
     let node = node(false)?;
-    let names = ServiceNames::new(prefix);
-    let service = query_service(&node, &names)?;
-    let client = service.client_builder().create().map_err(BusError::ipc)?;
+    let factory = request_response::<Req, Res>(&node, service)?;
+    let client = factory.client_builder().create().map_err(BusError::ipc)?;
     let started = std::time::Instant::now();
     let pending = client.send_copy(request).map_err(BusError::ipc)?;
     while started.elapsed() < timeout {
@@ -714,24 +721,17 @@ pub fn request_query(prefix: &str, request: QueryRequest, timeout: std::time::Du
         }
         std::thread::sleep(std::time::Duration::from_millis(1));
     }
-    Err(BusError::Ipc(format!("no reply on {} within {timeout:?} (is mnemed running?)", names.query)))
+    Err(BusError::Ipc(format!("no reply on {service} within {timeout:?} (is mnemed running?)")))
+}
+
+/// Sends one query and waits up to `timeout` for the reply.
+pub fn request_query(prefix: &str, request: QueryRequest, timeout: std::time::Duration) -> Result<QueryReply> {
+    request_once(&ServiceNames::new(prefix).query, request, timeout)
 }
 
 /// Sends one generate request and waits up to `timeout` for the reply.
 pub fn request_generate(prefix: &str, request: GenerateRequest, timeout: std::time::Duration) -> Result<GenerateReply> {
-    let node = node(false)?;
-    let names = ServiceNames::new(prefix);
-    let service = generate_service(&node, &names)?;
-    let client = service.client_builder().create().map_err(BusError::ipc)?;
-    let started = std::time::Instant::now();
-    let pending = client.send_copy(request).map_err(BusError::ipc)?;
-    while started.elapsed() < timeout {
-        if let Some(reply) = pending.receive().map_err(BusError::ipc)? {
-            return Ok(*reply);
-        }
-        std::thread::sleep(std::time::Duration::from_millis(2));
-    }
-    Err(BusError::Ipc(format!("no reply on {} within {timeout:?} (is mnemed running?)", names.generate)))
+    request_once(&ServiceNames::new(prefix).generate, request, timeout)
 }
 
 /// A publisher of poses that waits for the daemon when its buffer is full (lossless replay).
@@ -754,18 +754,6 @@ pub fn pose_subscriber(
 
 /// Sends one control request and waits up to `timeout` for the reply.
 pub fn request_status(prefix: &str, kind: u32, timeout: std::time::Duration) -> Result<StatusReply> {
-    let node = node(false)?;
-    let names = ServiceNames::new(prefix);
-    let service = control_service(&node, &names)?;
-    let client = service.client_builder().create().map_err(BusError::ipc)?;
-    let started = std::time::Instant::now();
-    let pending =
-        client.send_copy(ControlRequest { version: BUS_VERSION, reserved: 0, kind }).map_err(BusError::ipc)?;
-    while started.elapsed() < timeout {
-        if let Some(reply) = pending.receive().map_err(BusError::ipc)? {
-            return Ok(*reply);
-        }
-        std::thread::sleep(std::time::Duration::from_millis(1));
-    }
-    Err(BusError::Ipc(format!("no reply on {} within {timeout:?} (is mnemed running?)", names.control)))
+    let request = ControlRequest { version: BUS_VERSION, reserved: 0, kind };
+    request_once(&ServiceNames::new(prefix).control, request, timeout)
 }

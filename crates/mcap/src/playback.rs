@@ -5,8 +5,8 @@
 
 use std::io::{Seek, Write};
 
-use mneme_kinematics::{JointKind, Model, Pose};
-use mneme_playback::{PlaybackEventKind, PlaybackResult, Reference, rotation_distance};
+use mneme_kinematics::{Model, Pose};
+use mneme_playback::{PlaybackEventKind, PlaybackResult, Reference, joint_errors};
 
 use crate::messages::{PlaybackEventMessage, PlaybackStep, Stamp};
 use crate::writer::{McapWriter, nanos};
@@ -68,15 +68,7 @@ pub fn write_playback<W: Write + Seek>(
         w.write_pose(model, t, index, &frame.pose)?;
         reference.sample(model, at, &mut wanted);
         w.write_reference_pose(model, t, index, &wanted)?;
-        errors.clear();
-        for (ji, j) in model.moving_joints() {
-            errors.push(match j.kind {
-                JointKind::Spherical | JointKind::Floating => {
-                    rotation_distance(&frame.pose.joint_rotation(model, ji), &wanted.joint_rotation(model, ji))
-                }
-                _ => (frame.pose.values[j.value_offset] - wanted.values[j.value_offset]).abs(),
-            });
-        }
+        joint_errors(model, &frame.pose, &wanted, &mut errors);
         let root_error = (frame.pose.root.translation.vector - wanted.root.translation.vector).norm();
         w.write_playback_step(
             &PlaybackStep {

@@ -17,5 +17,7 @@ mod reference;
 pub use config::{FallRule, JointGains, PlaybackConfig, RootMode};
 pub use error::{PlaybackError, Result};
 pub use humanoid::Humanoid;
-pub use play::{JointTracking, PlaybackEvent, PlaybackEventKind, PlaybackResult, SimFrame, play, rotation_distance};
+pub use play::{
+    JointTracking, PlaybackEvent, PlaybackEventKind, PlaybackResult, SimFrame, joint_errors, play, rotation_distance,
+};
 pub use reference::{Reference, ReferenceScratch, ReferenceState};

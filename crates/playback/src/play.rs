@@ -100,8 +100,8 @@ pub fn rotation_distance(a: &UnitQuaternion<f64>, b: &UnitQuaternion<f64>) -> f6
 }
 
 /// Error of each moving joint between `sim` and `reference`, into `out` (model joint order,
-/// moving joints only).
-fn joint_errors(model: &Model, sim: &Pose, reference: &Pose, out: &mut Vec<f64>) {
+/// moving joints only): the rotation angle for spherical joints, the absolute difference otherwise.
+pub fn joint_errors(model: &Model, sim: &Pose, reference: &Pose, out: &mut Vec<f64>) {
     out.clear();
     for (i, j) in model.moving_joints() {
         let o = j.value_offset;
