@@ -149,18 +149,7 @@ pub fn status(args: StatusArgs) -> Result<()> {
     let s = mneme_bus::request_status(&args.prefix, kind, Duration::from_secs(5))?;
     let r = s.rejected;
     if args.json {
-        let doc = serde_json::json!({
-            "received": s.received, "queued": s.queued, "learned": s.learned, "dropped": s.dropped,
-            "rejected": {"version": r[mneme_bus::reject::VERSION], "size": r[mneme_bus::reject::SIZE],
-                         "non_finite": r[mneme_bus::reject::NON_FINITE], "time_backwards": r[mneme_bus::reject::TIME_BACKWARDS],
-                         "duplicate": r[mneme_bus::reject::DUPLICATE]},
-            "gaps": s.gaps, "long_gaps": s.long_gaps, "queue_len": s.queue_len, "segments": s.segments,
-            "primitives": s.primitives, "edges": s.edges, "snapshots": s.snapshots,
-            "last_snapshot": s.last_snapshot, "uptime_s": s.uptime_s,
-            "latency": {"samples": s.latency_samples, "p50_ns": s.latency_p50_ns, "p99_ns": s.latency_p99_ns,
-                        "p999_ns": s.latency_p999_ns, "max_ns": s.latency_max_ns},
-            "rss_bytes": s.rss_bytes,
-        });
+        let doc = s.to_json();
         println!("{}", serde_json::to_string_pretty(&doc)?);
     } else {
         println!(

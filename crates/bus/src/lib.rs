@@ -361,6 +361,39 @@ pub struct StatusReply {
     pub rss_bytes: u64,
 }
 
+impl StatusReply {
+    /// The status as the JSON document `mneme status --json` prints (and the Python client
+    /// returns): counters, rejections by reason, latency percentiles, RSS.
+    pub fn to_json(&self) -> serde_json::Value {
+        let r = self.rejected;
+        serde_json::json!({
+            "received": self.received, "queued": self.queued, "learned": self.learned, "dropped": self.dropped,
+            "rejected": {"version": r[reject::VERSION], "size": r[reject::SIZE], "non_finite": r[reject::NON_FINITE],
+                         "time_backwards": r[reject::TIME_BACKWARDS], "duplicate": r[reject::DUPLICATE]},
+            "gaps": self.gaps, "long_gaps": self.long_gaps, "queue_len": self.queue_len, "segments": self.segments,
+            "primitives": self.primitives, "edges": self.edges, "snapshots": self.snapshots,
+            "last_snapshot": self.last_snapshot, "uptime_s": self.uptime_s,
+            "latency": {"samples": self.latency_samples, "p50_ns": self.latency_p50_ns, "p99_ns": self.latency_p99_ns,
+                        "p999_ns": self.latency_p999_ns, "max_ns": self.latency_max_ns},
+            "rss_bytes": self.rss_bytes,
+        })
+    }
+}
+
+/// Names of the [`event_kind`] codes (`"segment_closed"`, ...; `"unknown"` for others).
+pub fn event_kind_name(kind: u16) -> &'static str {
+    match kind {
+        event_kind::SEGMENT_CLOSED => "segment_closed",
+        event_kind::PRIMITIVE_RECOGNIZED => "primitive_recognized",
+        event_kind::PRIMITIVE_CREATED => "primitive_created",
+        event_kind::NODE_SPLIT => "node_split",
+        event_kind::NODE_MERGED => "node_merged",
+        event_kind::TRANSITION => "transition",
+        event_kind::EARLY_RECOGNITION => "early_recognition",
+        _ => "unknown",
+    }
+}
+
 /// Bytes of the JSON document of a [`QueryReply`].
 pub const QUERY_BYTES: usize = 65536;
 

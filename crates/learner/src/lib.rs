@@ -679,6 +679,43 @@ impl Memory {
         labels
     }
 
+    /// Frames in the caller's units (row-major, `dim` channels) as the tree sees them: standardised
+    /// with the calibration and averaged down to the tree rate.
+    fn tree_frames(&self, raw: &[f64]) -> Result<Vec<f64>> {
+        if self.dim == 0 || raw.is_empty() || !raw.len().is_multiple_of(self.dim) {
+            return Err(LearnerError::Input(format!(
+                "{} values are not a whole number of {}-channel frames",
+                raw.len(),
+                self.dim
+            )));
+        }
+        if let Some(i) = raw.iter().position(|v| !v.is_finite()) {
+            return Err(LearnerError::Input(format!("frame {} channel {} is not finite", i / self.dim, i % self.dim)));
+        }
+        let Some(cal) = &self.calibration else {
+            return Err(LearnerError::Input("nothing learned yet (no calibration)".into()));
+        };
+        Ok(decimate(raw, self.dim, self.config.decimation(), cal))
+    }
+
+    /// Recognition without insertion: descends the tree with a whole motion (raw frames) and
+    /// returns the node path, the distances and the primitive reached.
+    pub fn recognize(&self, raw: &[f64]) -> Result<mneme_tree::Placement> {
+        let z = self.tree_frames(raw)?;
+        Ok(self.tree.recognize(&z)?)
+    }
+
+    /// Early recognition of a partly observed motion (raw frames, from its start): every primitive
+    /// ranked by the length-normalised forward log-likelihood of the prefix, best first.
+    pub fn early_recognize(&self, raw: &[f64]) -> Result<Vec<mneme_tree::RankedPrimitive>> {
+        let z = self.tree_frames(raw)?;
+        let mut r = EarlyRecognizer::new(&self.tree)?;
+        for row in z.chunks_exact(self.dim) {
+            r.push(row)?;
+        }
+        Ok(r.ranking().to_vec())
+    }
+
     /// Generates `steps` primitives of motion from `start` following the graph, in the caller's
     /// units (unstandardised).
     pub fn generate(&self, start: NodeId, steps: usize, mode: WalkMode, blend: f64) -> Result<Trajectory> {
