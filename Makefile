@@ -6,7 +6,7 @@ VENV := .venv
 VPY := $(VENV)/bin/python
 CARGO ?= cargo
 
-.PHONY: demo test rust-test py-test chromium lint bench peers fixtures clean-venv
+.PHONY: demo test rust-test py-test wheel chromium lint bench peers fixtures clean-venv
 
 demo:
 	$(CARGO) run --release --quiet -p mneme-cli -- demo
@@ -25,7 +25,13 @@ $(VENV)/.installed: requirements-test.txt
 chromium:
 	@command -v chromium >/dev/null || (apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq chromium >/dev/null)
 
-py-test: $(VENV)/.installed chromium
+# The Python wheel (crates/python), built by maturin and installed into the venv the tests use.
+wheel: $(VENV)/.installed
+	rm -rf target/wheels
+	$(VPY) -m maturin build --release --quiet -m crates/python/Cargo.toml --out target/wheels
+	$(VPY) -m pip install --quiet --disable-pip-version-check --force-reinstall --no-deps target/wheels/mneme-*.whl
+
+py-test: $(VENV)/.installed chromium wheel
 	$(CARGO) build --release --quiet -p mneme-cli -p mnemed
 	MNEME_BIN=$(CURDIR)/target/release/mneme $(VPY) -m pytest -q tests/python
 

@@ -228,12 +228,32 @@ impl Client {
         to_python(py, &s.to_json())
     }
 
-    /// Asks the daemon to write a snapshot now; returns the status after it.
+    /// Asks the daemon to write a snapshot now and waits (up to `timeout` s) until it is on disk;
+    /// returns the status after it.
     #[pyo3(signature = (timeout = 30.0))]
     fn snapshot<'py>(&self, py: Python<'py>, timeout: f64) -> PyResult<Bound<'py, PyAny>> {
         let prefix = self.prefix.clone();
+        let budget = Duration::from_secs_f64(timeout);
         let s = py
-            .detach(move || mneme_bus::request_status(&prefix, control::SNAPSHOT, Duration::from_secs_f64(timeout)))
+            .detach(move || -> mneme_bus::Result<mneme_bus::StatusReply> {
+                let began = std::time::Instant::now();
+                let asked = mneme_bus::request_status(&prefix, control::SNAPSHOT, budget)?;
+                // The reply comes when the request is queued; the learner thread writes the file.
+                loop {
+                    let left = budget.saturating_sub(began.elapsed());
+                    let now =
+                        mneme_bus::request_status(&prefix, control::STATUS, left.max(Duration::from_millis(100)))?;
+                    if now.snapshots > asked.snapshots {
+                        return Ok(now);
+                    }
+                    if began.elapsed() >= budget {
+                        return Err(mneme_bus::BusError::Ipc(format!(
+                            "no reply: no snapshot written within {budget:?}"
+                        )));
+                    }
+                    std::thread::sleep(Duration::from_millis(5));
+                }
+            })
             .map_err(bus_error)?;
         to_python(py, &s.to_json())
     }

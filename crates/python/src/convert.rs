@@ -49,6 +49,18 @@ fn float_array<'py>(x: &Bound<'py, PyAny>, what: &str) -> PyResult<Bound<'py, Py
     Ok(converted.cast::<PyArrayDyn<f64>>()?.clone())
 }
 
+/// The values of `a` in row-major (logical) order: one memcpy for C-contiguous arrays, a strided
+/// walk otherwise (`as_slice` also accepts Fortran order, whose memory order is not row-major).
+fn row_major(a: &Bound<'_, PyArrayDyn<f64>>) -> Vec<f64> {
+    let ro = a.readonly();
+    if a.is_c_contiguous()
+        && let Ok(s) = ro.as_slice()
+    {
+        return s.to_vec();
+    }
+    ro.as_array().iter().copied().collect()
+}
+
 /// `x` as a matrix with `cols` columns when given (a 1-D array is one row only when `row_ok`).
 pub fn matrix(x: &Bound<'_, PyAny>, what: &str, cols: Option<usize>) -> PyResult<Matrix> {
     let a = float_array(x, what)?;
@@ -66,12 +78,7 @@ pub fn matrix(x: &Bound<'_, PyAny>, what: &str, cols: Option<usize>) -> PyResult
     {
         return Err(PyValueError::new_err(format!("{what} has {c} columns, expected {expected} (shape {shape:?})")));
     }
-    let ro = a.readonly();
-    let data: Vec<f64> = match ro.as_slice() {
-        Ok(s) => s.to_vec(),
-        Err(_) => ro.as_array().iter().copied().collect(),
-    };
-    Ok(Matrix { rows, cols: c, data })
+    Ok(Matrix { rows, cols: c, data: row_major(&a) })
 }
 
 /// `x` as a vector (1-D, of length `len` when given).
@@ -86,11 +93,7 @@ pub fn vector(x: &Bound<'_, PyAny>, what: &str, len: Option<usize>) -> PyResult<
     {
         return Err(PyValueError::new_err(format!("{what} has {} values, expected {expected}", shape[0])));
     }
-    let ro = a.readonly();
-    Ok(match ro.as_slice() {
-        Ok(s) => s.to_vec(),
-        Err(_) => ro.as_array().iter().copied().collect(),
-    })
+    Ok(row_major(&a))
 }
 
 /// `x` as a float64 array of exactly `shape`, flattened row-major.
@@ -99,11 +102,7 @@ pub fn shaped(x: &Bound<'_, PyAny>, what: &str, shape: &[usize]) -> PyResult<Vec
     if a.shape() != shape {
         return Err(PyValueError::new_err(format!("{what} must have shape {shape:?}, got {:?}", a.shape())));
     }
-    let ro = a.readonly();
-    Ok(match ro.as_slice() {
-        Ok(s) => s.to_vec(),
-        Err(_) => ro.as_array().iter().copied().collect(),
-    })
+    Ok(row_major(&a))
 }
 
 /// Fails with a `ValueError` naming the first non-finite value of `m`.

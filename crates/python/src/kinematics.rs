@@ -10,7 +10,7 @@ use mneme_kinematics::{
     BUNDLED_HUMANOID_URDF, Clip, FeatureExtractor, FeatureSpec, IkConfig, IkSolver, KinematicsError, LoadOptions,
     MarkerSet, Model, Pose,
 };
-use numpy::{PyArray1, PyArray2, PyArray3, PyArrayMethods};
+use numpy::{PyArray1, PyArray2, PyArray3, PyArrayMethods, PyUntypedArrayMethods};
 use pyo3::exceptions::PyValueError;
 use pyo3::prelude::*;
 use pyo3::types::PyDict;
@@ -230,6 +230,9 @@ impl Robot {
         let n = self.model.links.len();
         match out {
             Some(out) => {
+                if !out.is_c_contiguous() {
+                    return Err(PyValueError::new_err("out must be a C-contiguous float64 array"));
+                }
                 {
                     let mut rw = out.try_readwrite().map_err(value_error)?;
                     if rw.as_array().shape() != [n, 4, 4] {

@@ -52,25 +52,26 @@ def _float_matrix(X: Any, name: str = "X") -> np.ndarray:
         raise TypeError(f"{name} must be a real numeric array, got dtype {arr.dtype}")
     if arr.ndim != 2:
         raise ValueError(f"{name} must be 2-D (n_samples, n_features), got shape {arr.shape}")
+    if arr.size and not np.isfinite(arr).all():
+        r, c = np.argwhere(~np.isfinite(arr))[0]
+        raise ValueError(f"{name} has a non-finite value ({arr[r, c]}) at row {r}, column {c}")
     return arr
 
 
 class ConvergenceMonitor:
-    """hmmlearn's convergence monitor, filled in after ``fit``: ``history`` holds the last two
-    log-likelihoods (``history_`` all of them), ``iter`` the iterations run."""
+    """hmmlearn's convergence monitor, filled in after ``fit``: ``history`` holds the
+    log-likelihood of every iteration, ``iter`` the iterations run."""
 
     def __init__(self, tol: float, n_iter: int, verbose: bool = False):
         self.tol = tol
         self.n_iter = n_iter
         self.verbose = verbose
-        self.history: deque[float] = deque(maxlen=2)
-        self.history_: list[float] = []
+        self.history: deque[float] = deque()
         self.iter = 0
         self._converged = False
 
     def _record(self, report: dict) -> None:
-        self.history_ = list(report["history"])
-        self.history = deque(self.history_[-2:], maxlen=2)
+        self.history = deque(report["history"])
         self.iter = int(report["iterations"])
         self._converged = bool(report["converged"])
 
