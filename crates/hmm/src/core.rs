@@ -383,8 +383,10 @@ fn forward_backward_log_sparse(
     if let Some(xi) = xi_sum {
         for t in 0..t_len - 1 {
             for i in 0..k {
+                // No cut-off on the forward term alone: with densities (log b > 0) the backward
+                // term can make up for a forward term far below e^-700.
                 let a = la[t * k + i] - ll;
-                if a < EXP_CUTOFF {
+                if a == f64::NEG_INFINITY {
                     continue;
                 }
                 for &(j, _) in &chain.succs[i] {
