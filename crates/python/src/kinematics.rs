@@ -27,6 +27,13 @@ pub fn kinematics_error(e: KinematicsError) -> PyErr {
 
 /// The pose in a flat `7 + num_values` vector (quaternion normalised; values checked).
 pub fn pose_from(model: &Model, v: &[f64]) -> PyResult<Pose> {
+    let mut pose = Pose::rest(model);
+    fill_pose(model, v, &mut pose)?;
+    Ok(pose)
+}
+
+/// [`pose_from`] into an existing pose of the model's size (no allocation).
+fn fill_pose(model: &Model, v: &[f64], pose: &mut Pose) -> PyResult<()> {
     let n = 7 + model.num_values;
     if v.len() != n {
         return Err(PyValueError::new_err(format!(
@@ -43,12 +50,10 @@ pub fn pose_from(model: &Model, v: &[f64]) -> PyResult<Pose> {
     if q.norm() < 1e-9 {
         return Err(PyValueError::new_err("the root quaternion is zero"));
     }
-    let pose = Pose {
-        root: Isometry3::from_parts(Translation3::new(v[0], v[1], v[2]), UnitQuaternion::from_quaternion(q)),
-        values: v[7..].to_vec(),
-    };
-    pose.validate(model).map_err(kinematics_error)?;
-    Ok(pose)
+    pose.root = Isometry3::from_parts(Translation3::new(v[0], v[1], v[2]), UnitQuaternion::from_quaternion(q));
+    pose.values.clear();
+    pose.values.extend_from_slice(&v[7..]);
+    pose.validate(model).map_err(kinematics_error)
 }
 
 /// `pose` flattened (see the module docs).
@@ -80,24 +85,47 @@ fn isometry_matrix(iso: &Isometry3<f64>, out: &mut [f64]) {
 #[pyclass(name = "Robot", module = "mneme._mneme", frozen)]
 pub struct Robot {
     pub(crate) model: Model,
-    markers: MarkerSet,
+    /// Default virtual markers (None when no link has collision geometry to put them on).
+    markers: Option<MarkerSet>,
     features: FeatureSpec,
     link_names: Vec<String>,
+    /// Link names as a Python tuple (keys of `fk`'s dict).
+    names: Py<pyo3::types::PyTuple>,
+    /// Pose and link poses reused by every FK call.
+    scratch: std::sync::Mutex<(Pose, Vec<Isometry3<f64>>)>,
 }
 
 impl Robot {
     pub(crate) fn from_model(model: Model) -> PyResult<Self> {
-        let markers = MarkerSet::from_collision_geometry(&model).map_err(kinematics_error)?;
+        let markers = MarkerSet::from_collision_geometry(&model).ok();
         let features = FeatureSpec::heading_invariant(&model);
         let link_names = model.links.iter().map(|l| l.name.clone()).collect();
-        Ok(Self { model, markers, features, link_names })
+        let scratch = std::sync::Mutex::new((Pose::rest(&model), vec![Isometry3::identity(); model.links.len()]));
+        let names = Python::attach(|py| pyo3::types::PyTuple::new(py, &link_names).map(|t| t.unbind()))?;
+        Ok(Self { model, markers, features, link_names, names, scratch })
+    }
+
+    fn marker_set(&self) -> PyResult<&MarkerSet> {
+        self.markers.as_ref().ok_or_else(|| {
+            PyValueError::new_err(format!("{}: no link has collision geometry to place markers on", self.model.name))
+        })
     }
 
     fn fk_into(&self, pose: &Bound<'_, PyAny>, out: &mut [f64]) -> PyResult<()> {
-        let v = vector(pose, "pose", None)?;
-        let pose = pose_from(&self.model, &v)?;
-        let mut links = vec![Isometry3::identity(); self.model.links.len()];
-        self.model.forward_kinematics(&pose, &mut links).map_err(kinematics_error)?;
+        let mut guard = self.scratch.lock().unwrap_or_else(|e| e.into_inner());
+        let (scratch_pose, links) = &mut *guard;
+        // A contiguous float64 vector is read in place; anything else is converted first.
+        match pose.cast::<PyArray1<f64>>() {
+            Ok(a) if a.is_c_contiguous() => {
+                // SAFETY: the GIL is held and no Python code runs while the slice lives; it is
+                // copied into the scratch pose before anything is written anywhere. (rust-numpy's
+                // borrow tracking would cost as much as the FK itself here.)
+                let v = unsafe { a.as_slice() }.map_err(value_error)?;
+                fill_pose(&self.model, v, scratch_pose)?;
+            }
+            _ => fill_pose(&self.model, &vector(pose, "pose", None)?, scratch_pose)?,
+        }
+        self.model.forward_kinematics(scratch_pose, links).map_err(kinematics_error)?;
         for (l, o) in links.iter().zip(out.chunks_exact_mut(16)) {
             isometry_matrix(l, o);
         }
@@ -190,7 +218,7 @@ impl Robot {
     /// Names of the default virtual markers (on the collision shapes), in IK order.
     #[getter]
     fn marker_names(&self) -> Vec<String> {
-        self.markers.markers.iter().map(|m| m.name.clone()).collect()
+        self.markers.as_ref().map_or_else(Vec::new, |s| s.markers.iter().map(|m| m.name.clone()).collect())
     }
 
     /// Total mass (kg) from the URDF's inertials.
@@ -208,13 +236,12 @@ impl Robot {
 
     /// Forward kinematics: a dict from link name to its 4x4 world transform.
     fn fk<'py>(&self, py: Python<'py>, pose: &Bound<'py, PyAny>) -> PyResult<Bound<'py, PyDict>> {
-        let n = self.model.links.len();
-        let mut buf = vec![0.0; n * 16];
-        self.fk_into(pose, &mut buf)?;
+        // One (n_links, 4, 4) array; the dict holds a 4x4 view of it per link, built by
+        // `dict.update(zip(names, stacked))` so that the views are made in C.
+        let stacked = self.fk_array(py, pose, None)?;
         let out = PyDict::new(py);
-        for (name, m) in self.link_names.iter().zip(buf.chunks_exact(16)) {
-            out.set_item(name, array2(py, m.to_vec(), 4, 4)?)?;
-        }
+        let zip = py.import(pyo3::intern!(py, "builtins"))?.getattr(pyo3::intern!(py, "zip"))?;
+        out.call_method1(pyo3::intern!(py, "update"), (zip.call1((self.names.bind(py), stacked))?,))?;
         Ok(out)
     }
 
@@ -233,17 +260,20 @@ impl Robot {
                 if !out.is_c_contiguous() {
                     return Err(PyValueError::new_err("out must be a C-contiguous float64 array"));
                 }
-                {
-                    let mut rw = out.try_readwrite().map_err(value_error)?;
-                    if rw.as_array().shape() != [n, 4, 4] {
-                        return Err(PyValueError::new_err(format!(
-                            "out must have shape ({n}, 4, 4), got {:?}",
-                            rw.as_array().shape()
-                        )));
-                    }
-                    let slice = rw.as_slice_mut().map_err(|_| PyValueError::new_err("out must be C-contiguous"))?;
-                    self.fk_into(pose, slice)?;
+                if out.shape() != [n, 4, 4] {
+                    return Err(PyValueError::new_err(format!("out must have shape ({n}, 4, 4), got {:?}", out.shape())));
                 }
+                // SAFETY: reading the flags of a live array object.
+                let flags = unsafe { (*out.as_array_ptr()).fields.flags };
+                if flags & numpy::npyffi::flags::NPY_ARRAY_WRITEABLE == 0 {
+                    return Err(PyValueError::new_err("out is read-only"));
+                }
+                let mut links = [0.0; 16 * 64];
+                let buf: &mut [f64] = if n <= 64 { &mut links[..n * 16] } else { &mut vec![0.0; n * 16] };
+                self.fk_into(pose, buf)?;
+                // SAFETY: the GIL is held, `out` is C-contiguous, writeable and of the checked
+                // shape, and no other Rust reference to its data exists during this copy.
+                unsafe { out.as_slice_mut() }.map_err(value_error)?.copy_from_slice(buf);
                 Ok(out)
             }
             None => {
@@ -259,8 +289,9 @@ impl Robot {
         let v = vector(pose, "pose", None)?;
         let pose = pose_from(&self.model, &v)?;
         let links = self.model.link_poses(&pose).map_err(kinematics_error)?;
-        let mut points = vec![Point3::origin(); self.markers.len()];
-        self.markers.positions(&links, &mut points).map_err(kinematics_error)?;
+        let set = self.marker_set()?;
+        let mut points = vec![Point3::origin(); set.len()];
+        set.positions(&links, &mut points).map_err(kinematics_error)?;
         array2(py, points.iter().flat_map(|p| [p.x, p.y, p.z]).collect(), points.len(), 3)
     }
 
@@ -284,7 +315,7 @@ impl Robot {
         let targets: Vec<Point3<f64>> =
             (0..m.rows).map(|i| Point3::new(m.data[i * 3], m.data[i * 3 + 1], m.data[i * 3 + 2])).collect();
         let config = IkConfig { first_frame_iterations: iterations, ..IkConfig::default() };
-        let mut solver = IkSolver::new(&self.model, self.markers.clone(), config);
+        let mut solver = IkSolver::new(&self.model, self.marker_set()?.clone(), config);
         let report = solver.solve(&self.model, &targets, valid.as_deref(), &mut pose).map_err(kinematics_error)?;
         let mut v = Vec::new();
         pose_to(&pose, &mut v);
