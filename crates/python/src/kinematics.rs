@@ -261,7 +261,10 @@ impl Robot {
                     return Err(PyValueError::new_err("out must be a C-contiguous float64 array"));
                 }
                 if out.shape() != [n, 4, 4] {
-                    return Err(PyValueError::new_err(format!("out must have shape ({n}, 4, 4), got {:?}", out.shape())));
+                    return Err(PyValueError::new_err(format!(
+                        "out must have shape ({n}, 4, 4), got {:?}",
+                        out.shape()
+                    )));
                 }
                 // SAFETY: reading the flags of a live array object.
                 let flags = unsafe { (*out.as_array_ptr()).fields.flags };
