@@ -26,6 +26,9 @@ pub enum EvalError {
     /// A stream configuration is invalid.
     #[error("invalid stream configuration: {0}")]
     Config(String),
+    /// Input a metric cannot use (empty, non-finite, wrong size).
+    #[error("{0}")]
+    Input(String),
     /// An error from the kinematics layer (clip sampling, features).
     #[error(transparent)]
     Kinematics(#[from] mneme_kinematics::KinematicsError),

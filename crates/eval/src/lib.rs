@@ -5,12 +5,14 @@
 //! Nothing here prints; every function returns a typed [`EvalError`] on bad input.
 
 pub mod clustering;
+pub mod dtw;
 pub mod error;
 pub mod io;
 pub mod metrics;
 pub mod stream;
 
 pub use clustering::{ClusterScores, cluster_scores, hungarian};
+pub use dtw::{DtwAlignment, dtw};
 pub use error::{EvalError, Result};
 pub use io::{FeatureTable, StreamLabels, read_csv, read_npy, write_csv, write_npy};
 pub use metrics::{BoundaryCounts, BoundaryScores, Detection, TOLERANCES, count_boundaries};
