@@ -14,6 +14,7 @@ mod inputs;
 mod inspect;
 mod learn;
 mod play;
+mod predict;
 mod record;
 mod replay;
 mod report;
@@ -49,6 +50,9 @@ enum Command {
     Score(segment::ScoreArgs),
     /// Learn motion primitives and their transitions on-line from a stream (one or more epochs).
     Learn(learn::LearnArgs),
+    /// Show a memory the first fraction of a motion: rank its primitives, predict the rest (and
+    /// the primitives likely to follow), and score the prediction against the rest of the file.
+    Predict(predict::PredictArgs),
     /// Convert motion data (DeepMimic clips, pose feature tables) into an MCAP pose recording that
     /// Foxglove shows as a moving humanoid.
     Record(record::RecordArgs),
@@ -87,6 +91,7 @@ fn main() -> std::process::ExitCode {
         Command::Segment(args) => segment::run(args),
         Command::Score(args) => segment::run_score(args),
         Command::Learn(args) => learn::run(args),
+        Command::Predict(args) => predict::run(args),
         Command::Record(args) => record::run(args),
         Command::Replay(args) => replay::run(args),
         Command::Inspect(args) => inspect::run(args),

@@ -29,7 +29,7 @@ impl DtwAlignment {
 /// either axis (a Sakoe-Chiba band around the diagonal of the two lengths; `w = 0` keeps the cells
 /// the line passes through, so a path always exists); `None` is unrestricted.
 pub fn dtw(a: &[f64], b: &[f64], dim: usize, band: Option<usize>) -> Result<DtwAlignment> {
-    if dim == 0 || a.len() % dim != 0 || b.len() % dim != 0 {
+    if dim == 0 || !a.len().is_multiple_of(dim) || !b.len().is_multiple_of(dim) {
         return Err(EvalError::Input(format!(
             "DTW: {} and {} values are not whole {dim}-channel frames",
             a.len(),

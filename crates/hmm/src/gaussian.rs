@@ -26,7 +26,7 @@ use crate::core::{
 use crate::data::Sequences;
 use crate::error::{HmmError, Result};
 use crate::kmeans::kmeans;
-use crate::markov::{Topology, check_startprob, check_transmat, draw, update_row};
+use crate::markov::{Topology, check_startprob, check_stochastic, check_transmat, draw, update_row};
 use crate::train::{FitReport, InitStrategy, TrainConfig, e_step};
 
 /// Clears the upper halves of the vector registers after a faer product.
@@ -99,6 +99,14 @@ impl GaussianPrior {
     pub fn hmmlearn() -> Self {
         Self { min_variance: 0.0, relative_variance_floor: 0.0, ..Self::default() }
     }
+}
+
+/// Checks a distribution over `k` states.
+fn check_posterior(p: &[f64], k: usize) -> Result<()> {
+    if p.len() != k {
+        return Err(HmmError::Dimension { what: "state posterior", expected: k, got: p.len() });
+    }
+    check_stochastic(p, k, "state posterior")
 }
 
 /// A hidden Markov model with Gaussian emissions.
@@ -938,6 +946,72 @@ impl GaussianHmm {
             }
         }
         Ok(out)
+    }
+
+    /// Expected observations of the next `frames` frames given the current state distribution
+    /// `posterior` (e.g. [`ForwardFilter::state_posterior`]): the state distribution is propagated
+    /// through the transition matrix, `p_{t+1} = p_t A`, and each frame is `Σ_s p_t(s) μ_s`, the
+    /// conditional mean of the observation (row-major, `frames x D`).
+    pub fn continuation(&self, posterior: &[f64], frames: usize) -> Result<Vec<f64>> {
+        let (k, d) = (self.n_states, self.dim);
+        check_posterior(posterior, k)?;
+        let mut p = posterior.to_vec();
+        let mut next = vec![0.0; k];
+        let mut out = Vec::with_capacity(frames * d);
+        for _ in 0..frames {
+            next.fill(0.0);
+            for i in 0..k {
+                if p[i] == 0.0 {
+                    continue;
+                }
+                for j in 0..k {
+                    next[j] += p[i] * self.transmat[i * k + j];
+                }
+            }
+            std::mem::swap(&mut p, &mut next);
+            let at = out.len();
+            out.resize(at + d, 0.0);
+            for s in 0..k {
+                if p[s] > 0.0 {
+                    for (o, m) in out[at..].iter_mut().zip(&self.means[s * d..(s + 1) * d]) {
+                        *o += p[s] * m;
+                    }
+                }
+            }
+        }
+        Ok(out)
+    }
+
+    /// Expected number of frames until the chain has passed its last state, from the state
+    /// distribution `posterior`, for chains that only move forward (left-to-right topologies): each
+    /// state lasts its expected duration `1/(1 − a_ii)`, an absorbing state the average duration of
+    /// the others (as [`GaussianHmm::generate`] does). `None` for chains that can move backwards.
+    pub fn expected_remaining(&self, posterior: &[f64]) -> Result<Option<f64>> {
+        let k = self.n_states;
+        check_posterior(posterior, k)?;
+        for i in 0..k {
+            for j in 0..i {
+                if self.transmat[i * k + j] > 0.0 {
+                    return Ok(None);
+                }
+            }
+        }
+        let stays: Vec<f64> = (0..k).map(|i| self.transmat[i * k + i]).collect();
+        let transient: Vec<f64> = stays.iter().filter(|&&a| a < 1.0).map(|a| 1.0 / (1.0 - a)).collect();
+        let typical = if transient.is_empty() { 1.0 } else { transient.iter().sum::<f64>() / transient.len() as f64 };
+        // T_i: expected frames from entering state i to the end, T_i = D_i + Σ_{j>i} P(i→j | leave i) T_j.
+        let mut t = vec![0.0; k];
+        for i in (0..k).rev() {
+            let stay = stays[i];
+            if stay >= 1.0 {
+                t[i] = typical;
+                continue;
+            }
+            let leave = 1.0 - stay;
+            let onward: f64 = (i + 1..k).map(|j| self.transmat[i * k + j] / leave * t[j]).sum();
+            t[i] = 1.0 / leave + onward;
+        }
+        Ok(Some(posterior.iter().zip(&t).map(|(p, ti)| p * ti).sum()))
     }
 
     /// An incremental forward filter over this model: push frames one at a time and read the

@@ -180,3 +180,22 @@ fn hmm_distance_separates_different_motions() {
     let sa2 = ScoredModel::new(&ma2, Sequences::single(&a2, 2).unwrap()).unwrap();
     assert!(sa.distance(&sa2).unwrap() < 0.2 * dab);
 }
+#[test]
+fn continuation_and_expected_remaining_follow_the_chain() {
+    let mut m = GaussianHmm::new(2, 1, Covariance::Diagonal, Topology::LeftToRight).unwrap();
+    m.set_startprob(&[1.0, 0.0]).unwrap();
+    m.set_transmat(&[0.5, 0.5, 0.0, 1.0]).unwrap();
+    m.set_means(&[0.0, 10.0]).unwrap();
+    m.set_covars(&[1.0, 1.0]).unwrap();
+    // From state 0: p = (.5, .5), (.25, .75), (.125, .875).
+    let c = m.continuation(&[1.0, 0.0], 3).unwrap();
+    assert_eq!(c, vec![5.0, 7.5, 8.75]);
+    // State 0 lasts 2 frames; the absorbing state lasts the average transient duration (2).
+    assert_eq!(m.expected_remaining(&[1.0, 0.0]).unwrap(), Some(4.0));
+    assert_eq!(m.expected_remaining(&[0.5, 0.5]).unwrap(), Some(3.0));
+    assert!(m.continuation(&[1.0], 3).is_err());
+    assert!(m.continuation(&[0.7, 0.7], 3).is_err());
+    let mut e = GaussianHmm::new(2, 1, Covariance::Diagonal, Topology::Ergodic).unwrap();
+    e.set_transmat(&[0.5, 0.5, 0.5, 0.5]).unwrap();
+    assert_eq!(e.expected_remaining(&[1.0, 0.0]).unwrap(), None);
+}

@@ -19,9 +19,11 @@ use thiserror::Error;
 
 pub use mneme_graph::{Trajectory, WalkMode, generate};
 pub use poses::{GeneratedMotion, PosePipeline};
+pub use predict::{PredictedPrimitive, Prediction, PredictionPrior, Predictor};
 pub use summary::{GraphSummary, NodeSummary, PrimitiveSummary};
 
 mod poses;
+mod predict;
 mod summary;
 
 /// Version of the [`Memory`] format.
@@ -42,6 +44,9 @@ pub enum LearnerError {
     /// Generation failed.
     #[error(transparent)]
     Graph(#[from] mneme_graph::GraphError),
+    /// A primitive's model failed (prediction).
+    #[error(transparent)]
+    Model(#[from] mneme_hmm::HmmError),
     /// A stored memory does not fit (version, dimension).
     #[error("memory: {0}")]
     Memory(String),

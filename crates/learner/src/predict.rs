@@ -1,0 +1,265 @@
+//! Early recognition and prediction of the motion in progress (seed 003's early prediction, on
+//! mneme's primitives): while a motion is observed, every primitive's group model runs an
+//! incremental forward filter over the prefix, the primitives are ranked by the length-normalised
+//! log-likelihood plus the log prior of the motion graph given the previous primitive, and the best
+//! one predicts the rest: the conditional mean of its chain from the current state posterior (the
+//! state distribution propagated through the transition matrix, emitting state means) for its
+//! expected remaining duration (or a given horizon), shifted to start at the last observed frame.
+//! The graph adds the primitives likely to follow.
+//!
+//! Frames are in the learner's units at its rate; the models see them standardised and averaged to
+//! the tree rate, exactly as the learner builds them. Pushing a frame allocates nothing.
+
+use mneme_hmm::ForwardFilter;
+use mneme_tree::NodeId;
+use serde::{Deserialize, Serialize};
+
+use crate::{LearnerError, Memory, Result};
+
+/// Which prior over primitives the ranking uses.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+pub enum PredictionPrior {
+    /// `P(j | previous)` from the motion graph, add-one smoothed over the primitives (uniform when
+    /// there is no previous primitive).
+    Graph,
+    /// Every primitive equally likely.
+    Uniform,
+}
+
+/// One primitive of the ranking.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct PredictedPrimitive {
+    /// The primitive (leaf id, as `mneme learn` reports it).
+    pub primitive: NodeId,
+    /// Mean log-likelihood per tree frame of the prefix plus the log prior (the ranking key).
+    pub score: f64,
+    /// Softmax of the scores over the primitives: a tempered posterior, the confidence reported.
+    pub probability: f64,
+}
+
+/// What the predictor says about the motion in progress.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Prediction {
+    /// Frames observed (learner rate).
+    pub observed_frames: usize,
+    /// Every primitive, best first.
+    pub ranking: Vec<PredictedPrimitive>,
+    /// The predicted continuation (row-major, learner units and rate); its first frame is the last
+    /// observed one.
+    pub predicted: Vec<f64>,
+    /// Channels per predicted frame.
+    pub dim: usize,
+    /// Expected remaining duration of the best primitive (s), when its chain allows computing it.
+    pub remaining: Option<f64>,
+    /// Primitives likely to follow the best one, with `P(next | best)` from the graph.
+    pub next_primitives: Vec<(NodeId, f64)>,
+    /// Probability of the best primitive (0 when there is none).
+    pub confidence: f64,
+}
+
+/// Incremental early recognition and prediction over a memory's primitives.
+#[derive(Debug, Clone)]
+pub struct Predictor<'m> {
+    memory: &'m Memory,
+    filters: Vec<(NodeId, ForwardFilter)>,
+    log_prior: Vec<f64>,
+    prior: PredictionPrior,
+    factor: usize,
+    block: Vec<f64>,
+    block_len: usize,
+    scratch: Vec<f64>,
+    last: Vec<f64>,
+    observed: usize,
+}
+
+impl<'m> Predictor<'m> {
+    /// A predictor over `memory`'s primitives for a motion that follows `previous` (if known).
+    pub fn new(memory: &'m Memory, previous: Option<NodeId>, prior: PredictionPrior) -> Result<Self> {
+        if memory.calibration.is_none() {
+            return Err(LearnerError::Input("nothing learned yet (no calibration)".into()));
+        }
+        let mut filters = Vec::new();
+        for id in memory.tree.primitives() {
+            if let Some(model) = &memory.tree.nodes()[&id].model {
+                filters.push((id, model.filter()?));
+            }
+        }
+        if filters.is_empty() {
+            return Err(LearnerError::Input("the memory has no primitive to predict with".into()));
+        }
+        let dim = memory.dim;
+        let mut p = Self {
+            memory,
+            filters,
+            log_prior: Vec::new(),
+            prior,
+            factor: memory.config.decimation(),
+            block: vec![0.0; dim],
+            block_len: 0,
+            scratch: vec![0.0; dim],
+            last: vec![0.0; dim],
+            observed: 0,
+        };
+        p.reset(previous);
+        Ok(p)
+    }
+
+    /// Starts a new motion that follows `previous`.
+    pub fn reset(&mut self, previous: Option<NodeId>) {
+        for (_, f) in &mut self.filters {
+            f.reset();
+        }
+        let n = self.filters.len() as f64;
+        let graph = &self.memory.graph;
+        self.log_prior = self
+            .filters
+            .iter()
+            .map(|(id, _)| match (self.prior, previous) {
+                (PredictionPrior::Graph, Some(prev)) => {
+                    ((graph.count(prev, *id) as f64 + 1.0) / (graph.out_count(prev) as f64 + n)).ln()
+                }
+                _ => -n.ln(),
+            })
+            .collect();
+        self.block.fill(0.0);
+        self.block_len = 0;
+        self.observed = 0;
+    }
+
+    /// Frames observed since the motion began.
+    pub fn observed_frames(&self) -> usize {
+        self.observed
+    }
+
+    /// Adds one frame (learner units); a wrong size or a non-finite value is an error and changes
+    /// nothing.
+    pub fn push(&mut self, frame: &[f64]) -> Result<()> {
+        let dim = self.memory.dim;
+        if frame.len() != dim {
+            return Err(LearnerError::Input(format!("frame has {} channels, expected {dim}", frame.len())));
+        }
+        if let Some(c) = frame.iter().position(|v| !v.is_finite()) {
+            return Err(LearnerError::Input(format!("channel {c} is not finite")));
+        }
+        let cal = self.memory.calibration.as_ref().expect("checked in new");
+        cal.standardizer.accumulate(frame, &mut self.block);
+        self.block_len += 1;
+        self.last.copy_from_slice(frame);
+        self.observed += 1;
+        if self.block_len == self.factor {
+            for (s, b) in self.scratch.iter_mut().zip(&self.block) {
+                *s = b / self.factor as f64;
+            }
+            for (_, f) in &mut self.filters {
+                f.push(&self.scratch)?;
+            }
+            self.block.fill(0.0);
+            self.block_len = 0;
+        }
+        Ok(())
+    }
+
+    /// The primitives ranked best first (scores are the log priors before the first tree frame).
+    pub fn ranking(&self) -> Vec<PredictedPrimitive> {
+        let mut r: Vec<PredictedPrimitive> = self
+            .filters
+            .iter()
+            .zip(&self.log_prior)
+            .map(|((id, f), lp)| PredictedPrimitive {
+                primitive: *id,
+                score: if f.frames() > 0 { f.normalized_log_likelihood() } else { 0.0 } + lp,
+                probability: 0.0,
+            })
+            .collect();
+        let max = r.iter().map(|x| x.score).fold(f64::NEG_INFINITY, f64::max);
+        let total: f64 = r.iter().map(|x| (x.score - max).exp()).sum();
+        for x in &mut r {
+            x.probability = (x.score - max).exp() / total;
+        }
+        r.sort_by(|a, b| b.score.total_cmp(&a.score).then(a.primitive.cmp(&b.primitive)));
+        r
+    }
+
+    /// The ranking and the predicted continuation: `horizon` seconds ahead, or the best primitive's
+    /// expected remainder when `None` (at least one tree frame).
+    pub fn predict(&self, horizon: Option<f64>) -> Result<Prediction> {
+        let ranking = self.ranking();
+        let best = ranking[0];
+        let (_, filter) = self.filters.iter().find(|(id, _)| *id == best.primitive).expect("ranked");
+        let model = self.memory.tree.nodes()[&best.primitive].model.as_ref().expect("primitive model");
+        let tree_rate = self.memory.config.rate / self.factor as f64;
+        let posterior: Vec<f64> =
+            if filter.frames() > 0 { filter.state_posterior().to_vec() } else { model.startprob().to_vec() };
+        let remaining_tree = model.expected_remaining(&posterior)?;
+        let tree_frames = match (horizon, remaining_tree) {
+            (Some(h), _) if h.is_finite() && h >= 0.0 => (h * tree_rate).ceil() as usize,
+            (Some(h), _) => return Err(LearnerError::Input(format!("horizon must be a non-negative time, got {h}"))),
+            (None, Some(r)) => r.round().max(1.0) as usize,
+            (None, None) => 1,
+        };
+        let out_frames = match horizon {
+            Some(h) => (h * self.memory.config.rate).round() as usize,
+            None => tree_frames * self.factor,
+        }
+        .max(1);
+        // Tree frames ahead, unstandardised; the current frame is where the motion is now.
+        let dim = self.memory.dim;
+        let cal = self.memory.calibration.as_ref().expect("checked in new");
+        let ahead = model.continuation(&posterior, tree_frames + 1)?;
+        let mut keys: Vec<f64> = Vec::with_capacity((tree_frames + 1) * dim);
+        for row in ahead.chunks_exact(dim) {
+            for (c, v) in row.iter().enumerate() {
+                keys.push(v * cal.standardizer.scale[c] + cal.standardizer.mean[c]);
+            }
+        }
+        // Learner-rate frames by linear interpolation between tree frames (`factor` apart), shifted
+        // so that the first is the last observed frame (unshifted before any frame was seen).
+        let shift: Vec<f64> =
+            if self.observed > 0 { (0..dim).map(|c| self.last[c] - keys[c]).collect() } else { vec![0.0; dim] };
+        let mut predicted = Vec::with_capacity(out_frames * dim);
+        let n_keys = keys.len() / dim;
+        for f in 0..out_frames {
+            let x = f as f64 / self.factor as f64;
+            let i = (x.floor() as usize).min(n_keys - 1);
+            let j = (i + 1).min(n_keys - 1);
+            let u = (x - i as f64).min(1.0);
+            for c in 0..dim {
+                predicted.push(keys[i * dim + c] * (1.0 - u) + keys[j * dim + c] * u + shift[c]);
+            }
+        }
+        Ok(Prediction {
+            observed_frames: self.observed,
+            next_primitives: self.memory.graph.successors(best.primitive),
+            confidence: best.probability,
+            remaining: remaining_tree.map(|r| r / tree_rate),
+            ranking,
+            predicted,
+            dim,
+        })
+    }
+}
+
+impl Memory {
+    /// Predicts the continuation of a motion whose first frames are `prefix` (row-major, learner
+    /// units), following `previous`; see [`Predictor`].
+    pub fn predict(
+        &self,
+        prefix: &[f64],
+        previous: Option<NodeId>,
+        prior: PredictionPrior,
+        horizon: Option<f64>,
+    ) -> Result<Prediction> {
+        let mut p = Predictor::new(self, previous, prior)?;
+        if self.dim == 0 || !prefix.len().is_multiple_of(self.dim) {
+            return Err(LearnerError::Input(format!(
+                "{} values are not whole {}-channel frames",
+                prefix.len(),
+                self.dim
+            )));
+        }
+        for row in prefix.chunks_exact(self.dim) {
+            p.push(row)?;
+        }
+        p.predict(horizon)
+    }
+}
