@@ -23,6 +23,7 @@ pub mod data;
 pub mod distance;
 pub mod error;
 pub mod gaussian;
+pub mod gmm;
 mod kmeans;
 pub mod markov;
 #[path = "packed.rs"]
@@ -34,5 +35,6 @@ pub use data::{Sequences, SymbolSequences};
 pub use distance::{ScoredModel, hmm_distance};
 pub use error::{HmmError, Result};
 pub use gaussian::{Covariance, ForwardFilter, GaussianHmm, GaussianPrior};
+pub use gmm::Gmm;
 pub use markov::Topology;
 pub use train::{FitReport, InitStrategy, ParamSet, Tolerance, TrainConfig};

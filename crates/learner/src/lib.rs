@@ -18,10 +18,16 @@ use serde::{Deserialize, Serialize};
 use thiserror::Error;
 
 pub use mneme_graph::{Trajectory, WalkMode, generate};
+pub use library::{
+    GmmLibrary, LibraryAssignment, LibraryClass, LibraryConfig, LibraryPrediction, LibraryPrior, TwoLayerLibrary,
+    random_trajectories,
+};
 pub use poses::{GeneratedMotion, PosePipeline};
 pub use predict::{PredictedPrimitive, Prediction, PredictionPrior, Predictor};
 pub use summary::{GraphSummary, NodeSummary, PrimitiveSummary};
 
+pub mod early_eval;
+mod library;
 mod poses;
 mod predict;
 mod summary;
@@ -701,6 +707,24 @@ impl Memory {
             return Err(LearnerError::Input("nothing learned yet (no calibration)".into()));
         };
         Ok(decimate(raw, self.dim, self.config.decimation(), cal))
+    }
+
+    /// Inserts one whole, already cut segment (raw frames) into the tree, as the learner inserts
+    /// the segments it closes, consolidating at the configured cadence; the motion graph is left
+    /// alone (no transition is implied). For protocols that present motions one by one (seed 003).
+    /// Needs a calibration.
+    pub fn insert_segment(&mut self, raw: &[f64]) -> Result<mneme_tree::Insertion> {
+        let z = self.tree_frames(raw)?;
+        let insertion = self.tree.insert(&z)?;
+        self.counters.inserted += 1;
+        let every = self.config.consolidate_every;
+        if every > 0 && self.counters.inserted.is_multiple_of(every as u64) {
+            self.tree.consolidate()?;
+        }
+        for p in self.tree.primitives() {
+            self.graph.add_primitive(p);
+        }
+        Ok(insertion)
     }
 
     /// Recognition without insertion: descends the tree with a whole motion (raw frames) and
