@@ -67,11 +67,8 @@ fn main() {
         coarse_config: gmm(prior),
         full_config: LibraryConfig { threshold: threshold * 2.0, ..gmm(prior) },
     };
-    let min_cluster: usize = std::env::var("MIN_CLUSTER").ok().and_then(|v| v.parse().ok()).unwrap_or(2);
-    let mut tree = LearnerConfig::at_rate(rate);
-    tree.tree.min_cluster = min_cluster;
     let methods = vec![
-        EarlyMethod::Tree(tree),
+        EarlyMethod::Tree(LearnerConfig::at_rate(rate)),
         EarlyMethod::Gmm(gmm(LibraryPrior::Ratio)),
         two(LibraryPrior::Ratio),
         two(LibraryPrior::Uniform),

@@ -881,11 +881,24 @@ impl GaussianHmm {
     /// `length = None` gives the model's natural length; otherwise durations are scaled to `length`
     /// frames. The chain stops at an absorbing state or when it would revisit a state.
     pub fn generate(&self, length: Option<usize>) -> Result<Vec<f64>> {
+        self.generate_chain(argmax(&self.startprob), length)
+    }
+
+    /// Deterministic continuation (Inamura's generation from the present): the chain of
+    /// [`GaussianHmm::generate`] started in the most probable current state of `posterior`, whose
+    /// expected (memoryless) duration is the time left in it; `length = None` gives the natural
+    /// length of the rest.
+    pub fn generate_from(&self, posterior: &[f64], length: Option<usize>) -> Result<Vec<f64>> {
+        check_posterior(posterior, self.n_states)?;
+        self.generate_chain(argmax(posterior), length)
+    }
+
+    fn generate_chain(&self, start: usize, length: Option<usize>) -> Result<Vec<f64>> {
         let (k, d) = (self.n_states, self.dim);
         let mut order = Vec::new();
         let mut durations: Vec<f64> = Vec::new();
         let mut visited = vec![false; k];
-        let mut s = argmax(&self.startprob);
+        let mut s = start;
         loop {
             visited[s] = true;
             let stay = self.transmat[s * k + s];

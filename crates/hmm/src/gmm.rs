@@ -118,7 +118,8 @@ impl Gmm {
         check_data(data, self.dim)?;
         let n = data.len() / self.dim;
         let k = self.k;
-        let old = (self.weights.iter().map(|w| w * self.points).collect::<Vec<_>>(), self.means.clone(), self.covars.clone());
+        let old =
+            (self.weights.iter().map(|w| w * self.points).collect::<Vec<_>>(), self.means.clone(), self.covars.clone());
         let mut resp = vec![0.0; n * k];
         for _ in 0..iterations.max(1) {
             self.e_step(data, &mut resp);
@@ -200,7 +201,13 @@ impl Gmm {
     }
 
     /// M-step from responsibilities; with `old = (Ẽ⁽⁰⁾, μ⁽⁰⁾, Σ⁽⁰⁾)` the incremental update.
-    fn m_step(&mut self, data: &[f64], resp: &[f64], reg: f64, old: Option<&(Vec<f64>, Vec<f64>, Vec<f64>)>) -> Result<()> {
+    fn m_step(
+        &mut self,
+        data: &[f64],
+        resp: &[f64],
+        reg: f64,
+        old: Option<&(Vec<f64>, Vec<f64>, Vec<f64>)>,
+    ) -> Result<()> {
         let (k, d) = (self.k, self.dim);
         let n = data.len() / d;
         let old_total: f64 = old.map_or(0.0, |o| o.0.iter().sum());
@@ -252,7 +259,7 @@ impl Gmm {
             }
             for a in 0..d {
                 for b in 0..a {
-                            cov[b * d + a] = cov[a * d + b];
+                    cov[b * d + a] = cov[a * d + b];
                 }
             }
             for v in cov.iter_mut() {

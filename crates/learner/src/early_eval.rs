@@ -29,8 +29,8 @@ pub struct LabeledTrajectory {
 /// A method of the comparison.
 #[derive(Debug, Clone, PartialEq)]
 pub enum EarlyMethod {
-    /// mneme's primitive tree with the incremental predictor (uniform prior: the trajectories are
-    /// presented without sequence).
+    /// mneme's primitive tree with the incremental predictor over its primitives and the exemplars
+    /// not yet in one (uniform prior: the trajectories are presented without sequence).
     Tree(LearnerConfig),
     /// One GMM library over all channels.
     Gmm(LibraryConfig),
@@ -59,7 +59,9 @@ impl EarlyMethod {
         match self {
             EarlyMethod::Tree(_) => "mneme tree".into(),
             EarlyMethod::Gmm(c) => format!("GMM library, {}", prior(c.prior)),
-            EarlyMethod::TwoLayerGmm { full_config, .. } => format!("two-layer GMM library, {}", prior(full_config.prior)),
+            EarlyMethod::TwoLayerGmm { full_config, .. } => {
+                format!("two-layer GMM library, {}", prior(full_config.prior))
+            }
             EarlyMethod::ConstantVelocity => "constant velocity".into(),
         }
     }
@@ -183,7 +185,7 @@ fn run_method(
             let guess: Guess = match method {
                 EarlyMethod::Tree(_) => {
                     let m = memory.as_ref().expect("tree memory");
-                    match Predictor::new(m, None, PredictionPrior::Uniform) {
+                    match Predictor::with_unclustered(m, None, PredictionPrior::Uniform) {
                         Ok(mut p) => {
                             for row in traj.frames[..seen * dim].chunks_exact(dim) {
                                 p.push(row)?;
@@ -195,14 +197,18 @@ fn run_method(
                             }
                             // The tree's class is its best primitive; its label, the majority of
                             // the trajectories now under that primitive.
-                            let ids = m.tree.subtree_exemplar_ids(pred.ranking[0].primitive);
+                            let ids = match pred.ranking[0].exemplar {
+                                Some(e) => vec![e],
+                                None => m.tree.subtree_exemplar_ids(pred.ranking[0].primitive),
+                            };
                             let mut counts = BTreeMap::new();
                             for e in ids {
                                 if let Some(l) = exemplar_labels.get(&e) {
                                     *counts.entry(*l).or_insert(0usize) += 1;
                                 }
                             }
-                            let label = counts.into_iter().max_by(|a, b| a.1.cmp(&b.1).then(b.0.cmp(&a.0))).map(|x| x.0);
+                            let label =
+                                counts.into_iter().max_by(|a, b| a.1.cmp(&b.1).then(b.0.cmp(&a.0))).map(|x| x.0);
                             Some((label.map(|l| l as u64), zp))
                         }
                         Err(LearnerError::Input(_)) => None,
@@ -241,7 +247,9 @@ fn run_method(
                     // Compare what follows the anchor frame with the true remainder.
                     let ahead = if predicted.len() > dim { &predicted[dim..] } else { &predicted[..] };
                     let rest = &z[j][seen * dim..];
-                    dtws[fi].push(mneme_eval::dtw(ahead, rest, dim, None).map_err(|e| LearnerError::Input(e.to_string()))?.mean());
+                    dtws[fi].push(
+                        mneme_eval::dtw(ahead, rest, dim, None).map_err(|e| LearnerError::Input(e.to_string()))?.mean(),
+                    );
                 }
                 None => outcomes[fi].push((truth, None)),
             }
@@ -268,10 +276,14 @@ fn run_method(
         && let Some(m) = &memory
     {
         for p in m.tree.primitives() {
-            let ls: Vec<usize> = m.tree.subtree_exemplar_ids(p).iter().filter_map(|e| exemplar_labels.get(e).copied()).collect();
+            let ls: Vec<usize> =
+                m.tree.subtree_exemplar_ids(p).iter().filter_map(|e| exemplar_labels.get(e).copied()).collect();
             eprintln!("primitive {p}: labels {ls:?}");
         }
-        eprintln!("root holds {} exemplars directly", m.tree.nodes().values().find(|n| n.parent.is_none()).map_or(0, |n| n.exemplars.len()));
+        eprintln!(
+            "root holds {} exemplars directly",
+            m.tree.nodes().values().find(|n| n.parent.is_none()).map_or(0, |n| n.exemplars.len())
+        );
     }
     let classes = match method {
         EarlyMethod::Tree(_) => memory.as_ref().map_or(0, |m| m.tree.primitives().len()),

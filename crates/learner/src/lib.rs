@@ -17,13 +17,13 @@ use mneme_tree::{EarlyRecognizer, ExemplarId, NodeId, PrimitiveTree, TreeConfig,
 use serde::{Deserialize, Serialize};
 use thiserror::Error;
 
-pub use mneme_graph::{Trajectory, WalkMode, generate};
 pub use library::{
     GmmLibrary, LibraryAssignment, LibraryClass, LibraryConfig, LibraryPrediction, LibraryPrior, TwoLayerLibrary,
     random_trajectories,
 };
+pub use mneme_graph::{Trajectory, WalkMode, generate};
 pub use poses::{GeneratedMotion, PosePipeline};
-pub use predict::{PredictedPrimitive, Prediction, PredictionPrior, Predictor};
+pub use predict::{Continuation, PredictedPrimitive, Prediction, PredictionPrior, Predictor};
 pub use summary::{GraphSummary, NodeSummary, PrimitiveSummary};
 
 pub mod early_eval;

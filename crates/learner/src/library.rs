@@ -118,7 +118,8 @@ pub struct GmmLibrary {
 impl GmmLibrary {
     /// An empty library for `dim`-channel trajectories.
     pub fn new(dim: usize, config: LibraryConfig) -> Result<Self> {
-        if dim == 0 || config.components == 0 || !(config.rate > 0.0) || !(config.reg > 0.0) {
+        let positive = |v: f64| v.is_finite() && v > 0.0;
+        if dim == 0 || config.components == 0 || !positive(config.rate) || !positive(config.reg) {
             return Err(LearnerError::Config("library: need dim, components, rate and reg positive".into()));
         }
         Ok(Self { dim, config, classes: Vec::new(), total: 0, founded: 0 })
@@ -170,11 +171,7 @@ impl GmmLibrary {
     /// density of its frames plus the log prior.
     pub fn scores(&self, traj: &[f64]) -> Result<Vec<f64>> {
         let xi = self.xi(traj)?;
-        self.classes
-            .iter()
-            .enumerate()
-            .map(|(i, c)| Ok(c.gmm.mean_log_density(&xi)? + self.log_prior(i)))
-            .collect()
+        self.classes.iter().enumerate().map(|(i, c)| Ok(c.gmm.mean_log_density(&xi)? + self.log_prior(i))).collect()
     }
 
     /// Adds a whole trajectory: joins the MAP class by incremental EM when its score clears the
@@ -230,7 +227,8 @@ impl GmmLibrary {
         let scores = self.scores(prefix)?;
         let max = scores.iter().copied().fold(f64::NEG_INFINITY, f64::max);
         let total: f64 = scores.iter().map(|s| (s - max).exp()).sum();
-        let mut ranking: Vec<(usize, f64)> = scores.iter().enumerate().map(|(i, s)| (i, (s - max).exp() / total)).collect();
+        let mut ranking: Vec<(usize, f64)> =
+            scores.iter().enumerate().map(|(i, s)| (i, (s - max).exp() / total)).collect();
         ranking.sort_by(|a, b| b.1.total_cmp(&a.1).then(a.0.cmp(&b.0)));
         let class = &self.classes[ranking[0].0];
         let n = prefix.len() / d;
@@ -267,7 +265,8 @@ pub fn random_trajectories(traj: &[f64], dim: usize, count: usize, max_dtw: f64,
         a[(i + 2, i)] = 1.0;
     }
     let ata = a.transpose() * &a;
-    let r = ata.clone().cholesky().ok_or_else(|| LearnerError::Input("RTG: AᵀA not positive definite".into()))?.inverse();
+    let r =
+        ata.clone().cholesky().ok_or_else(|| LearnerError::Input("RTG: AᵀA not positive definite".into()))?.inverse();
     let l = r.clone().cholesky().ok_or_else(|| LearnerError::Input("RTG: R not positive definite".into()))?.l();
     // Q: R with each column scaled so that its largest element is 1/n.
     let mut q = r.clone();
@@ -290,7 +289,8 @@ pub fn random_trajectories(traj: &[f64], dim: usize, count: usize, max_dtw: f64,
                     candidate[i * dim + c] = traj[i * dim + c] + delta[(i, c)];
                 }
             }
-            let dist = mneme_eval::dtw(traj, &candidate, dim, None).map_err(|e| LearnerError::Input(e.to_string()))?.mean();
+            let dist =
+                mneme_eval::dtw(traj, &candidate, dim, None).map_err(|e| LearnerError::Input(e.to_string()))?.mean();
             if dist <= max_dtw {
                 break;
             }
@@ -315,7 +315,12 @@ pub struct TwoLayerLibrary {
 impl TwoLayerLibrary {
     /// A two-layer library: `coarse` channels (indices into `dim`) for layer 1 with `coarse_config`,
     /// all channels for layer 2 with `full_config`.
-    pub fn new(dim: usize, coarse: Vec<usize>, coarse_config: LibraryConfig, full_config: LibraryConfig) -> Result<Self> {
+    pub fn new(
+        dim: usize,
+        coarse: Vec<usize>,
+        coarse_config: LibraryConfig,
+        full_config: LibraryConfig,
+    ) -> Result<Self> {
         if coarse.is_empty() || coarse.iter().any(|&c| c >= dim) {
             return Err(LearnerError::Config("two-layer library: coarse channels must be valid indices".into()));
         }
@@ -348,6 +353,8 @@ impl TwoLayerLibrary {
     pub fn predict(&self, prefix: &[f64], horizon: Option<usize>) -> Result<Option<LibraryPrediction>> {
         let Some(coarse) = self.layer1.predict(&self.coarse_of(prefix), Some(1))? else { return Ok(None) };
         let best = coarse.ranking[0].0;
-        Ok(self.layer2[best].predict(prefix, horizon)?.map(|p| LibraryPrediction { ranking: coarse.ranking, predicted: p.predicted }))
+        Ok(self.layer2[best]
+            .predict(prefix, horizon)?
+            .map(|p| LibraryPrediction { ranking: coarse.ranking, predicted: p.predicted }))
     }
 }

@@ -2,16 +2,16 @@
 //! mneme's primitives): while a motion is observed, every primitive's group model runs an
 //! incremental forward filter over the prefix, the primitives are ranked by the length-normalised
 //! log-likelihood plus the log prior of the motion graph given the previous primitive, and the best
-//! one predicts the rest: the conditional mean of its chain from the current state posterior (the
-//! state distribution propagated through the transition matrix, emitting state means) for its
-//! expected remaining duration (or a given horizon), shifted to start at the last observed frame.
+//! one predicts the rest from its current state posterior ([`Continuation`]: Inamura's expected
+//! durations and state means from the most probable state, or the conditional mean of the chain) for
+//! its expected remaining duration (or a given horizon), shifted to start at the last observed frame.
 //! The graph adds the primitives likely to follow.
 //!
 //! Frames are in the learner's units at its rate; the models see them standardised and averaged to
 //! the tree rate, exactly as the learner builds them. Pushing a frame allocates nothing.
 
 use mneme_hmm::ForwardFilter;
-use mneme_tree::NodeId;
+use mneme_tree::{ExemplarId, NodeId};
 use serde::{Deserialize, Serialize};
 
 use crate::{LearnerError, Memory, Result};
@@ -26,11 +26,27 @@ pub enum PredictionPrior {
     Uniform,
 }
 
+/// How the best primitive continues the motion.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+pub enum Continuation {
+    /// Inamura's deterministic generation from the most probable current state: each state held
+    /// for its expected duration, emitting its mean, smoothed through the state means (sharp).
+    #[default]
+    StateSequence,
+    /// The conditional mean `E[x_{t+k} | prefix]`: the state posterior propagated through the
+    /// transition matrix, emitting the mixture of state means (smooth; spreads over time).
+    Expected,
+}
+
 /// One primitive of the ranking.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 pub struct PredictedPrimitive {
-    /// The primitive (leaf id, as `mneme learn` reports it).
+    /// The primitive (leaf id, as `mneme learn` reports it); for an unclustered exemplar, the node
+    /// holding it.
     pub primitive: NodeId,
+    /// The unclustered exemplar this entry stands for ([`Predictor::with_unclustered`]).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub exemplar: Option<ExemplarId>,
     /// Mean log-likelihood per tree frame of the prefix plus the log prior (the ranking key).
     pub score: f64,
     /// Softmax of the scores over the primitives: a tempered posterior, the confidence reported.
@@ -61,9 +77,11 @@ pub struct Prediction {
 #[derive(Debug, Clone)]
 pub struct Predictor<'m> {
     memory: &'m Memory,
-    filters: Vec<(NodeId, ForwardFilter)>,
+    /// (primitive or, for an unclustered exemplar, the node holding it; the exemplar; its filter).
+    filters: Vec<(NodeId, Option<ExemplarId>, ForwardFilter)>,
     log_prior: Vec<f64>,
     prior: PredictionPrior,
+    continuation: Continuation,
     factor: usize,
     block: Vec<f64>,
     block_len: usize,
@@ -75,13 +93,31 @@ pub struct Predictor<'m> {
 impl<'m> Predictor<'m> {
     /// A predictor over `memory`'s primitives for a motion that follows `previous` (if known).
     pub fn new(memory: &'m Memory, previous: Option<NodeId>, prior: PredictionPrior) -> Result<Self> {
+        Self::build(memory, previous, prior, false)
+    }
+
+    /// [`Predictor::new`] that also ranks the exemplars no primitive holds yet (motions seen too
+    /// few times to form a primitive), each by its own HMM: a motion seen once can be recognised
+    /// the second time. Their entries carry [`PredictedPrimitive::exemplar`].
+    pub fn with_unclustered(memory: &'m Memory, previous: Option<NodeId>, prior: PredictionPrior) -> Result<Self> {
+        Self::build(memory, previous, prior, true)
+    }
+
+    fn build(memory: &'m Memory, previous: Option<NodeId>, prior: PredictionPrior, unclustered: bool) -> Result<Self> {
         if memory.calibration.is_none() {
             return Err(LearnerError::Input("nothing learned yet (no calibration)".into()));
         }
         let mut filters = Vec::new();
         for id in memory.tree.primitives() {
             if let Some(model) = &memory.tree.nodes()[&id].model {
-                filters.push((id, model.filter()?));
+                filters.push((id, None, model.filter()?));
+            }
+        }
+        if unclustered {
+            for (e, ex) in memory.tree.exemplars() {
+                if !memory.tree.is_primitive(ex.node) {
+                    filters.push((ex.node, Some(*e), ex.model.filter()?));
+                }
             }
         }
         if filters.is_empty() {
@@ -93,6 +129,7 @@ impl<'m> Predictor<'m> {
             filters,
             log_prior: Vec::new(),
             prior,
+            continuation: Continuation::default(),
             factor: memory.config.decimation(),
             block: vec![0.0; dim],
             block_len: 0,
@@ -104,9 +141,15 @@ impl<'m> Predictor<'m> {
         Ok(p)
     }
 
+    /// Chooses how the best primitive continues the motion (default: [`Continuation::StateSequence`]).
+    pub fn with_continuation(mut self, continuation: Continuation) -> Self {
+        self.continuation = continuation;
+        self
+    }
+
     /// Starts a new motion that follows `previous`.
     pub fn reset(&mut self, previous: Option<NodeId>) {
-        for (_, f) in &mut self.filters {
+        for (_, _, f) in &mut self.filters {
             f.reset();
         }
         let n = self.filters.len() as f64;
@@ -114,7 +157,7 @@ impl<'m> Predictor<'m> {
         self.log_prior = self
             .filters
             .iter()
-            .map(|(id, _)| match (self.prior, previous) {
+            .map(|(id, _, _)| match (self.prior, previous) {
                 (PredictionPrior::Graph, Some(prev)) => {
                     ((graph.count(prev, *id) as f64 + 1.0) / (graph.out_count(prev) as f64 + n)).ln()
                 }
@@ -150,7 +193,7 @@ impl<'m> Predictor<'m> {
             for (s, b) in self.scratch.iter_mut().zip(&self.block) {
                 *s = b / self.factor as f64;
             }
-            for (_, f) in &mut self.filters {
+            for (_, _, f) in &mut self.filters {
                 f.push(&self.scratch)?;
             }
             self.block.fill(0.0);
@@ -165,8 +208,9 @@ impl<'m> Predictor<'m> {
             .filters
             .iter()
             .zip(&self.log_prior)
-            .map(|((id, f), lp)| PredictedPrimitive {
+            .map(|((id, exemplar, f), lp)| PredictedPrimitive {
                 primitive: *id,
+                exemplar: *exemplar,
                 score: if f.frames() > 0 { f.normalized_log_likelihood() } else { 0.0 } + lp,
                 probability: 0.0,
             })
@@ -176,7 +220,9 @@ impl<'m> Predictor<'m> {
         for x in &mut r {
             x.probability = (x.score - max).exp() / total;
         }
-        r.sort_by(|a, b| b.score.total_cmp(&a.score).then(a.primitive.cmp(&b.primitive)));
+        r.sort_by(|a, b| {
+            b.score.total_cmp(&a.score).then(a.primitive.cmp(&b.primitive)).then(a.exemplar.cmp(&b.exemplar))
+        });
         r
     }
 
@@ -185,8 +231,12 @@ impl<'m> Predictor<'m> {
     pub fn predict(&self, horizon: Option<f64>) -> Result<Prediction> {
         let ranking = self.ranking();
         let best = ranking[0];
-        let (_, filter) = self.filters.iter().find(|(id, _)| *id == best.primitive).expect("ranked");
-        let model = self.memory.tree.nodes()[&best.primitive].model.as_ref().expect("primitive model");
+        let (_, _, filter) =
+            self.filters.iter().find(|(id, e, _)| *id == best.primitive && *e == best.exemplar).expect("ranked");
+        let model = match best.exemplar {
+            Some(e) => &self.memory.tree.exemplars()[&e].model,
+            None => self.memory.tree.nodes()[&best.primitive].model.as_ref().expect("primitive model"),
+        };
         let tree_rate = self.memory.config.rate / self.factor as f64;
         let posterior: Vec<f64> =
             if filter.frames() > 0 { filter.state_posterior().to_vec() } else { model.startprob().to_vec() };
@@ -205,7 +255,10 @@ impl<'m> Predictor<'m> {
         // Tree frames ahead, unstandardised; the current frame is where the motion is now.
         let dim = self.memory.dim;
         let cal = self.memory.calibration.as_ref().expect("checked in new");
-        let ahead = model.continuation(&posterior, tree_frames + 1)?;
+        let ahead = match self.continuation {
+            Continuation::Expected => model.continuation(&posterior, tree_frames + 1)?,
+            Continuation::StateSequence => model.generate_from(&posterior, Some(tree_frames + 1))?,
+        };
         let mut keys: Vec<f64> = Vec::with_capacity((tree_frames + 1) * dim);
         for row in ahead.chunks_exact(dim) {
             for (c, v) in row.iter().enumerate() {
@@ -229,7 +282,11 @@ impl<'m> Predictor<'m> {
         }
         Ok(Prediction {
             observed_frames: self.observed,
-            next_primitives: self.memory.graph.successors(best.primitive),
+            next_primitives: if best.exemplar.is_none() {
+                self.memory.graph.successors(best.primitive)
+            } else {
+                Vec::new()
+            },
             confidence: best.probability,
             remaining: remaining_tree.map(|r| r / tree_rate),
             ranking,

@@ -216,6 +216,20 @@ impl Learner {
         early_recognize(py, self.started()?.memory(), X_partial)
     }
 
+    /// See `Memory.predict`.
+    #[pyo3(signature = (X_partial, *, previous = None, prior = "graph", horizon = None))]
+    #[allow(non_snake_case)]
+    fn predict<'py>(
+        &self,
+        py: Python<'py>,
+        X_partial: &Bound<'py, PyAny>,
+        previous: Option<u64>,
+        prior: &str,
+        horizon: Option<f64>,
+    ) -> PyResult<Bound<'py, PyDict>> {
+        predict(py, self.started()?.memory(), X_partial, previous, prior, horizon)
+    }
+
     /// See `Memory.generate`.
     #[pyo3(signature = (start, n, *, sample = false, seed = 0, blend = 0.2))]
     fn generate<'py>(
@@ -241,6 +255,33 @@ fn early_recognize<'py>(py: Python<'py>, memory: &RustMemory, x: &Bound<'py, PyA
     let m = matrix(x, "X_partial", Some(memory.dim))?;
     let ranking = py.detach(|| memory.early_recognize(&m.data)).map_err(value_error)?;
     to_python(py, &serde_json::to_value(ranking).map_err(value_error)?)
+}
+
+fn predict<'py>(
+    py: Python<'py>,
+    memory: &RustMemory,
+    x: &Bound<'py, PyAny>,
+    previous: Option<u64>,
+    prior: &str,
+    horizon: Option<f64>,
+) -> PyResult<Bound<'py, PyDict>> {
+    let prior = match prior {
+        "graph" => mneme_learner::PredictionPrior::Graph,
+        "uniform" => mneme_learner::PredictionPrior::Uniform,
+        other => return Err(PyValueError::new_err(format!("prior must be 'graph' or 'uniform', got {other:?}"))),
+    };
+    let m = matrix(x, "X_partial", Some(memory.dim))?;
+    let p = py.detach(|| memory.predict(&m.data, previous, prior, horizon)).map_err(value_error)?;
+    let out = PyDict::new(py);
+    out.set_item("observed_frames", p.observed_frames)?;
+    out.set_item("ranking", to_python(py, &serde_json::to_value(&p.ranking).map_err(value_error)?)?)?;
+    let rows = p.predicted.len() / p.dim.max(1);
+    out.set_item("predicted", array2(py, p.predicted, rows, p.dim)?)?;
+    let next: Vec<(u64, f64)> = p.next_primitives;
+    out.set_item("next_primitives", next)?;
+    out.set_item("remaining", p.remaining)?;
+    out.set_item("confidence", p.confidence)?;
+    Ok(out)
 }
 
 fn generate<'py>(
@@ -413,6 +454,25 @@ impl Memory {
         blend: f64,
     ) -> PyResult<FramesAndLabels<'py>> {
         generate(py, &self.inner, start, n, sample, seed, blend)
+    }
+
+    /// Early prediction from the first frames of a motion (`X_partial`, frames x channels): the
+    /// primitives ranked by the length-normalised forward log-likelihood plus the log prior
+    /// (`prior="graph"`: the motion graph given `previous`; `"uniform"`), the predicted continuation
+    /// (`horizon` seconds, or the best primitive's expected remainder; its first frame is the last
+    /// observed one), the primitives likely to follow, the expected remaining time and the
+    /// confidence. The same computation as `mneme predict`.
+    #[pyo3(signature = (X_partial, *, previous = None, prior = "graph", horizon = None))]
+    #[allow(non_snake_case)]
+    fn predict<'py>(
+        &self,
+        py: Python<'py>,
+        X_partial: &Bound<'py, PyAny>,
+        previous: Option<u64>,
+        prior: &str,
+        horizon: Option<f64>,
+    ) -> PyResult<Bound<'py, PyDict>> {
+        predict(py, &self.inner, X_partial, previous, prior, horizon)
     }
 
     /// A `networkx.DiGraph` of the motion graph (`which="graph"`: a node per primitive, edges with

@@ -32,6 +32,7 @@ fn _mneme(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add_function(wrap_pyfunction!(storage::read_recording_raw, m)?)?;
     m.add_function(wrap_pyfunction!(storage::write_recording, m)?)?;
     m.add_function(wrap_pyfunction!(storage::inspect, m)?)?;
+    m.add_function(wrap_pyfunction!(storage::dtw, m)?)?;
     m.add_class::<client::Client>()?;
     Ok(())
 }

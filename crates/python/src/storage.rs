@@ -174,3 +174,14 @@ pub fn inspect<'py>(py: Python<'py>, path: PathBuf) -> PyResult<Bound<'py, PyDic
     out.set_item("damage", damage)?;
     Ok(out)
 }
+
+/// Dynamic time warping between two trajectories (frames x channels): the mean Euclidean frame
+/// distance along the optimal alignment, within a Sakoe-Chiba `band` (frames) when given; the
+/// prediction error `mneme predict` reports.
+#[pyfunction]
+#[pyo3(signature = (a, b, band = None))]
+pub fn dtw(py: Python<'_>, a: &Bound<'_, PyAny>, b: &Bound<'_, PyAny>, band: Option<usize>) -> PyResult<f64> {
+    let a = matrix(a, "a", None)?;
+    let b = matrix(b, "b", Some(a.cols))?;
+    py.detach(|| mneme_eval::dtw(&a.data, &b.data, a.cols, band)).map(|r| r.mean()).map_err(value_error)
+}

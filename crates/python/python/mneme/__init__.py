@@ -8,7 +8,8 @@ run):
 - ``Segmenter``: on-line Kohlmorgen-Lemm segmentation with known-primitive scaffolding.
 - ``Learner``, ``Memory``: the on-line learner (segmenter, primitive tree, motion graph) and what
   it learned; recognition, early recognition, generation; MCAP snapshots.
-- ``read_recording``, ``write_recording``, ``inspect``: mneme MCAP files.
+- ``read_recording``, ``write_recording``, ``inspect``: mneme MCAP files; ``dtw``: trajectory
+  distance.
 - ``Client``: a client of a running ``mnemed`` (publish poses, receive events, status, snapshot).
 
 Arrays go in and out as numpy arrays (any numeric dtype and memory layout; one conversion per
@@ -25,7 +26,7 @@ from typing import Any, Iterator
 import numpy as np
 
 from . import _mneme
-from ._mneme import Clip, Learner, Memory, Robot, Segmenter, inspect, load_deepmimic, write_recording
+from ._mneme import Clip, Learner, Memory, Robot, Segmenter, dtw, inspect, load_deepmimic, write_recording
 from .hmm import CategoricalHMM, ConvergenceMonitor, GaussianHMM, hmm_distance
 
 __version__ = _mneme.__version__
@@ -41,6 +42,7 @@ __all__ = [
     "Recording",
     "Robot",
     "Segmenter",
+    "dtw",
     "hmm_distance",
     "inspect",
     "load_deepmimic",
