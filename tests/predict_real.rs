@@ -107,3 +107,41 @@ fn early_protocol_on_fixture_motions() {
         assert!(t.dtw < c.dtw, "tree {t:?} vs constant velocity {c:?}");
     }
 }
+
+#[test]
+fn the_learner_reports_predictions_while_a_segment_is_open() {
+    let model = bundled_humanoid().unwrap();
+    let clips = mneme::fixture_clips(&model, &["walk", "punch", "kick", "jump"]).unwrap();
+    let spec = FeatureSpec::heading_invariant(&model);
+    let config = StreamConfig { rate: 30.0, warp: 0.1, max_cycles: 2, seed: 5, ..Default::default() };
+    let s = build_stream(&model, &clips, &shuffled_order(clips.len(), 4, 5), &spec, &config).unwrap();
+    let mut learner =
+        Learner::new(spec.dim(), spec.names.clone(), LearnerConfig { early_every: 6, ..LearnerConfig::at_rate(30.0) })
+            .unwrap();
+    let mut events = Vec::new();
+    for _ in 0..2 {
+        for f in &s.features {
+            learner.push(f, &mut events).unwrap();
+        }
+        learner.flush(&mut events).unwrap();
+    }
+    let early: Vec<_> = events
+        .iter()
+        .filter_map(|e| match e {
+            mneme::learner::LearnerEvent::EarlyRecognition { frames, ranking, remaining, next } => {
+                Some((*frames, ranking.clone(), *remaining, *next))
+            }
+            _ => None,
+        })
+        .collect();
+    assert!(early.len() > 20, "{} early reports", early.len());
+    let primitives = learner.memory().tree.primitives();
+    for (frames, ranking, remaining, _) in &early {
+        assert!(frames % 6 == 0 && *frames > 0);
+        assert!(!ranking.is_empty() && ranking.len() <= 3);
+        assert!(ranking.windows(2).all(|w| w[0].1 >= w[1].1));
+        assert!(remaining.is_none_or(|r| r >= 0.0));
+    }
+    assert!(early.iter().any(|e| e.3.is_some()), "some reports name a next primitive");
+    assert!(early.iter().any(|e| primitives.contains(&e.1[0].0)));
+}

@@ -326,7 +326,7 @@ fn describe(e: &mneme_bus::EventFrame) -> String {
         k::NODE_MERGED => format!("{} nodes merged into {}", e.a, e.primitive),
         k::TRANSITION => format!("transition {} -> {}", e.primitive, e.a),
         k::EARLY_RECOGNITION => {
-            format!("after {} frames: primitive {} ({:.0} %)", e.a, p(e.primitive), 100.0 * e.value)
+            format!("after {} frames: primitive {} ({:.0} %), next {}", e.a, p(e.primitive), 100.0 * e.value, p(e.b))
         }
         other => format!("unknown event kind {other}"),
     }

@@ -210,7 +210,9 @@ pub mod event_kind {
     pub const NODE_MERGED: u16 = 5;
     /// Transition `primitive` -> `a`.
     pub const TRANSITION: u16 = 6;
-    /// Early recognition: best `primitive` with share `value` after `a` frames.
+    /// Early recognition and prediction: best `primitive` with probability `value` after `a` frames
+    /// of the open segment; `b` the most likely next primitive (-1: none). Sent every
+    /// `early_every` frames of the learner configuration.
     pub const EARLY_RECOGNITION: u16 = 7;
 }
 
@@ -259,12 +261,15 @@ impl EventFrame {
             E::NodeSplit { node, child } => (event_kind::NODE_SPLIT, *node as i64, *child as i64, 0.0),
             E::NodeMerged { from, into } => (event_kind::NODE_MERGED, *into as i64, from.len() as i64, 0.0),
             E::TransitionObserved { from, to } => (event_kind::TRANSITION, *from as i64, *to as i64, 0.0),
-            E::EarlyRecognition { frames, ranking } => (
-                event_kind::EARLY_RECOGNITION,
-                ranking.first().map_or(-1, |r| r.0 as i64),
-                *frames as i64,
-                ranking.first().map_or(0.0, |r| r.1),
-            ),
+            E::EarlyRecognition { frames, ranking, next, .. } => {
+                b = next.map_or(-1, |n| n as i64);
+                (
+                    event_kind::EARLY_RECOGNITION,
+                    ranking.first().map_or(-1, |r| r.0 as i64),
+                    *frames as i64,
+                    ranking.first().map_or(0.0, |r| r.1),
+                )
+            }
         };
         Self { version: BUS_VERSION, kind, epoch, frame, timestamp_ns, primitive, a, b, value }
     }

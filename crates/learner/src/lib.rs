@@ -5,7 +5,9 @@
 //! clustering tree; the primitive it lands in extends the motion graph. The segmenter is scaffolded
 //! with the tree's current leaves (one known state per primitive, rebuilt whenever the leaves
 //! change), memory is consolidated by rehearsal every `consolidate_every` segments, and while a
-//! segment is open an [`mneme_tree::EarlyRecognizer`] ranks the primitives it may be.
+//! segment is open a [`Predictor`] ranks the primitives it may be and predicts how it continues
+//! (`early_every`). [`GmmLibrary`] is seed 003's GMM library, the second model family and the
+//! baseline of the predictor ([`early_eval`] compares them).
 //!
 //! The whole learned state is a [`Memory`] (tree, graph, segment history, calibration, parameters,
 //! counters) that serialises with serde and round-trips exactly, so a learner can stop and resume
@@ -83,7 +85,8 @@ pub struct LearnerConfig {
     pub min_segment: f64,
     /// Longest segment kept (s): a longer one is closed at this length.
     pub max_segment: f64,
-    /// Report early recognition every this many frames of an open segment (0 = never).
+    /// Report early recognition and prediction every this many frames of an open segment (0 =
+    /// never); the daemon publishes each report on its events service.
     pub early_every: usize,
     /// Most known states given to the segmenter (the primitives with the most exemplars): each costs
     /// about as much per frame as the rest of the segmenter.
@@ -249,12 +252,19 @@ pub enum LearnerEvent {
         /// To.
         to: NodeId,
     },
-    /// Early recognition of the open segment: the best primitives so far.
+    /// Early recognition and prediction of the open segment ([`Predictor`], with the motion graph's
+    /// prior given the previous primitive).
     EarlyRecognition {
         /// Frames of the open segment seen.
         frames: usize,
-        /// (primitive, posterior share), best first, at most three.
+        /// (primitive, probability), best first, at most three.
         ranking: Vec<(NodeId, f64)>,
+        /// Expected time left in the best primitive (s), when its chain gives one.
+        #[serde(default)]
+        remaining: Option<f64>,
+        /// The most likely next primitive after the best one, from the graph.
+        #[serde(default)]
+        next: Option<NodeId>,
     },
 }
 
@@ -282,9 +292,8 @@ pub struct Learner {
     open: Vec<f64>,
     open_start: usize,
     epoch_frame: usize,
-    early: Option<EarlyRecognizer>,
+    early: Option<Predictor>,
     early_frames: usize,
-    scratch: Vec<f64>,
     last_primitive: Option<NodeId>,
     timing: LearnerTiming,
 }
@@ -324,7 +333,6 @@ impl Learner {
             Some(c) => KlSegmenter::with_calibration(memory.dim, memory.config.segmenter.clone(), c.clone())?,
             None => KlSegmenter::new(memory.dim, memory.config.segmenter.clone())?,
         };
-        let dim = memory.dim;
         let mut learner = Self {
             memory,
             segmenter,
@@ -333,7 +341,6 @@ impl Learner {
             epoch_frame: 0,
             early: None,
             early_frames: 0,
-            scratch: vec![0.0; dim],
             last_primitive: None,
             timing: LearnerTiming::default(),
         };
@@ -642,33 +649,34 @@ impl Learner {
 
     fn early_step(&mut self, out: &mut Vec<LearnerEvent>) -> Result<()> {
         let every = self.memory.config.early_every;
-        if every == 0 || !self.memory.tree.has_primitives() {
+        if every == 0 || !self.memory.tree.has_primitives() || self.memory.calibration.is_none() {
             return Ok(());
         }
-        let Some(cal) = &self.memory.calibration else { return Ok(()) };
         let dim = self.memory.dim;
-        let factor = self.memory.config.decimation();
-        let open_frames = self.open.len() / dim;
         if self.early.is_none() {
-            let mut r = EarlyRecognizer::new(&self.memory.tree)?;
-            // Catch up with the complete blocks of the open segment seen so far.
-            let z = decimate(&self.open[..(open_frames / factor) * factor * dim], dim, factor, cal);
-            for row in z.chunks_exact(dim) {
-                r.push(row)?;
+            // A predictor for this segment (following the last primitive), caught up with the open
+            // frames; rebuilt whenever a segment closes, so it always sees the current primitives.
+            let mut p = Predictor::new(&self.memory, self.last_primitive, PredictionPrior::Graph)?;
+            for row in self.open.chunks_exact(dim) {
+                p.push(row)?;
             }
-            self.early = Some(r);
-        } else if let Some(r) = &mut self.early
-            && open_frames.is_multiple_of(factor)
-        {
-            block_mean(&self.open[(open_frames - factor) * dim..], cal, &mut self.scratch);
-            r.push(&self.scratch)?;
+            self.early = Some(p);
+        } else if let Some(p) = &mut self.early {
+            p.push(&self.open[self.open.len() - dim..])?;
         }
-        let r = self.early.as_ref().expect("early recogniser");
-        self.early_frames = r.frames();
+        let p = self.early.as_ref().expect("predictor");
+        self.early_frames = p.observed_frames();
         if self.early_frames > 0 && self.early_frames.is_multiple_of(every) {
+            let prediction = p.predict(None)?;
             out.push(LearnerEvent::EarlyRecognition {
                 frames: self.early_frames,
-                ranking: r.ranking().iter().take(3).map(|x| (x.primitive, x.probability)).collect(),
+                ranking: prediction.ranking.iter().take(3).map(|x| (x.primitive, x.probability)).collect(),
+                remaining: prediction.remaining,
+                next: prediction
+                    .next_primitives
+                    .iter()
+                    .max_by(|a, b| a.1.total_cmp(&b.1).then(b.0.cmp(&a.0)))
+                    .map(|x| x.0),
             });
         }
         Ok(())

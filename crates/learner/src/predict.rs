@@ -10,7 +10,9 @@
 //! Frames are in the learner's units at its rate; the models see them standardised and averaged to
 //! the tree rate, exactly as the learner builds them. Pushing a frame allocates nothing.
 
-use mneme_hmm::ForwardFilter;
+use mneme_graph::MotionGraph;
+use mneme_hmm::{ForwardFilter, GaussianHmm};
+use mneme_segment::Standardizer;
 use mneme_tree::{ExemplarId, NodeId};
 use serde::{Deserialize, Serialize};
 
@@ -73,12 +75,18 @@ pub struct Prediction {
     pub confidence: f64,
 }
 
-/// Incremental early recognition and prediction over a memory's primitives.
+/// Incremental early recognition and prediction over a memory's primitives. It owns copies of what
+/// it needs (the candidates' models, the calibration, the motion graph), so it outlives changes to
+/// the memory it was made from; make a new one to see new primitives.
 #[derive(Debug, Clone)]
-pub struct Predictor<'m> {
-    memory: &'m Memory,
+pub struct Predictor {
     /// (primitive or, for an unclustered exemplar, the node holding it; the exemplar; its filter).
     filters: Vec<(NodeId, Option<ExemplarId>, ForwardFilter)>,
+    models: Vec<GaussianHmm>,
+    graph: MotionGraph,
+    standardizer: Standardizer,
+    rate: f64,
+    dim: usize,
     log_prior: Vec<f64>,
     prior: PredictionPrior,
     continuation: Continuation,
@@ -90,33 +98,36 @@ pub struct Predictor<'m> {
     observed: usize,
 }
 
-impl<'m> Predictor<'m> {
+impl Predictor {
     /// A predictor over `memory`'s primitives for a motion that follows `previous` (if known).
-    pub fn new(memory: &'m Memory, previous: Option<NodeId>, prior: PredictionPrior) -> Result<Self> {
+    pub fn new(memory: &Memory, previous: Option<NodeId>, prior: PredictionPrior) -> Result<Self> {
         Self::build(memory, previous, prior, false)
     }
 
     /// [`Predictor::new`] that also ranks the exemplars no primitive holds yet (motions seen too
     /// few times to form a primitive), each by its own HMM: a motion seen once can be recognised
     /// the second time. Their entries carry [`PredictedPrimitive::exemplar`].
-    pub fn with_unclustered(memory: &'m Memory, previous: Option<NodeId>, prior: PredictionPrior) -> Result<Self> {
+    pub fn with_unclustered(memory: &Memory, previous: Option<NodeId>, prior: PredictionPrior) -> Result<Self> {
         Self::build(memory, previous, prior, true)
     }
 
-    fn build(memory: &'m Memory, previous: Option<NodeId>, prior: PredictionPrior, unclustered: bool) -> Result<Self> {
-        if memory.calibration.is_none() {
+    fn build(memory: &Memory, previous: Option<NodeId>, prior: PredictionPrior, unclustered: bool) -> Result<Self> {
+        let Some(cal) = &memory.calibration else {
             return Err(LearnerError::Input("nothing learned yet (no calibration)".into()));
-        }
+        };
         let mut filters = Vec::new();
+        let mut models = Vec::new();
         for id in memory.tree.primitives() {
             if let Some(model) = &memory.tree.nodes()[&id].model {
                 filters.push((id, None, model.filter()?));
+                models.push(model.clone());
             }
         }
         if unclustered {
             for (e, ex) in memory.tree.exemplars() {
                 if !memory.tree.is_primitive(ex.node) {
                     filters.push((ex.node, Some(*e), ex.model.filter()?));
+                    models.push(ex.model.clone());
                 }
             }
         }
@@ -125,8 +136,12 @@ impl<'m> Predictor<'m> {
         }
         let dim = memory.dim;
         let mut p = Self {
-            memory,
             filters,
+            models,
+            graph: memory.graph.clone(),
+            standardizer: cal.standardizer.clone(),
+            rate: memory.config.rate,
+            dim,
             log_prior: Vec::new(),
             prior,
             continuation: Continuation::default(),
@@ -153,7 +168,7 @@ impl<'m> Predictor<'m> {
             f.reset();
         }
         let n = self.filters.len() as f64;
-        let graph = &self.memory.graph;
+        let graph = &self.graph;
         self.log_prior = self
             .filters
             .iter()
@@ -177,15 +192,14 @@ impl<'m> Predictor<'m> {
     /// Adds one frame (learner units); a wrong size or a non-finite value is an error and changes
     /// nothing.
     pub fn push(&mut self, frame: &[f64]) -> Result<()> {
-        let dim = self.memory.dim;
+        let dim = self.dim;
         if frame.len() != dim {
             return Err(LearnerError::Input(format!("frame has {} channels, expected {dim}", frame.len())));
         }
         if let Some(c) = frame.iter().position(|v| !v.is_finite()) {
             return Err(LearnerError::Input(format!("channel {c} is not finite")));
         }
-        let cal = self.memory.calibration.as_ref().expect("checked in new");
-        cal.standardizer.accumulate(frame, &mut self.block);
+        self.standardizer.accumulate(frame, &mut self.block);
         self.block_len += 1;
         self.last.copy_from_slice(frame);
         self.observed += 1;
@@ -231,13 +245,10 @@ impl<'m> Predictor<'m> {
     pub fn predict(&self, horizon: Option<f64>) -> Result<Prediction> {
         let ranking = self.ranking();
         let best = ranking[0];
-        let (_, _, filter) =
-            self.filters.iter().find(|(id, e, _)| *id == best.primitive && *e == best.exemplar).expect("ranked");
-        let model = match best.exemplar {
-            Some(e) => &self.memory.tree.exemplars()[&e].model,
-            None => self.memory.tree.nodes()[&best.primitive].model.as_ref().expect("primitive model"),
-        };
-        let tree_rate = self.memory.config.rate / self.factor as f64;
+        let at =
+            self.filters.iter().position(|(id, e, _)| *id == best.primitive && *e == best.exemplar).expect("ranked");
+        let (filter, model) = (&self.filters[at].2, &self.models[at]);
+        let tree_rate = self.rate / self.factor as f64;
         let posterior: Vec<f64> =
             if filter.frames() > 0 { filter.state_posterior().to_vec() } else { model.startprob().to_vec() };
         let remaining_tree = model.expected_remaining(&posterior)?;
@@ -248,13 +259,12 @@ impl<'m> Predictor<'m> {
             (None, None) => 1,
         };
         let out_frames = match horizon {
-            Some(h) => (h * self.memory.config.rate).round() as usize,
+            Some(h) => (h * self.rate).round() as usize,
             None => tree_frames * self.factor,
         }
         .max(1);
         // Tree frames ahead, unstandardised; the current frame is where the motion is now.
-        let dim = self.memory.dim;
-        let cal = self.memory.calibration.as_ref().expect("checked in new");
+        let dim = self.dim;
         let ahead = match self.continuation {
             Continuation::Expected => model.continuation(&posterior, tree_frames + 1)?,
             Continuation::StateSequence => model.generate_from(&posterior, Some(tree_frames + 1))?,
@@ -262,7 +272,7 @@ impl<'m> Predictor<'m> {
         let mut keys: Vec<f64> = Vec::with_capacity((tree_frames + 1) * dim);
         for row in ahead.chunks_exact(dim) {
             for (c, v) in row.iter().enumerate() {
-                keys.push(v * cal.standardizer.scale[c] + cal.standardizer.mean[c]);
+                keys.push(v * self.standardizer.scale[c] + self.standardizer.mean[c]);
             }
         }
         // Learner-rate frames by linear interpolation between tree frames (`factor` apart), shifted
@@ -282,11 +292,7 @@ impl<'m> Predictor<'m> {
         }
         Ok(Prediction {
             observed_frames: self.observed,
-            next_primitives: if best.exemplar.is_none() {
-                self.memory.graph.successors(best.primitive)
-            } else {
-                Vec::new()
-            },
+            next_primitives: if best.exemplar.is_none() { self.graph.successors(best.primitive) } else { Vec::new() },
             confidence: best.probability,
             remaining: remaining_tree.map(|r| r / tree_rate),
             ranking,
