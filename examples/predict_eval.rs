@@ -68,7 +68,8 @@ fn main() {
         full_config: LibraryConfig { threshold: threshold * 2.0, ..gmm(prior) },
     };
     let methods = vec![
-        EarlyMethod::Tree(LearnerConfig::at_rate(rate)),
+        EarlyMethod::Tree { config: LearnerConfig::at_rate(rate), novelty: f64::INFINITY },
+        EarlyMethod::Tree { config: LearnerConfig::at_rate(rate), novelty: 25.0 },
         EarlyMethod::Gmm(gmm(LibraryPrior::Ratio)),
         two(LibraryPrior::Ratio),
         two(LibraryPrior::Uniform),

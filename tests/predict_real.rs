@@ -92,15 +92,18 @@ fn predictor_contract_on_a_learned_memory() {
 fn early_protocol_on_fixture_motions() {
     let (trajectories, dim) = trajectories(&["walk", "punch", "kick", "jump"], 4, 2);
     let gmm = LibraryConfig { prior: LibraryPrior::Ratio, rate: 30.0, seed: 2, ..LibraryConfig::default() };
-    let methods =
-        vec![EarlyMethod::Tree(LearnerConfig::at_rate(30.0)), EarlyMethod::Gmm(gmm), EarlyMethod::ConstantVelocity];
+    let methods = vec![
+        EarlyMethod::Tree { config: LearnerConfig::at_rate(30.0), novelty: 25.0 },
+        EarlyMethod::Gmm(gmm),
+        EarlyMethod::ConstantVelocity,
+    ];
     let scores = early_protocol(&trajectories, dim, 30.0, 10.0, &[0.3, 0.6], &methods).unwrap();
     let (tree, library, cv) = (&scores[0], &scores[1], &scores[2]);
     eprintln!("{scores:#?}");
     // The first trajectory of each type cannot be recognised: recall is at most 12/16.
     for f in &tree.fractions {
         assert!(f.recall <= 0.75 + 1e-9 && f.recall >= 0.5, "{f:?}");
-        assert!(f.precision >= 0.7, "{f:?}");
+        assert!(f.precision >= 0.85, "{f:?}");
     }
     assert!(library.classes >= 4, "the GMM library founds a class per motion type");
     for (t, c) in tree.fractions.iter().zip(&cv.fractions) {

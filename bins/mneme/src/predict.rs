@@ -125,6 +125,7 @@ pub fn run(args: PredictArgs) -> Result<()> {
             "next_primitives": prediction.next_primitives.iter().map(|(p, pr)| json!({"primitive": p, "probability": pr})).collect::<Vec<_>>(),
             "remaining_seconds": prediction.remaining,
             "confidence": prediction.confidence,
+            "novelty": prediction.novelty,
             "dtw_to_truth": dtw,
             "predict_seconds": seconds,
         });

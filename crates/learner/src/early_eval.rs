@@ -30,8 +30,15 @@ pub struct LabeledTrajectory {
 #[derive(Debug, Clone, PartialEq)]
 pub enum EarlyMethod {
     /// mneme's primitive tree with the incremental predictor over its primitives and the exemplars
-    /// not yet in one (uniform prior: the trajectories are presented without sequence).
-    Tree(LearnerConfig),
+    /// not yet in one (uniform prior: the trajectories are presented without sequence); a prefix
+    /// whose novelty exceeds `novelty` (nats per frame below the best candidate's own level) is
+    /// answered "unseen motion" (no class; it still gets a prediction).
+    Tree {
+        /// Learner (tree) settings.
+        config: LearnerConfig,
+        /// Novelty threshold (`f64::INFINITY`: always name a class).
+        novelty: f64,
+    },
     /// One GMM library over all channels.
     Gmm(LibraryConfig),
     /// The two-layer GMM library (`coarse` channels recognise).
@@ -57,7 +64,8 @@ impl EarlyMethod {
             LibraryPrior::None => "no prior",
         };
         match self {
-            EarlyMethod::Tree(_) => "mneme tree".into(),
+            EarlyMethod::Tree { novelty, .. } if novelty.is_finite() => format!("mneme tree, novelty {novelty}"),
+            EarlyMethod::Tree { .. } => "mneme tree".into(),
             EarlyMethod::Gmm(c) => format!("GMM library, {}", prior(c.prior)),
             EarlyMethod::TwoLayerGmm { full_config, .. } => {
                 format!("two-layer GMM library, {}", prior(full_config.prior))
@@ -173,7 +181,7 @@ fn run_method(
         }
         _ => None,
     };
-    if let EarlyMethod::Tree(config) = method {
+    if let EarlyMethod::Tree { config, .. } = method {
         let mut m = Learner::new(dim, Vec::new(), LearnerConfig { rate, ..config.clone() })?.into_memory();
         m.calibration = Some(KlCalibration { standardizer: standardizer.clone(), sigma: 1.0, switch_cost: 1.0 });
         memory = Some(m);
@@ -183,7 +191,7 @@ fn run_method(
         for (fi, &f) in fractions.iter().enumerate() {
             let seen = ((f * n as f64).round() as usize).clamp(2, n - 1);
             let guess: Guess = match method {
-                EarlyMethod::Tree(_) => {
+                EarlyMethod::Tree { novelty, .. } => {
                     let m = memory.as_ref().expect("tree memory");
                     match Predictor::with_unclustered(m, None, PredictionPrior::Uniform) {
                         Ok(mut p) => {
@@ -209,6 +217,7 @@ fn run_method(
                             }
                             let label =
                                 counts.into_iter().max_by(|a, b| a.1.cmp(&b.1).then(b.0.cmp(&a.0))).map(|x| x.0);
+                            let label = if pred.novelty > *novelty { None } else { label };
                             Some((label.map(|l| l as u64), zp))
                         }
                         Err(LearnerError::Input(_)) => None,
@@ -240,7 +249,7 @@ fn run_method(
             match guess {
                 Some((class, predicted)) => {
                     let label = match method {
-                        EarlyMethod::Tree(_) => class.map(|c| c as usize),
+                        EarlyMethod::Tree { .. } => class.map(|c| c as usize),
                         _ => class.and_then(|c| majority.label(c)),
                     };
                     outcomes[fi].push((truth, label));
@@ -256,7 +265,7 @@ fn run_method(
         }
         // Learn from the whole trajectory.
         match method {
-            EarlyMethod::Tree(_) => {
+            EarlyMethod::Tree { .. } => {
                 let m = memory.as_mut().expect("tree memory");
                 let ins = m.insert_segment(&traj.frames)?;
                 exemplar_labels.insert(ins.exemplar, traj.label);
@@ -286,7 +295,7 @@ fn run_method(
         );
     }
     let classes = match method {
-        EarlyMethod::Tree(_) => memory.as_ref().map_or(0, |m| m.tree.primitives().len()),
+        EarlyMethod::Tree { .. } => memory.as_ref().map_or(0, |m| m.tree.primitives().len()),
         EarlyMethod::Gmm(_) => library.as_ref().map_or(0, |l| l.classes().len()),
         EarlyMethod::TwoLayerGmm { .. } => two_layer.as_ref().map_or(0, |l| l.coarse_library().classes().len()),
         EarlyMethod::ConstantVelocity => 0,

@@ -73,6 +73,8 @@ pub struct Prediction {
     pub next_primitives: Vec<(NodeId, f64)>,
     /// Probability of the best primitive (0 when there is none).
     pub confidence: f64,
+    /// [`Predictor::novelty`] of the best candidate (nats per tree frame; large: an unseen motion).
+    pub novelty: f64,
 }
 
 /// Incremental early recognition and prediction over a memory's primitives. It owns copies of what
@@ -83,6 +85,9 @@ pub struct Predictor {
     /// (primitive or, for an unclustered exemplar, the node holding it; the exemplar; its filter).
     filters: Vec<(NodeId, Option<ExemplarId>, ForwardFilter)>,
     models: Vec<GaussianHmm>,
+    /// Mean log-likelihood per tree frame of each candidate's own sequences under its model (its
+    /// representatives', or the exemplar's own): the level a motion of that kind reaches.
+    typical: Vec<f64>,
     graph: MotionGraph,
     standardizer: Standardizer,
     rate: f64,
@@ -117,17 +122,23 @@ impl Predictor {
         };
         let mut filters = Vec::new();
         let mut models = Vec::new();
+        let mut typical = Vec::new();
+        let exemplars = memory.tree.exemplars();
         for id in memory.tree.primitives() {
-            if let Some(model) = &memory.tree.nodes()[&id].model {
+            let node = &memory.tree.nodes()[&id];
+            if let Some(model) = &node.model {
                 filters.push((id, None, model.filter()?));
                 models.push(model.clone());
+                let frames: usize = node.representatives.iter().filter_map(|e| exemplars.get(e)).map(|e| e.len).sum();
+                typical.push(node.self_log_likelihood / frames.max(1) as f64);
             }
         }
         if unclustered {
-            for (e, ex) in memory.tree.exemplars() {
+            for (e, ex) in exemplars {
                 if !memory.tree.is_primitive(ex.node) {
                     filters.push((ex.node, Some(*e), ex.model.filter()?));
                     models.push(ex.model.clone());
+                    typical.push(ex.self_log_likelihood / ex.len.max(1) as f64);
                 }
             }
         }
@@ -138,6 +149,7 @@ impl Predictor {
         let mut p = Self {
             filters,
             models,
+            typical,
             graph: memory.graph.clone(),
             standardizer: cal.standardizer.clone(),
             rate: memory.config.rate,
@@ -240,6 +252,18 @@ impl Predictor {
         r
     }
 
+    /// How far (nats per tree frame) the best candidate's mean log-likelihood of the prefix lies
+    /// below the level its own sequences reach (positive: the prefix fits worse than what the
+    /// candidate was learned from). A large value flags a motion the memory has not seen.
+    pub fn novelty(&self) -> f64 {
+        let ranking = self.ranking();
+        let best = ranking[0];
+        let at =
+            self.filters.iter().position(|(id, e, _)| *id == best.primitive && *e == best.exemplar).expect("ranked");
+        let f = &self.filters[at].2;
+        if f.frames() == 0 { 0.0 } else { self.typical[at] - f.normalized_log_likelihood() }
+    }
+
     /// The ranking and the predicted continuation: `horizon` seconds ahead, or the best primitive's
     /// expected remainder when `None` (at least one tree frame).
     pub fn predict(&self, horizon: Option<f64>) -> Result<Prediction> {
@@ -294,6 +318,7 @@ impl Predictor {
             observed_frames: self.observed,
             next_primitives: if best.exemplar.is_none() { self.graph.successors(best.primitive) } else { Vec::new() },
             confidence: best.probability,
+            novelty: self.novelty(),
             remaining: remaining_tree.map(|r| r / tree_rate),
             ranking,
             predicted,

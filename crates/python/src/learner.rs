@@ -281,6 +281,7 @@ fn predict<'py>(
     out.set_item("next_primitives", next)?;
     out.set_item("remaining", p.remaining)?;
     out.set_item("confidence", p.confidence)?;
+    out.set_item("novelty", p.novelty)?;
     Ok(out)
 }
 
