@@ -281,19 +281,6 @@ fn run_method(
             EarlyMethod::ConstantVelocity => {}
         }
     }
-    if std::env::var("MNEME_EARLY_DEBUG").is_ok()
-        && let Some(m) = &memory
-    {
-        for p in m.tree.primitives() {
-            let ls: Vec<usize> =
-                m.tree.subtree_exemplar_ids(p).iter().filter_map(|e| exemplar_labels.get(e).copied()).collect();
-            eprintln!("primitive {p}: labels {ls:?}");
-        }
-        eprintln!(
-            "root holds {} exemplars directly",
-            m.tree.nodes().values().find(|n| n.parent.is_none()).map_or(0, |n| n.exemplars.len())
-        );
-    }
     let classes = match method {
         EarlyMethod::Tree { .. } => memory.as_ref().map_or(0, |m| m.tree.primitives().len()),
         EarlyMethod::Gmm(_) => library.as_ref().map_or(0, |l| l.classes().len()),
