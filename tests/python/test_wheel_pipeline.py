@@ -274,7 +274,7 @@ def test_memory_round_trips_through_mcap(tmp_path, learned, mneme_bin):
     assert again == memory and again.to_json() == memory.to_json()
     # The CLI reads what Python wrote.
     out = run(mneme_bin, "inspect", tmp_path / "m.mcap").stdout
-    assert f"{len(memory.primitives)} primitives" in out or "primitive" in out
+    assert "/mneme/memory" in out and "mneme.Memory" in out
     # A snapshot directory: the newest valid file wins; a cut newest one is skipped with a warning.
     store = tmp_path / "store"
     store.mkdir()

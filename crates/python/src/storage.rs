@@ -20,6 +20,15 @@ fn model_of(robot: Option<&Robot>) -> PyResult<std::borrow::Cow<'_, mneme_kinema
     })
 }
 
+/// `(offset, what)` of every problem reading worked around.
+fn damage_list<'py>(py: Python<'py>, contents: &mneme_mcap::McapContents) -> PyResult<Bound<'py, PyList>> {
+    let damage = PyList::empty(py);
+    for d in &contents.damage {
+        damage.append((d.offset, d.what.clone()))?;
+    }
+    Ok(damage)
+}
+
 fn read_contents(path: &PathBuf) -> PyResult<mneme_mcap::McapContents> {
     let bytes = std::fs::read(path).map_err(|e| os_error(format!("{}: {e}", path.display())))?;
     read_mcap(&bytes).map_err(|e| PyValueError::new_err(format!("{}: {e}", path.display())))
@@ -58,11 +67,7 @@ pub fn read_recording_raw<'py>(py: Python<'py>, path: PathBuf, robot: Option<&Ro
         }
         None => out.set_item("truth", py.None())?,
     }
-    let damage = PyList::empty(py);
-    for d in &contents.damage {
-        damage.append((d.offset, d.what.clone()))?;
-    }
-    out.set_item("damage", damage)?;
+    out.set_item("damage", damage_list(py, &contents)?)?;
     Ok(out)
 }
 
@@ -167,11 +172,7 @@ pub fn inspect<'py>(py: Python<'py>, path: PathBuf) -> PyResult<Bound<'py, PyDic
     out.set_item("indexed", contents.indexed)?;
     out.set_item("complete", contents.complete)?;
     out.set_item("profile", contents.profile.clone())?;
-    let damage = PyList::empty(py);
-    for d in &contents.damage {
-        damage.append((d.offset, d.what.clone()))?;
-    }
-    out.set_item("damage", damage)?;
+    out.set_item("damage", damage_list(py, &contents)?)?;
     Ok(out)
 }
 

@@ -152,6 +152,16 @@ class _BaseHMM:
         if self._needs_init("t", "transmat_"):
             self.transmat_ = random_state.dirichlet(np.full(self.n_components, init), size=self.n_components)
 
+    def _draw(self, n_samples, random_state, currstate):
+        """Samples from the native model; ``currstate`` fixes the first state (a one-hot start)."""
+        model = self._model()
+        if currstate is not None:
+            start = np.zeros(self.n_components)
+            start[int(currstate)] = 1.0
+            model.set(startprob=start)
+        rs = self.random_state if random_state is None else random_state
+        return model.sample(int(n_samples), _seed(rs))
+
     def _finish_fit(self, model, report) -> None:
         self.monitor_ = ConvergenceMonitor(self.tol, self.n_iter, self.verbose)
         self.monitor_._record(report)
@@ -293,13 +303,7 @@ class GaussianHMM(_BaseHMM):
     def sample(self, n_samples=1, random_state=None, currstate=None):
         """Draws ``n_samples`` observations: ``(X, state_sequence)``; ``currstate`` fixes the first
         state, as in hmmlearn."""
-        model = self._model()
-        if currstate is not None:
-            start = np.zeros(self.n_components)
-            start[int(currstate)] = 1.0
-            model.set(startprob=start)
-        rs = self.random_state if random_state is None else random_state
-        return model.sample(int(n_samples), _seed(rs))
+        return self._draw(n_samples, random_state, currstate)
 
     def generate(self, length=None) -> np.ndarray:
         """Deterministic generation (Inamura et al. 2004): each state held for its expected
@@ -420,13 +424,7 @@ class CategoricalHMM(_BaseHMM):
 
     def sample(self, n_samples=1, random_state=None, currstate=None):
         """Draws ``n_samples`` symbols: ``(X (n_samples, 1), state_sequence)``."""
-        model = self._model()
-        if currstate is not None:
-            start = np.zeros(self.n_components)
-            start[int(currstate)] = 1.0
-            model.set(startprob=start)
-        rs = self.random_state if random_state is None else random_state
-        x, states = model.sample(int(n_samples), _seed(rs))
+        x, states = self._draw(n_samples, random_state, currstate)
         return x[:, None], states
 
     def __repr__(self) -> str:
