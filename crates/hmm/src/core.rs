@@ -2,16 +2,21 @@
 //! probabilities, so Gaussian and categorical models use the same code.
 //!
 //! All results are exact over the whole double range; three paths get there cheaply:
-//! * forward-backward first runs Rabiner's classic scaled recursion (K exponentials per frame,
-//!   nothing else transcendental; dense chains use contiguous row loops). Its result is kept only if
-//!   no state the data may still need underflowed: a state whose mass is at most 1e-270 while a
-//!   neighbour was lost, or a frame normaliser at most 1e-280, sends the sequence to
+//! * forward-backward first runs Rabiner's classic scaled recursion: the emission factors of the
+//!   whole sequence in one vectorised pass, then per frame one mixing product (whole padded rows,
+//!   summed in registers) and a normalisation, nothing transcendental. Scaling drops what falls
+//!   below 1e-290 of a frame's mass; the backward pass is computed for dropped states too, and
+//!   since the recursions are linear, mass δ dropped at (t, j) moves the likelihood and every
+//!   posterior by at most δ·β_t(j). The result is kept when the bound on all drops together is
+//!   below 1e-20 (a state the data later returns to, which only dropped mass could reach, fails
+//!   it); otherwise the sequence goes to
 //! * the exact pass (for sparse chains: a plain log-space recursion that combines each state's one
-//!   or two neighbours with log-add-exp, rarely needing an exponential), in which every state carries its log forward (and backward) value and the
-//!   mixing sums use probability space only as a fast path, redone in log space for a state whose
-//!   sum may have lost underflowed terms. States far below the best one (e⁻¹⁰⁰⁰ is common with
-//!   narrow Gaussians in many dimensions) are therefore never lost; a plainly scaled recursion would
-//!   then be wrong by hundreds of nats when a later frame can only be explained through them;
+//!   or two neighbours with log-add-exp, rarely needing an exponential), in which every state
+//!   carries its log forward (and backward) value and the mixing sums use probability space only
+//!   as a fast path, redone in log space for a state whose sum may have lost underflowed terms.
+//!   States far below the best one (e⁻¹⁰⁰⁰ is common with narrow Gaussians in many dimensions) are
+//!   therefore never lost; a plainly scaled recursion would then be wrong by hundreds of nats when
+//!   a later frame can only be explained through them;
 //! * forward-only scoring of sparse (left-to-right) chains runs in log space directly, adding each
 //!   state's one or two predecessors with log-add-exp, which needs no exponential when the terms are
 //!   more than 40 nats apart: the common case when one motion is scored against another's model.
@@ -19,6 +24,9 @@
 //! Transitions are also stored sparsely (predecessor and successor lists), so left-to-right models
 //! cost O(T·K) instead of O(T·K²). A frame no reachable state can emit makes the sequence
 //! impossible, reported as a log-likelihood of −∞, never NaN. Viterbi runs in log space.
+
+use faer::linalg::matmul::matmul;
+use faer::{Accum, MatMut, MatRef, Par};
 
 /// Below this a probability-space sum may have lost mass to underflowed terms; redo it in log space.
 const SAFE_SUM: f64 = 1e-280;
@@ -35,6 +43,10 @@ pub(crate) struct Chain {
     pub dense: bool,
     /// Transposed log transition matrix: `log_trans_t[j * k + i] = ln a_ij` (Viterbi reads columns).
     pub log_trans_t: Vec<f64>,
+    /// Transition matrix and its transpose with rows padded to a multiple of [`BLOCK`] (zeros), for
+    /// [`mix_rows`]: the scaled forward pass mixes rows, the backward pass columns.
+    pub trans_pad: Vec<f64>,
+    pub trans_t_pad: Vec<f64>,
     pub start_prob: Vec<f64>,
     pub log_start: Vec<f64>,
     pub log_trans: Vec<f64>,
@@ -45,6 +57,13 @@ pub(crate) struct Chain {
 }
 
 impl Chain {
+    /// Whether the scaled pass mixes with whole (padded) rows rather than predecessor lists: dense
+    /// chains, and small ones of any shape, whose zeros cost less than the lists' indirection.
+    #[inline(always)]
+    pub fn mix_dense(&self) -> bool {
+        self.dense || self.k <= 32
+    }
+
     pub fn new(start: &[f64], trans: &[f64]) -> Self {
         let k = start.len();
         let mut preds = vec![Vec::new(); k];
@@ -64,12 +83,97 @@ impl Chain {
             trans: trans.to_vec(),
             dense: 4 * nonzero > k * k,
             log_trans_t: (0..k * k).map(|x| trans[(x % k) * k + x / k].ln()).collect(),
+            trans_pad: pad_rows(k, |i, j| trans[i * k + j]),
+            trans_t_pad: pad_rows(k, |i, j| trans[j * k + i]),
             start_prob: start.to_vec(),
             log_start: start.iter().map(|p| p.ln()).collect(),
             log_trans: trans.iter().map(|p| p.ln()).collect(),
             preds,
             succs,
         }
+    }
+}
+
+/// Column block of [`mix_rows`]: eight doubles, held in registers across the whole sum.
+const BLOCK: usize = 8;
+
+/// K x K matrix `f(i, j)` with each row padded with zeros to a multiple of [`BLOCK`].
+fn pad_rows(k: usize, f: impl Fn(usize, usize) -> f64) -> Vec<f64> {
+    let stride = k.div_ceil(BLOCK) * BLOCK;
+    let mut m = vec![0.0; k * stride];
+    for i in 0..k {
+        for j in 0..k {
+            m[i * stride + j] = f(i, j);
+        }
+    }
+    m
+}
+
+/// `out = Σ_i x_i · m[i, :]` for a row-padded K x K matrix (see [`pad_rows`]). Columns are summed
+/// sixteen (then eight) at a time in fixed-size accumulators, even and odd rows apart, so the whole
+/// sum stays in vector registers with two independent chains of additions.
+#[inline(always)]
+fn mix_rows(x: &[f64], m: &[f64], out: &mut [f64]) {
+    let k = x.len();
+    let stride = k.div_ceil(BLOCK) * BLOCK;
+    let mut jb = 0;
+    while jb + 2 * BLOCK <= stride {
+        mix_block::<{ 2 * BLOCK }>(x, m, stride, jb, out);
+        jb += 2 * BLOCK;
+    }
+    if jb < stride {
+        mix_block::<BLOCK>(x, m, stride, jb, out);
+    }
+}
+
+#[inline(always)]
+fn mix_block<const W: usize>(x: &[f64], m: &[f64], stride: usize, jb: usize, out: &mut [f64]) {
+    let k = x.len();
+    let row = |i: usize| -> &[f64; W] { m[i * stride + jb..i * stride + jb + W].try_into().expect("padded row") };
+    let (mut even, mut odd) = ([0.0f64; W], [0.0f64; W]);
+    let mut i = 0;
+    while i + 1 < k {
+        let (x0, x1, r0, r1) = (x[i], x[i + 1], row(i), row(i + 1));
+        for c in 0..W {
+            even[c] += x0 * r0[c];
+            odd[c] += x1 * r1[c];
+        }
+        i += 2;
+    }
+    if i < k {
+        let (x0, r0) = (x[i], row(i));
+        for c in 0..W {
+            even[c] += x0 * r0[c];
+        }
+    }
+    for (c, o) in out[jb..k.min(jb + W)].iter_mut().enumerate() {
+        *o = even[c] + odd[c];
+    }
+}
+
+/// Running product of positive factors kept as mantissa and binary exponent, so that the sum of
+/// their logarithms costs one logarithm in all (at the end) instead of one per factor.
+#[derive(Debug, Clone, Copy)]
+struct LogProduct {
+    mantissa: f64,
+    exponent: i64,
+}
+
+impl LogProduct {
+    fn new() -> Self {
+        Self { mantissa: 1.0, exponent: 0 }
+    }
+
+    /// Multiplies by a positive normal `x`.
+    #[inline(always)]
+    fn mul(&mut self, x: f64) {
+        let bits = (self.mantissa * x).to_bits();
+        self.exponent += ((bits >> 52) & 0x7ff) as i64 - 1023;
+        self.mantissa = f64::from_bits((bits & 0x000f_ffff_ffff_ffff) | (1023 << 52));
+    }
+
+    fn ln(self) -> f64 {
+        self.exponent as f64 * std::f64::consts::LN_2 + self.mantissa.ln()
     }
 }
 
@@ -240,8 +344,7 @@ pub(crate) fn forward_log_likelihood(
         // attempt would mostly be wasted, and the log-space sum over two predecessors is cheap.
         return log_forward_sparse(chain, logb, &mut lattice.log_alpha);
     }
-    let Lattice { log_alpha, log_w, lost, pred, .. } = lattice;
-    if let Some(ll) = scaled_forward(chain, logb, log_alpha, log_w, lost, pred) {
+    if let Some(ll) = scaled_forward(chain, logb, true, lattice) {
         return ll;
     }
     forward_log_likelihood_exact(chain, logb, state)
@@ -298,18 +401,51 @@ pub(crate) struct Lattice {
     log_w: Vec<f64>,
     w: Vec<f64>,
     w_max: Vec<f64>,
-    /// Scaled pass: states whose forward value underflowed (T x K), and predicted probabilities.
+    /// Scaled pass: states dropped in the previous frame, states that may hold mass, predicted
+    /// probabilities, and what was dropped (see [`scaled_forward`]).
     lost: Vec<bool>,
+    reach: Vec<bool>,
     pred: Vec<f64>,
+    shift: Vec<f64>,
+    drop_bound: Vec<f64>,
 }
 
 /// Full forward-backward: returns the log-likelihood, writes posteriors to `gamma` (T x K) and, if
 /// given, adds expected transition counts Σ_t ξ_t(i, j) to `xi_sum` (K x K).
 ///
-/// Runs the classic scaled recursion first (K exponentials per frame, nothing else transcendental)
-/// and keeps its result when it is provably exact: no state the data may still need was lost to
-/// underflow. Otherwise the sequence is redone by [`forward_backward_exact`].
+/// Runs the classic scaled recursion first and keeps its result when what scaling dropped provably
+/// does not matter (see [`scaled_forward`]); otherwise the sequence is redone exactly.
 pub(crate) fn forward_backward(
+    chain: &Chain,
+    logb: &[f64],
+    lattice: &mut Lattice,
+    gamma: &mut [f64],
+    xi_sum: Option<&mut [f64]>,
+) -> f64 {
+    #[cfg(target_arch = "x86_64")]
+    if std::arch::is_x86_feature_detected!("avx2") {
+        // SAFETY: AVX2 is present (checked just above).
+        return unsafe { forward_backward_avx2(chain, logb, lattice, gamma, xi_sum) };
+    }
+    forward_backward_any(chain, logb, lattice, gamma, xi_sum)
+}
+
+/// [`forward_backward_any`] compiled for AVX2: the scaled pass's loops (mixing sums, exponentials,
+/// normalisation) run four lanes wide instead of the baseline's two.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2")]
+unsafe fn forward_backward_avx2(
+    chain: &Chain,
+    logb: &[f64],
+    lattice: &mut Lattice,
+    gamma: &mut [f64],
+    xi_sum: Option<&mut [f64]>,
+) -> f64 {
+    forward_backward_any(chain, logb, lattice, gamma, xi_sum)
+}
+
+#[inline(always)]
+fn forward_backward_any(
     chain: &Chain,
     logb: &[f64],
     lattice: &mut Lattice,
@@ -399,41 +535,105 @@ fn forward_backward_log_sparse(
     ll
 }
 
-/// The scaled forward pass of [`forward_backward_scaled`]: fills normalised forward probabilities,
-/// emission factors (already divided by the frame normaliser) and lost flags; returns the
+/// Forward-backward keeps the scaled result only if the posterior mass of everything scaling
+/// dropped is at most this (absolute, summed over all frames; see [`scaled_forward`]).
+const DROPPED_TOLERANCE: f64 = 1e-20;
+/// The most one product that underflows can lose: the smallest normal double.
+const UNDERFLOW: f64 = 2.3e-308;
+/// e^-700 (rounded up): emission factors below this, relative to the frame's shift, are cut to 0.
+const EXP_CUTOFF_LINEAR: f64 = 1e-304;
+
+/// Structural reachability, frame by frame: the states that may hold mass by frame t (the union
+/// over frames so far, a superset that stops changing after at most K frames).
+struct Reach {
+    states: Vec<bool>,
+    saturated: bool,
+}
+
+impl Reach {
+    fn start(chain: &Chain, states: &mut Vec<bool>) -> Self {
+        let mut v = std::mem::take(states);
+        v.clear();
+        v.extend(chain.start_prob.iter().map(|&p| p > 0.0));
+        Self { states: v, saturated: false }
+    }
+
+    /// Moves on to the next frame.
+    #[inline(always)]
+    fn step(&mut self, chain: &Chain) {
+        if self.saturated {
+            return;
+        }
+        self.saturated = true;
+        for i in 0..chain.k {
+            if self.states[i] {
+                for &(j, _) in &chain.succs[i] {
+                    if !self.states[j] {
+                        self.states[j] = true;
+                        self.saturated = false;
+                    }
+                }
+            }
+        }
+    }
+}
+
+/// The scaled forward pass: fills normalised forward probabilities (`alpha`) and the emission
+/// factors of every state that may hold mass, divided by the frame normaliser (`emit`); returns the
 /// log-likelihood, or `None` when scaling may have lost a state that matters.
-fn scaled_forward(
-    chain: &Chain,
-    logb: &[f64],
-    alpha: &mut Vec<f64>,
-    emit: &mut Vec<f64>,
-    lost: &mut Vec<bool>,
-    pred: &mut Vec<f64>,
-) -> Option<f64> {
+///
+/// Emission factors are taken relative to the best reachable state of each frame and computed for
+/// the whole sequence at once ([`exp_in_place`], vectorised) before the recursion; a frame whose
+/// fed states all fall too far below that is redone relative to the best fed state.
+///
+/// Scaling drops mass: forward values below [`LOST`] (flushed to keep clear of subnormals),
+/// emission factors below e^-700 and products that underflow.
+/// * `strict` (forward-only scoring): a state that may have been fed by dropped mass must keep more
+///   than [`LOST_MARGIN`], so that the drop is negligible beside it; otherwise `None`.
+/// * otherwise the drops are bounded and left to [`forward_backward_scaled`] to weigh: by
+///   linearity, mass δ dropped at (t, j) changes the likelihood and every posterior by at most
+///   δ·β_t(j) (β: the scaled backward value of that state, which the backward pass computes for
+///   dropped states too). `drop_bound[t]` bounds the total mass frame t dropped (K times the
+///   largest single drop: LOST, e^-700 or an underflowed product, over the frame normaliser), so
+///   `drop_bound[t] · max_j β_t(j)` bounds its effect. A state is therefore dropped only when its
+///   future cannot lift it back.
+#[inline(always)]
+fn scaled_forward(chain: &Chain, logb: &[f64], strict: bool, lattice: &mut Lattice) -> Option<f64> {
     let k = chain.k;
     let t_len = logb.len() / k;
+    let Lattice { log_alpha: alpha, log_w: emit, lost, reach, pred, shift, drop_bound, .. } = lattice;
     alpha.resize(t_len * k, 0.0);
     emit.resize(t_len * k, 0.0);
-    lost.resize(t_len * k, false);
+    shift.resize(t_len, 0.0);
+    drop_bound.resize(t_len, 0.0);
     pred.resize(k, 0.0);
-    let mut ll = 0.0;
+    lost.clear();
+    lost.resize(k, false);
+    // Emission factors relative to the best reachable state, all frames at once.
+    let mut r = Reach::start(chain, reach);
     for t in 0..t_len {
+        if t > 0 {
+            r.step(chain);
+        }
         let row = &logb[t * k..(t + 1) * k];
+        let m = row.iter().zip(&r.states).fold(f64::NEG_INFINITY, |m, (&v, &ok)| if ok { m.max(v) } else { m });
+        shift[t] = m;
+        for ((e, &v), &ok) in emit[t * k..(t + 1) * k].iter_mut().zip(row).zip(&r.states) {
+            *e = if ok { v - m } else { f64::NEG_INFINITY };
+        }
+    }
+    exp_in_place(emit);
+    let mut r = Reach::start(chain, &mut r.states);
+    let (mut shifts, mut product) = (0.0, LogProduct::new());
+    let mut result = Some(());
+    for t in 0..t_len {
         if t == 0 {
             pred.copy_from_slice(&chain.start_prob);
         } else {
+            r.step(chain);
             let prev = &alpha[(t - 1) * k..t * k];
-            let prev_lost = &lost[(t - 1) * k..t * k];
-            if chain.dense {
-                // pred = Σ_i α_i A[i, :], row by row (contiguous, vectorisable).
-                pred.fill(0.0);
-                for (i, &ai) in prev.iter().enumerate() {
-                    if ai != 0.0 {
-                        for (p, &a) in pred.iter_mut().zip(&chain.trans[i * k..(i + 1) * k]) {
-                            *p += ai * a;
-                        }
-                    }
-                }
+            if chain.mix_dense() {
+                mix_rows(prev, &chain.trans_pad, pred);
             } else {
                 for j in 0..k {
                     let mut s = 0.0;
@@ -443,67 +643,70 @@ fn scaled_forward(
                     pred[j] = s;
                 }
             }
-            let any_lost = prev_lost.iter().any(|&l| l);
-            for j in 0..k {
-                if pred[j] > LOST_MARGIN || (pred[j] > 0.0 && !any_lost) {
-                    continue;
+            if strict {
+                let any_lost = lost.iter().any(|&l| l);
+                for j in 0..k {
+                    if pred[j] > LOST_MARGIN || (pred[j] > 0.0 && !any_lost) {
+                        continue;
+                    }
+                    // Small or zero: was mass lost on the way in (dropped, or products underflowed)?
+                    let lost_in = chain.preds[j].iter().any(|&(i, _)| lost[i]);
+                    let fed = chain.preds[j].iter().any(|&(i, _)| prev[i] > 0.0);
+                    if lost_in || (pred[j] == 0.0 && fed) {
+                        result = None;
+                        break;
+                    }
                 }
-                // Small or zero: was mass lost on the way in?
-                let mut needs_lost = false;
-                let mut fed = false;
-                for &(i, _) in &chain.preds[j] {
-                    needs_lost |= prev_lost[i];
-                    fed |= prev[i] > 0.0;
-                }
-                if (needs_lost && pred[j] <= LOST_MARGIN) || (pred[j] == 0.0 && fed) {
-                    return None;
+                if result.is_none() {
+                    break;
                 }
             }
         }
-        let mut shift = f64::NEG_INFINITY;
-        for j in 0..k {
-            if pred[j] > 0.0 && row[j] > shift {
-                shift = row[j];
-            }
-        }
-        if shift == f64::NEG_INFINITY {
-            return None;
-        }
-        let (a_row, rest) = alpha[t * k..].split_at_mut(k);
-        let _ = rest;
         let e_row = &mut emit[t * k..(t + 1) * k];
-        let l_row = &mut lost[t * k..(t + 1) * k];
-        let mut sum = 0.0;
-        for j in 0..k {
-            let e = if pred[j] > 0.0 { exp_or_zero(row[j] - shift) } else { 0.0 };
-            e_row[j] = e;
-            a_row[j] = e * pred[j];
-            sum += a_row[j];
-        }
+        let mut sum: f64 = e_row.iter().zip(pred.iter()).map(|(e, p)| e * p).sum();
         if sum <= SAFE_SUM {
-            return None;
+            // The fed states are far below the best reachable one: redo the frame relative to the
+            // best fed state (and give up if an emission factor would overflow).
+            let row = &logb[t * k..(t + 1) * k];
+            let fed_max =
+                row.iter().zip(pred.iter()).fold(f64::NEG_INFINITY, |m, (&v, &p)| if p > 0.0 { m.max(v) } else { m });
+            if fed_max == f64::NEG_INFINITY || fed_max.is_nan() {
+                result = None;
+                break;
+            }
+            shift[t] = fed_max;
+            for ((e, &v), &ok) in e_row.iter_mut().zip(row).zip(&r.states) {
+                *e = if ok { exp_or_zero(v - fed_max) } else { 0.0 };
+            }
+            sum = e_row.iter().zip(pred.iter()).map(|(e, p)| e * p).sum();
+            if !(sum > SAFE_SUM && e_row.iter().all(|e| (e / sum).is_finite())) {
+                result = None;
+                break;
+            }
         }
         let inv = 1.0 / sum;
-        for j in 0..k {
-            let a = a_row[j] * inv;
-            l_row[j] = pred[j] > 0.0 && a < LOST;
-            if l_row[j] {
-                a_row[j] = 0.0;
-                e_row[j] = 0.0;
-            } else {
-                a_row[j] = a;
-                e_row[j] *= inv;
+        let a_row = &mut alpha[t * k..(t + 1) * k];
+        for ((a, e), &p) in a_row.iter_mut().zip(e_row.iter_mut()).zip(pred.iter()) {
+            *e *= inv;
+            let v = *e * p;
+            *a = if v < LOST { 0.0 } else { v };
+        }
+        if strict {
+            for j in 0..k {
+                lost[j] = a_row[j] == 0.0 && pred[j] > 0.0;
             }
         }
-        ll += shift + sum.ln();
+        drop_bound[t] = k as f64 * LOST.max((EXP_CUTOFF_LINEAR + k as f64 * UNDERFLOW) * inv);
+        shifts += shift[t];
+        product.mul(sum);
     }
-    Some(ll)
+    reach.clone_from(&r.states);
+    result.map(|_| shifts + product.ln())
 }
 
-/// Rabiner's scaled forward-backward in probability space, or `None` when scaling may have lost a
-/// state that matters: a state whose forward (or backward) mass is at most [`SAFE_SUM`] while one
-/// of its predecessors (successors) underflowed, or a frame whose normaliser is at most `SAFE_SUM`.
-/// Underflowed states that are not needed carry less than 1e-280 of any sum they enter.
+/// Rabiner's scaled forward-backward in probability space, or `None` when what scaling dropped
+/// might matter (see [`scaled_forward`]).
+#[inline(always)]
 fn forward_backward_scaled(
     chain: &Chain,
     logb: &[f64],
@@ -513,79 +716,84 @@ fn forward_backward_scaled(
 ) -> Option<f64> {
     let k = chain.k;
     let t_len = logb.len() / k;
-    let Lattice { log_alpha: alpha, log_beta: beta, log_w: emit, lost, pred, .. } = lattice;
+    let ll = scaled_forward(chain, logb, false, lattice)?;
+    let Lattice { log_alpha: alpha, log_beta: beta, log_w: emit, drop_bound, w: w_all, .. } = lattice;
     beta.resize(t_len * k, 0.0);
-    let ll = scaled_forward(chain, logb, alpha, emit, lost, pred)?;
-    // Backward, only for states the forward pass reached.
-    // Backward, only for states the forward pass reached; w_j = emit_{t+1}(j) β_{t+1}(j) is kept
-    // per frame for the ξ sums.
-    beta[(t_len - 1) * k..].fill(1.0);
-    let w_all = &mut lattice.w;
     w_all.resize(t_len * k, 0.0);
-    for t in (0..t_len - 1).rev() {
-        let (head, tail) = beta.split_at_mut((t + 1) * k);
-        let next = &tail[..k];
-        let e = &emit[(t + 1) * k..(t + 2) * k];
-        let next_lost = &lost[(t + 1) * k..(t + 2) * k];
-        let w = &mut w_all[t * k..(t + 1) * k];
-        for j in 0..k {
-            w[j] = e[j] * next[j];
-        }
-        let any_lost = next_lost.iter().any(|&l| l);
-        for i in 0..k {
-            if alpha[t * k + i] == 0.0 {
-                head[t * k + i] = 0.0;
-                continue;
+    // Backward for every state, dropped ones included (their values weigh the drops), with the
+    // posteriors of each frame as soon as its backward values exist. Backward values below LOST
+    // are flushed: mass η flushed at (t, i) changes the results by at most α_t(i)·η ≤ 1e-290.
+    // w_j = emit_{t+1}(j) β_{t+1}(j) is kept per frame for the ξ sums.
+    beta[(t_len - 1) * k..].fill(1.0);
+    let mut dropped = drop_bound[t_len - 1];
+    for t in (0..t_len).rev() {
+        if t + 1 < t_len {
+            let (head, tail) = beta.split_at_mut((t + 1) * k);
+            let next = &tail[..k];
+            let e = &emit[(t + 1) * k..(t + 2) * k];
+            let w = &mut w_all[t * k..(t + 1) * k];
+            for ((w, &e), &b) in w.iter_mut().zip(e).zip(next) {
+                *w = e * b;
             }
-            let s = if chain.dense {
-                chain.trans[i * k..(i + 1) * k].iter().zip(w.iter()).map(|(a, w)| a * w).sum::<f64>()
+            let b_t = &mut head[t * k..];
+            if chain.mix_dense() {
+                // β_t = Σ_j w_j A[:, j].
+                mix_rows(w, &chain.trans_t_pad, &mut b_t[..k]);
             } else {
-                chain.succs[i].iter().map(|&(j, a)| a * w[j]).sum::<f64>()
-            };
-            if s <= LOST_MARGIN && (any_lost || s == 0.0) {
-                let mut needs_lost = false;
-                let mut fed = false;
-                for &(j, _) in &chain.succs[i] {
-                    needs_lost |= next_lost[j];
-                    fed |= e[j] > 0.0;
-                }
-                if needs_lost || (s == 0.0 && fed) {
-                    return None;
+                for i in 0..k {
+                    b_t[i] = chain.succs[i].iter().map(|&(j, a)| a * w[j]).sum::<f64>();
                 }
             }
-            head[t * k + i] = s;
+            let mut b_max = 0.0f64;
+            for b in b_t[..k].iter_mut() {
+                if *b < LOST {
+                    *b = 0.0;
+                }
+                b_max = b_max.max(*b);
+            }
+            dropped += drop_bound[t] * b_max;
         }
-    }
-    for t in 0..t_len {
+        let (a_t, b_t) = (&alpha[t * k..(t + 1) * k], &beta[t * k..(t + 1) * k]);
+        let g_t = &mut gamma[t * k..(t + 1) * k];
         let mut s = 0.0;
-        for i in 0..k {
-            let g = alpha[t * k + i] * beta[t * k + i];
-            gamma[t * k + i] = g;
-            s += g;
+        for ((g, &a), &b) in g_t.iter_mut().zip(a_t).zip(b_t) {
+            *g = a * b;
+            s += *g;
         }
         if !(s > SAFE_SUM && s.is_finite()) {
             return None;
         }
         let inv = 1.0 / s;
-        for g in &mut gamma[t * k..(t + 1) * k] {
+        for g in g_t.iter_mut() {
             *g *= inv;
         }
     }
-    if let Some(xi) = xi_sum {
-        for t in 0..t_len - 1 {
-            let a_t = &alpha[t * k..(t + 1) * k];
-            let w = &lattice.w[t * k..(t + 1) * k];
-            for i in 0..k {
-                let ai = a_t[i];
-                if ai == 0.0 {
-                    continue;
-                }
-                if chain.dense {
-                    let row = &chain.trans[i * k..(i + 1) * k];
-                    for ((x, &a), &wj) in xi[i * k..(i + 1) * k].iter_mut().zip(row).zip(w) {
-                        *x += ai * a * wj;
+    if dropped.is_nan() || dropped > DROPPED_TOLERANCE {
+        return None;
+    }
+    if let Some(xi) = xi_sum
+        && t_len > 1
+    {
+        if chain.mix_dense() {
+            // Σ_t ξ_t(i, j) = a_ij Σ_t α_t(i) w_t(j): one K x K product over all frames.
+            let n = t_len - 1;
+            let mut outer = vec![0.0; k * k];
+            let a = MatRef::from_row_major_slice(&alpha[..n * k], n, k);
+            let w = MatRef::from_row_major_slice(&w_all[..n * k], n, k);
+            matmul(MatMut::from_row_major_slice_mut(&mut outer, k, k), Accum::Replace, a.transpose(), w, 1.0, Par::Seq);
+            crate::gaussian::clear_upper_simd_state();
+            for ((x, o), &a) in xi.iter_mut().zip(&outer).zip(&chain.trans) {
+                *x += o * a;
+            }
+        } else {
+            for t in 0..t_len - 1 {
+                let a_t = &alpha[t * k..(t + 1) * k];
+                let w = &w_all[t * k..(t + 1) * k];
+                for i in 0..k {
+                    let ai = a_t[i];
+                    if ai == 0.0 {
+                        continue;
                     }
-                } else {
                     for &(j, a) in &chain.succs[i] {
                         xi[i * k + j] += ai * a * w[j];
                     }
@@ -594,6 +802,51 @@ fn forward_backward_scaled(
         }
     }
     Some(ll)
+}
+
+/// `v[i] = e^v[i]`, or 0 below [`EXP_CUTOFF`], written so that the compiler vectorises it
+/// (branch-free: Cody-Waite reduction by ln 2, degree-13 Taylor polynomial on |r| ≤ ln 2 / 2,
+/// exponent assembled from the rounding constant's bits). Within 2 ulp of `f64::exp`.
+#[inline(always)]
+pub(crate) fn exp_in_place(v: &mut [f64]) {
+    for x in v.iter_mut() {
+        *x = exp_kernel(*x);
+    }
+}
+
+#[inline(always)]
+fn exp_kernel(x: f64) -> f64 {
+    // fdlibm's split of ln 2: the high part has 32 trailing zero bits, so n · LN2_HI is exact.
+    const LN2_HI: f64 = f64::from_bits(0x3fe6_2e42_fee0_0000);
+    const LN2_LO: f64 = f64::from_bits(0x3dea_39ef_3579_3c76);
+    const SHIFTER: f64 = 6_755_399_441_055_744.0; // 1.5 · 2^52: adding it rounds to an integer
+    const C: [f64; 14] = [
+        1.0,
+        1.0,
+        1.0 / 2.0,
+        1.0 / 6.0,
+        1.0 / 24.0,
+        1.0 / 120.0,
+        1.0 / 720.0,
+        1.0 / 5040.0,
+        1.0 / 40320.0,
+        1.0 / 362_880.0,
+        1.0 / 3_628_800.0,
+        1.0 / 39_916_800.0,
+        1.0 / 479_001_600.0,
+        1.0 / 6_227_020_800.0,
+    ];
+    let xc = x.clamp(-708.0, 709.0);
+    let kf = xc * std::f64::consts::LOG2_E + SHIFTER;
+    let n = kf - SHIFTER;
+    let r = (xc - n * LN2_HI) - n * LN2_LO;
+    let mut p = C[13];
+    for c in C[..13].iter().rev() {
+        p = p * r + c;
+    }
+    let e = (kf.to_bits() as i64 - SHIFTER.to_bits() as i64 + 1023) << 52;
+    let y = p * f64::from_bits(e as u64);
+    if x > EXP_CUTOFF { y } else { 0.0 }
 }
 
 /// Exact forward-backward over the whole double range (see the module docs).
@@ -787,4 +1040,169 @@ pub(crate) fn argmax(v: &[f64]) -> usize {
         }
     }
     best
+}
+
+#[cfg(test)]
+mod tests {
+    //! The scaled pass against the exact ones on lattices built to stress it: peaked emissions
+    //! (thousands of nats between states), and data that returns to states dropped long before.
+
+    use super::*;
+    use rand::{Rng, SeedableRng};
+    use rand_chacha::ChaCha8Rng;
+
+    fn exact(chain: &Chain, logb: &[f64]) -> (f64, Vec<f64>, Vec<f64>) {
+        let k = chain.k;
+        let mut lattice = Lattice::default();
+        let mut gamma = vec![0.0; logb.len()];
+        let mut xi = vec![0.0; k * k];
+        let ll = if chain.dense {
+            forward_backward_exact(chain, logb, &mut lattice, &mut gamma, Some(&mut xi))
+        } else {
+            forward_backward_log_sparse(chain, logb, &mut lattice, &mut gamma, Some(&mut xi))
+        };
+        (ll, gamma, xi)
+    }
+
+    fn scaled(chain: &Chain, logb: &[f64]) -> Option<(f64, Vec<f64>, Vec<f64>)> {
+        let k = chain.k;
+        let mut lattice = Lattice::default();
+        let mut gamma = vec![0.0; logb.len()];
+        let mut xi = vec![0.0; k * k];
+        forward_backward_scaled(chain, logb, &mut lattice, &mut gamma, Some(&mut xi)).map(|ll| (ll, gamma, xi))
+    }
+
+    fn chain(k: usize, left_to_right: bool, rng: &mut ChaCha8Rng) -> Chain {
+        let mut trans = vec![0.0; k * k];
+        for i in 0..k {
+            if left_to_right {
+                let stay: f64 = if i + 1 < k { rng.random_range(0.5..0.95) } else { 1.0 };
+                trans[i * k + i] = stay;
+                if i + 1 < k {
+                    trans[i * k + i + 1] = 1.0 - stay;
+                }
+            } else {
+                let row: Vec<f64> =
+                    (0..k).map(|j| if i == j { 20.0 } else { rng.random_range(0.0..1.0f64).powi(8) }).collect();
+                let s: f64 = row.iter().sum();
+                for j in 0..k {
+                    trans[i * k + j] = row[j] / s;
+                }
+            }
+        }
+        let mut start = vec![0.0; k];
+        if left_to_right {
+            start[0] = 1.0;
+        } else {
+            start.iter_mut().for_each(|p| *p = 1.0 / k as f64);
+        }
+        Chain::new(&start, &trans)
+    }
+
+    /// Log emissions of a walk through the states (each frame favours the current state by
+    /// `spread` nats per unit of distance), with jumps back to earlier states.
+    fn walk(k: usize, t_len: usize, spread: f64, rng: &mut ChaCha8Rng) -> Vec<f64> {
+        let mut state = 0usize;
+        let mut logb = vec![0.0; t_len * k];
+        for t in 0..t_len {
+            if rng.random_bool(0.08) {
+                state = if rng.random_bool(0.2) { rng.random_range(0..k) } else { (state + 1).min(k - 1) };
+            }
+            for j in 0..k {
+                let d = (j as f64 - state as f64).abs();
+                logb[t * k + j] = 40.0 - spread * d * d + rng.random_range(-5.0..5.0);
+            }
+        }
+        logb
+    }
+
+    fn close(a: &[f64], b: &[f64], tol: f64) -> bool {
+        a.iter().zip(b).all(|(x, y)| (x - y).abs() <= tol * (1.0 + y.abs()))
+    }
+
+    #[test]
+    fn vectorised_exponential_is_within_two_ulp() {
+        let mut rng = ChaCha8Rng::seed_from_u64(3);
+        let mut xs: Vec<f64> = (0..20_000).map(|_| rng.random_range(-700.0..709.0)).collect();
+        xs.extend((0..20_000).map(|_| rng.random_range(-2.0..2.0)));
+        xs.extend([0.0, -0.0, 1.0, -1.0, 709.0, -699.999, 1e-300, -1e-300]);
+        let mut ys = xs.clone();
+        exp_in_place(&mut ys);
+        for (&x, &y) in xs.iter().zip(&ys) {
+            let want = x.exp();
+            let ulp = (want.to_bits() as i64 - y.to_bits() as i64).abs();
+            assert!(ulp <= 2, "exp({x}) = {y}, libm {want}: {ulp} ulp");
+        }
+        let mut cut = vec![-700.5, -1e4, f64::NEG_INFINITY];
+        exp_in_place(&mut cut);
+        assert_eq!(cut, vec![0.0; 3]);
+    }
+
+    #[test]
+    fn scaled_pass_is_exact_whenever_it_answers() {
+        let mut rng = ChaCha8Rng::seed_from_u64(7);
+        let (mut answered, mut declined) = (0, 0);
+        for case in 0..400 {
+            let k = [3, 5, 8, 10, 20, 40][case % 6];
+            let left_to_right = case % 2 == 0;
+            let c = chain(k, left_to_right, &mut rng);
+            let spread = [1.0, 30.0, 300.0, 3000.0][(case / 6) % 4];
+            let t_len = rng.random_range(2..300);
+            let logb = walk(k, t_len, spread, &mut rng);
+            let (ll, gamma, xi) = exact(&c, &logb);
+            if !ll.is_finite() {
+                continue;
+            }
+            match scaled(&c, &logb) {
+                Some((ll_s, gamma_s, xi_s)) => {
+                    answered += 1;
+                    assert!((ll_s - ll).abs() <= 1e-12 * ll.abs().max(1.0), "case {case}: ll {ll_s} vs {ll}");
+                    assert!(close(&gamma_s, &gamma, 1e-11), "case {case}: posteriors differ");
+                    assert!(close(&xi_s, &xi, 1e-10), "case {case}: transition counts differ");
+                }
+                None => declined += 1,
+            }
+        }
+        // The test must exercise both outcomes.
+        assert!(answered > 200 && declined > 0, "answered {answered}, declined {declined}");
+    }
+
+    #[test]
+    fn a_dropped_state_the_data_returns_to_is_not_lost() {
+        // Left-to-right, 4 states, starting in state 0: the data first favours state 3 by 10 nats
+        // per frame for `away` frames (the forward mass leaves state 0, which falls below 1e-290
+        // after ~67 frames and is dropped), then favours state 0 by 10 nats per frame for `back`
+        // frames. The chain cannot re-enter state 0, so only the dropped mass can explain the
+        // return: for long returns the exact posteriors put it back on state 0 for the whole
+        // sequence. The scaled pass must decline whenever that matters, or agree. (Without the
+        // weighing of dropped mass, `away` = 68-70 with long returns gives wrong posteriors.)
+        let k = 4;
+        let mut trans = vec![0.0; k * k];
+        for i in 0..k {
+            trans[i * k + i] = if i + 1 < k { 0.9 } else { 1.0 };
+            if i + 1 < k {
+                trans[i * k + i + 1] = 0.1;
+            }
+        }
+        let c = Chain::new(&[1.0, 0.0, 0.0, 0.0], &trans);
+        let (mut answered, mut declined) = (0, 0);
+        for (away, back) in (66..74).flat_map(|a| (0..=100).step_by(2).map(move |b| (a, b))) {
+            let mut logb = Vec::new();
+            for t in 0..away + back {
+                let (zero, three) = if t < away { (-10.0, 0.0) } else { (10.0, 0.0) };
+                logb.extend_from_slice(&[zero, -20.0, -20.0, three]);
+            }
+            let (ll, gamma, xi) = exact(&c, &logb);
+            match scaled(&c, &logb) {
+                Some((ll_s, gamma_s, xi_s)) => {
+                    answered += 1;
+                    assert!((ll_s - ll).abs() <= 1e-12 * ll.abs(), "away {away}, back {back}: ll {ll_s} vs {ll}");
+                    assert!(close(&gamma_s, &gamma, 1e-11), "away {away}, back {back}: posteriors differ");
+                    assert!(close(&xi_s, &xi, 1e-10), "away {away}, back {back}: transition counts differ");
+                }
+                None => declined += 1,
+            }
+        }
+        assert!(answered > 0 && declined > 0, "answered {answered}, declined {declined}");
+    }
 }

@@ -35,7 +35,7 @@ use crate::train::{FitReport, InitStrategy, TrainConfig, e_step};
 /// executed afterwards (our baseline-x86-64 code, libm's `exp`) then pays a state-transition
 /// penalty, which made the forward pass ~30x slower. `vzeroupper` ends that state.
 #[inline]
-fn clear_upper_simd_state() {
+pub(crate) fn clear_upper_simd_state() {
     #[cfg(target_arch = "x86_64")]
     {
         if std::arch::is_x86_feature_detected!("avx") {
