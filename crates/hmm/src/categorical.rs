@@ -177,7 +177,7 @@ impl CategoricalHmm {
         for i in 0..seqs.len() {
             self.log_emissions_into(seqs.get(i), &log_b, &mut logb);
             let mut gamma = vec![0.0; logb.len()];
-            total += forward_backward(&chain, &logb, &mut lattice, &mut gamma, None);
+            total += forward_backward(&chain, &logb, &mut lattice, &mut gamma, None, false);
             post.extend_from_slice(&gamma);
         }
         Ok((total, post))

@@ -97,9 +97,16 @@ impl Chain {
 /// Column block of [`mix_rows`]: eight doubles, held in registers across the whole sum.
 const BLOCK: usize = 8;
 
-/// K x K matrix `f(i, j)` with each row padded with zeros to a multiple of [`BLOCK`].
+/// Row stride of the padded transition matrices: 8, 16 or 32 (a power of two, for the fixed-width
+/// kernels) up to 32 states, a multiple of [`BLOCK`] beyond.
+#[inline(always)]
+fn padded_width(k: usize) -> usize {
+    if k <= 32 { k.next_power_of_two().max(BLOCK) } else { k.div_ceil(BLOCK) * BLOCK }
+}
+
+/// K x K matrix `f(i, j)` with each row padded with zeros to [`padded_width`].
 fn pad_rows(k: usize, f: impl Fn(usize, usize) -> f64) -> Vec<f64> {
-    let stride = k.div_ceil(BLOCK) * BLOCK;
+    let stride = padded_width(k);
     let mut m = vec![0.0; k * stride];
     for i in 0..k {
         for j in 0..k {
@@ -115,7 +122,7 @@ fn pad_rows(k: usize, f: impl Fn(usize, usize) -> f64) -> Vec<f64> {
 #[inline(always)]
 fn mix_rows(x: &[f64], m: &[f64], out: &mut [f64]) {
     let k = x.len();
-    let stride = k.div_ceil(BLOCK) * BLOCK;
+    let stride = padded_width(k);
     let mut jb = 0;
     while jb + 2 * BLOCK <= stride {
         mix_block::<{ 2 * BLOCK }>(x, m, stride, jb, out);
@@ -149,6 +156,56 @@ fn mix_block<const W: usize>(x: &[f64], m: &[f64], stride: usize, jb: usize, out
     for (c, o) in out[jb..k.min(jb + W)].iter_mut().enumerate() {
         *o = even[c] + odd[c];
     }
+}
+
+/// `Σ_i x_i · m[i, :]` over all S columns of a matrix padded to S = [`padded_width`] (K ≤ 32):
+/// the fixed-width kernel of the scaled recursions, whole rows in registers.
+#[inline(always)]
+fn mix_fixed<const S: usize>(x: &[f64], m: &[f64]) -> [f64; S] {
+    let k = x.len();
+    let row = |i: usize| -> &[f64; S] { m[i * S..(i + 1) * S].try_into().expect("padded row") };
+    let (mut even, mut odd) = ([0.0f64; S], [0.0f64; S]);
+    let mut i = 0;
+    while i + 1 < k {
+        let (x0, x1, r0, r1) = (x[i], x[i + 1], row(i), row(i + 1));
+        for c in 0..S {
+            even[c] += x0 * r0[c];
+            odd[c] += x1 * r1[c];
+        }
+        i += 2;
+    }
+    if i < k {
+        let (x0, r0) = (x[i], row(i));
+        for c in 0..S {
+            even[c] += x0 * r0[c];
+        }
+    }
+    for c in 0..S {
+        even[c] += odd[c];
+    }
+    even
+}
+
+/// Pairwise sum of S values (S a power of two): log2(S) dependent additions instead of S.
+#[inline(always)]
+fn tree_sum<const S: usize>(v: &[f64; S]) -> f64 {
+    let mut a = *v;
+    let mut n = S;
+    while n > 1 {
+        n /= 2;
+        for i in 0..n {
+            a[i] += a[i + n];
+        }
+    }
+    a[0]
+}
+
+/// The first K values of `src` in an S-wide array, zeros after.
+#[inline(always)]
+fn padded<const S: usize>(src: &[f64]) -> [f64; S] {
+    let mut a = [0.0f64; S];
+    a[..src.len()].copy_from_slice(src);
+    a
 }
 
 /// Running product of positive factors kept as mantissa and binary exponent, so that the sum of
@@ -344,7 +401,7 @@ pub(crate) fn forward_log_likelihood(
         // attempt would mostly be wasted, and the log-space sum over two predecessors is cheap.
         return log_forward_sparse(chain, logb, &mut lattice.log_alpha);
     }
-    if let Some(ll) = scaled_forward(chain, logb, true, lattice) {
+    if let Some(ll) = scaled_log_likelihood(chain, logb, &mut lattice.scaled) {
         return ll;
     }
     forward_log_likelihood_exact(chain, logb, state)
@@ -401,33 +458,30 @@ pub(crate) struct Lattice {
     log_w: Vec<f64>,
     w: Vec<f64>,
     w_max: Vec<f64>,
-    /// Scaled pass: states dropped in the previous frame, states that may hold mass, predicted
-    /// probabilities, and what was dropped (see [`scaled_forward`]).
-    lost: Vec<bool>,
-    reach: Vec<bool>,
-    pred: Vec<f64>,
-    shift: Vec<f64>,
-    drop_bound: Vec<f64>,
+    /// The scaled pass's own buffers.
+    scaled: ScaledLattice,
 }
 
 /// Full forward-backward: returns the log-likelihood, writes posteriors to `gamma` (T x K) and, if
 /// given, adds expected transition counts Σ_t ξ_t(i, j) to `xi_sum` (K x K).
 ///
 /// Runs the classic scaled recursion first and keeps its result when what scaling dropped provably
-/// does not matter (see [`scaled_forward`]); otherwise the sequence is redone exactly.
+/// does not matter (see [`ScaledForward`]); otherwise the sequence is redone exactly. `split` lets a
+/// long sequence run its forward and backward recursions on two threads.
 pub(crate) fn forward_backward(
     chain: &Chain,
     logb: &[f64],
     lattice: &mut Lattice,
     gamma: &mut [f64],
     xi_sum: Option<&mut [f64]>,
+    split: bool,
 ) -> f64 {
     #[cfg(target_arch = "x86_64")]
     if std::arch::is_x86_feature_detected!("avx2") {
         // SAFETY: AVX2 is present (checked just above).
-        return unsafe { forward_backward_avx2(chain, logb, lattice, gamma, xi_sum) };
+        return unsafe { forward_backward_avx2(chain, logb, lattice, gamma, xi_sum, split) };
     }
-    forward_backward_any(chain, logb, lattice, gamma, xi_sum)
+    forward_backward_any(chain, logb, lattice, gamma, xi_sum, split)
 }
 
 /// [`forward_backward_any`] compiled for AVX2: the scaled pass's loops (mixing sums, exponentials,
@@ -440,8 +494,9 @@ unsafe fn forward_backward_avx2(
     lattice: &mut Lattice,
     gamma: &mut [f64],
     xi_sum: Option<&mut [f64]>,
+    split: bool,
 ) -> f64 {
-    forward_backward_any(chain, logb, lattice, gamma, xi_sum)
+    forward_backward_any(chain, logb, lattice, gamma, xi_sum, split)
 }
 
 #[inline(always)]
@@ -451,10 +506,11 @@ fn forward_backward_any(
     lattice: &mut Lattice,
     gamma: &mut [f64],
     xi_sum: Option<&mut [f64]>,
+    split: bool,
 ) -> f64 {
     let k = chain.k;
     let mut xi_local = xi_sum.as_ref().map(|_| vec![0.0; k * k]);
-    match forward_backward_scaled(chain, logb, lattice, gamma, xi_local.as_deref_mut()) {
+    match forward_backward_scaled(chain, logb, &mut lattice.scaled, gamma, xi_local.as_deref_mut(), split) {
         Some(ll) => {
             if let (Some(dst), Some(src)) = (xi_sum, xi_local) {
                 for (d, s) in dst.iter_mut().zip(src) {
@@ -536,18 +592,46 @@ fn forward_backward_log_sparse(
 }
 
 /// Forward-backward keeps the scaled result only if the posterior mass of everything scaling
-/// dropped is at most this (absolute, summed over all frames; see [`scaled_forward`]).
+/// dropped is at most this (absolute, summed over all frames; see [`ScaledForward`]).
 const DROPPED_TOLERANCE: f64 = 1e-20;
 /// The most one product that underflows can lose: the smallest normal double.
 const UNDERFLOW: f64 = 2.3e-308;
 /// e^-700 (rounded up): emission factors below this, relative to the frame's shift, are cut to 0.
 const EXP_CUTOFF_LINEAR: f64 = 1e-304;
+/// Sequences at least this long run their forward and backward recursions on two threads when the
+/// caller allows it.
+const SPLIT_FRAMES: usize = 2048;
+
+/// Scratch of the scaled pass (see [`forward_backward_scaled`]), kept apart from the exact passes'.
+#[derive(Debug, Default)]
+pub(crate) struct ScaledLattice {
+    /// Emission factors e_t(j) = exp(log b_t(j) − shift_t), T x K, and the shifts.
+    emit: Vec<f64>,
+    shift: Vec<f64>,
+    /// Normalised forward values, T x K, and a bound on the mass each frame dropped.
+    alpha: Vec<f64>,
+    drop_bound: Vec<f64>,
+    /// Backward values normalised to sum 1 per frame, their normalisers, and w_t = e_{t+1} ⊙ β_{t+1}.
+    beta: Vec<f64>,
+    beta_norm: Vec<f64>,
+    w: Vec<f64>,
+    /// Forward values scaled for the ξ product.
+    alpha_xi: Vec<f64>,
+    /// Frames the forward pass redid relative to the best fed state: frame, shift, K factors.
+    patches: Vec<(usize, f64)>,
+    patch_emit: Vec<f64>,
+    pred: Vec<f64>,
+    local: Vec<f64>,
+    lost: Vec<bool>,
+    reach: Vec<bool>,
+}
 
 /// Structural reachability, frame by frame: the states that may hold mass by frame t (the union
 /// over frames so far, a superset that stops changing after at most K frames).
 struct Reach {
     states: Vec<bool>,
     saturated: bool,
+    all: bool,
 }
 
 impl Reach {
@@ -555,7 +639,8 @@ impl Reach {
         let mut v = std::mem::take(states);
         v.clear();
         v.extend(chain.start_prob.iter().map(|&p| p > 0.0));
-        Self { states: v, saturated: false }
+        let all = v.iter().all(|&r| r);
+        Self { states: v, saturated: all, all }
     }
 
     /// Moves on to the next frame.
@@ -575,190 +660,431 @@ impl Reach {
                 }
             }
         }
+        self.all = self.states.iter().all(|&r| r);
     }
 }
 
-/// The scaled forward pass: fills normalised forward probabilities (`alpha`) and the emission
-/// factors of every state that may hold mass, divided by the frame normaliser (`emit`); returns the
-/// log-likelihood, or `None` when scaling may have lost a state that matters.
-///
-/// Emission factors are taken relative to the best reachable state of each frame and computed for
-/// the whole sequence at once ([`exp_in_place`], vectorised) before the recursion; a frame whose
-/// fed states all fall too far below that is redone relative to the best fed state.
-///
-/// Scaling drops mass: forward values below [`LOST`] (flushed to keep clear of subnormals),
-/// emission factors below e^-700 and products that underflow.
-/// * `strict` (forward-only scoring): a state that may have been fed by dropped mass must keep more
-///   than [`LOST_MARGIN`], so that the drop is negligible beside it; otherwise `None`.
-/// * otherwise the drops are bounded and left to [`forward_backward_scaled`] to weigh: by
-///   linearity, mass δ dropped at (t, j) changes the likelihood and every posterior by at most
-///   δ·β_t(j) (β: the scaled backward value of that state, which the backward pass computes for
-///   dropped states too). `drop_bound[t]` bounds the total mass frame t dropped (K times the
-///   largest single drop: LOST, e^-700 or an underflowed product, over the frame normaliser), so
-///   `drop_bound[t] · max_j β_t(j)` bounds its effect. A state is therefore dropped only when its
-///   future cannot lift it back.
+/// Emission factors of the whole sequence, relative to each frame's best reachable state, in one
+/// vectorised pass ([`exp_in_place`]).
 #[inline(always)]
-fn scaled_forward(chain: &Chain, logb: &[f64], strict: bool, lattice: &mut Lattice) -> Option<f64> {
+fn scaled_emissions(chain: &Chain, logb: &[f64], emit: &mut Vec<f64>, shift: &mut Vec<f64>, reach: &mut Vec<bool>) {
     let k = chain.k;
     let t_len = logb.len() / k;
-    let Lattice { log_alpha: alpha, log_w: emit, lost, reach, pred, shift, drop_bound, .. } = lattice;
-    alpha.resize(t_len * k, 0.0);
     emit.resize(t_len * k, 0.0);
     shift.resize(t_len, 0.0);
-    drop_bound.resize(t_len, 0.0);
-    pred.resize(k, 0.0);
-    lost.clear();
-    lost.resize(k, false);
-    // Emission factors relative to the best reachable state, all frames at once.
     let mut r = Reach::start(chain, reach);
     for t in 0..t_len {
         if t > 0 {
             r.step(chain);
         }
         let row = &logb[t * k..(t + 1) * k];
-        let m = row.iter().zip(&r.states).fold(f64::NEG_INFINITY, |m, (&v, &ok)| if ok { m.max(v) } else { m });
-        shift[t] = m;
-        for ((e, &v), &ok) in emit[t * k..(t + 1) * k].iter_mut().zip(row).zip(&r.states) {
-            *e = if ok { v - m } else { f64::NEG_INFINITY };
+        let e_row = &mut emit[t * k..(t + 1) * k];
+        if r.all {
+            let m = row.iter().fold(f64::NEG_INFINITY, |m, &v| if v > m { v } else { m });
+            shift[t] = m;
+            for (e, &v) in e_row.iter_mut().zip(row) {
+                *e = v - m;
+            }
+        } else {
+            let m = row.iter().zip(&r.states).fold(f64::NEG_INFINITY, |m, (&v, &ok)| if ok && v > m { v } else { m });
+            shift[t] = m;
+            for ((e, &v), &ok) in e_row.iter_mut().zip(row).zip(&r.states) {
+                *e = if ok { v - m } else { f64::NEG_INFINITY };
+            }
         }
     }
+    *reach = r.states;
     exp_in_place(emit);
-    let mut r = Reach::start(chain, &mut r.states);
-    let (mut shifts, mut product) = (0.0, LogProduct::new());
-    let mut result = Some(());
-    for t in 0..t_len {
+}
+
+/// The scaled forward recursion, one frame per [`ScaledForward::step`]: normalised forward values,
+/// the log-likelihood as shifts plus the log of the product of frame normalisers.
+///
+/// Scaling drops mass: forward values below [`LOST`] (flushed to keep clear of subnormals),
+/// emission factors below e^-700 and products that underflow.
+/// * `strict` (forward-only scoring): a state that may have been fed by dropped mass must keep more
+///   than [`LOST_MARGIN`], so that the drop is negligible beside it; otherwise the pass fails.
+/// * otherwise the drops are bounded and left to [`forward_backward_scaled`] to weigh: by
+///   linearity, mass δ dropped at (t, j) changes the likelihood and every posterior by at most
+///   δ·β_t(j) / Σ_i α_t(i) β_t(i) (β: the backward values, which the backward pass computes for
+///   dropped states too). `drop_bound[t]` bounds the total mass frame t dropped (K times the
+///   largest single drop: LOST, e^-700 or an underflowed product, over the frame normaliser), so
+///   `drop_bound[t] · max_j β_t(j)` bounds its effect. A state is therefore dropped only when its
+///   future cannot lift it back.
+///
+/// A frame whose fed states all fall too far below the best reachable state is redone relative to
+/// the best fed state; its factors are recorded as a patch (the backward pass may already have
+/// used the old ones).
+struct ScaledForward<'a> {
+    chain: &'a Chain,
+    logb: &'a [f64],
+    emit: &'a [f64],
+    strict: bool,
+    alpha: &'a mut [f64],
+    shift: &'a mut [f64],
+    drop_bound: &'a mut [f64],
+    patches: &'a mut Vec<(usize, f64)>,
+    patch_emit: &'a mut Vec<f64>,
+    pred: &'a mut [f64],
+    local: &'a mut [f64],
+    lost: &'a mut [bool],
+    reach: Reach,
+    shifts: f64,
+    product: LogProduct,
+}
+
+impl ScaledForward<'_> {
+    /// Frame t (frames in order from 0); false when the pass must give up.
+    #[inline(always)]
+    fn step(&mut self, t: usize) -> bool {
+        let chain = self.chain;
+        let k = chain.k;
         if t == 0 {
-            pred.copy_from_slice(&chain.start_prob);
+            self.pred.copy_from_slice(&chain.start_prob);
         } else {
-            r.step(chain);
-            let prev = &alpha[(t - 1) * k..t * k];
+            self.reach.step(chain);
+            let prev = &self.alpha[(t - 1) * k..t * k];
             if chain.mix_dense() {
-                mix_rows(prev, &chain.trans_pad, pred);
+                mix_rows(prev, &chain.trans_pad, self.pred);
             } else {
                 for j in 0..k {
-                    let mut s = 0.0;
-                    for &(i, a) in &chain.preds[j] {
-                        s += prev[i] * a;
-                    }
-                    pred[j] = s;
+                    self.pred[j] = chain.preds[j].iter().map(|&(i, a)| prev[i] * a).sum();
                 }
             }
-            if strict {
-                let any_lost = lost.iter().any(|&l| l);
+            if self.strict {
+                let any_lost = self.lost.iter().any(|&l| l);
                 for j in 0..k {
-                    if pred[j] > LOST_MARGIN || (pred[j] > 0.0 && !any_lost) {
+                    if self.pred[j] > LOST_MARGIN || (self.pred[j] > 0.0 && !any_lost) {
                         continue;
                     }
                     // Small or zero: was mass lost on the way in (dropped, or products underflowed)?
-                    let lost_in = chain.preds[j].iter().any(|&(i, _)| lost[i]);
+                    let lost_in = chain.preds[j].iter().any(|&(i, _)| self.lost[i]);
                     let fed = chain.preds[j].iter().any(|&(i, _)| prev[i] > 0.0);
-                    if lost_in || (pred[j] == 0.0 && fed) {
-                        result = None;
-                        break;
+                    if lost_in || (self.pred[j] == 0.0 && fed) {
+                        return false;
                     }
-                }
-                if result.is_none() {
-                    break;
                 }
             }
         }
-        let e_row = &mut emit[t * k..(t + 1) * k];
-        let mut sum: f64 = e_row.iter().zip(pred.iter()).map(|(e, p)| e * p).sum();
+        let mut e_row = &self.emit[t * k..(t + 1) * k];
+        let mut sum: f64 = e_row.iter().zip(self.pred.iter()).map(|(e, p)| e * p).sum();
         if sum <= SAFE_SUM {
             // The fed states are far below the best reachable one: redo the frame relative to the
             // best fed state (and give up if an emission factor would overflow).
-            let row = &logb[t * k..(t + 1) * k];
-            let fed_max =
-                row.iter().zip(pred.iter()).fold(f64::NEG_INFINITY, |m, (&v, &p)| if p > 0.0 { m.max(v) } else { m });
-            if fed_max == f64::NEG_INFINITY || fed_max.is_nan() {
-                result = None;
-                break;
+            let row = &self.logb[t * k..(t + 1) * k];
+            let fed_max = row
+                .iter()
+                .zip(self.pred.iter())
+                .fold(f64::NEG_INFINITY, |m, (&v, &p)| if p > 0.0 && v > m { v } else { m });
+            if fed_max == f64::NEG_INFINITY {
+                return false;
             }
-            shift[t] = fed_max;
-            for ((e, &v), &ok) in e_row.iter_mut().zip(row).zip(&r.states) {
+            for ((e, &v), &ok) in self.local.iter_mut().zip(row).zip(&self.reach.states) {
                 *e = if ok { exp_or_zero(v - fed_max) } else { 0.0 };
             }
-            sum = e_row.iter().zip(pred.iter()).map(|(e, p)| e * p).sum();
-            if !(sum > SAFE_SUM && e_row.iter().all(|e| (e / sum).is_finite())) {
-                result = None;
-                break;
+            sum = self.local.iter().zip(self.pred.iter()).map(|(e, p)| e * p).sum();
+            if !(sum > SAFE_SUM && self.local.iter().all(|e| (e / sum).is_finite())) {
+                return false;
             }
+            self.shift[t] = fed_max;
+            self.patches.push((t, fed_max));
+            self.patch_emit.extend_from_slice(self.local);
+            e_row = self.local;
         }
         let inv = 1.0 / sum;
-        let a_row = &mut alpha[t * k..(t + 1) * k];
-        for ((a, e), &p) in a_row.iter_mut().zip(e_row.iter_mut()).zip(pred.iter()) {
-            *e *= inv;
-            let v = *e * p;
+        let a_row = &mut self.alpha[t * k..(t + 1) * k];
+        for ((a, &e), &p) in a_row.iter_mut().zip(e_row).zip(self.pred.iter()) {
+            let v = e * p * inv;
             *a = if v < LOST { 0.0 } else { v };
         }
-        if strict {
+        if self.strict {
             for j in 0..k {
-                lost[j] = a_row[j] == 0.0 && pred[j] > 0.0;
+                self.lost[j] = a_row[j] == 0.0 && self.pred[j] > 0.0;
             }
         }
-        drop_bound[t] = k as f64 * LOST.max((EXP_CUTOFF_LINEAR + k as f64 * UNDERFLOW) * inv);
-        shifts += shift[t];
-        product.mul(sum);
+        self.drop_bound[t] = k as f64 * LOST.max((EXP_CUTOFF_LINEAR + k as f64 * UNDERFLOW) * inv);
+        self.shifts += self.shift[t];
+        self.product.mul(sum);
+        true
     }
-    reach.clone_from(&r.states);
-    result.map(|_| shifts + product.ln())
+
+    /// [`Self::step`] for chains mixed with whole rows padded to S (K ≤ 32, not strict): the
+    /// frame's vectors stay in registers and its normaliser is a pairwise sum, which shortens the
+    /// chain of dependent operations from one frame to the next. A frame that needs the slow path
+    /// goes through [`Self::step`].
+    #[inline(always)]
+    fn step_fixed<const S: usize>(&mut self, t: usize) -> bool {
+        let chain = self.chain;
+        let k = chain.k;
+        let pred: [f64; S] = if t == 0 {
+            padded(&chain.start_prob)
+        } else {
+            mix_fixed::<S>(&self.alpha[(t - 1) * k..t * k], &chain.trans_pad)
+        };
+        let e: [f64; S] = padded(&self.emit[t * k..(t + 1) * k]);
+        let mut prod = [0.0f64; S];
+        for c in 0..S {
+            prod[c] = e[c] * pred[c];
+        }
+        let sum = tree_sum(&prod);
+        if sum.is_nan() || sum <= SAFE_SUM {
+            return self.step(t);
+        }
+        if t > 0 {
+            self.reach.step(chain);
+        }
+        let inv = 1.0 / sum;
+        for (a, &p) in self.alpha[t * k..(t + 1) * k].iter_mut().zip(&prod) {
+            let v = p * inv;
+            *a = if v < LOST { 0.0 } else { v };
+        }
+        self.drop_bound[t] = k as f64 * LOST.max((EXP_CUTOFF_LINEAR + k as f64 * UNDERFLOW) * inv);
+        self.shifts += self.shift[t];
+        self.product.mul(sum);
+        true
+    }
+
+    fn log_likelihood(&self) -> f64 {
+        self.shifts + self.product.ln()
+    }
+}
+
+/// The backward recursion, one frame per [`ScaledBackward::step`] (frames in reverse order), each
+/// frame normalised on its own (to sum 1), so that it needs nothing from the forward pass.
+/// Values below [`LOST`] are flushed: mass η flushed at (t, i) moves the results by at most
+/// α_t(i)·η / Σ_i α_t(i) β_t(i), counted with the forward drops.
+struct ScaledBackward<'a> {
+    chain: &'a Chain,
+    emit: &'a [f64],
+    beta: &'a mut [f64],
+    beta_norm: &'a mut [f64],
+    w: &'a mut [f64],
+}
+
+impl ScaledBackward<'_> {
+    #[inline(always)]
+    fn step(&mut self, t: usize, t_len: usize) {
+        let chain = self.chain;
+        let k = chain.k;
+        if t + 1 == t_len {
+            self.beta[t * k..].fill(1.0 / k as f64);
+            self.beta_norm[t] = 1.0;
+            return;
+        }
+        let (head, tail) = self.beta.split_at_mut((t + 1) * k);
+        let next = &tail[..k];
+        let e = &self.emit[(t + 1) * k..(t + 2) * k];
+        let w = &mut self.w[t * k..(t + 1) * k];
+        for ((w, &e), &b) in w.iter_mut().zip(e).zip(next) {
+            *w = e * b;
+        }
+        let b_t = &mut head[t * k..];
+        if chain.mix_dense() {
+            // β_t = Σ_j w_j A[:, j].
+            mix_rows(w, &chain.trans_t_pad, &mut b_t[..k]);
+        } else {
+            for i in 0..k {
+                b_t[i] = chain.succs[i].iter().map(|&(j, a)| a * w[j]).sum::<f64>();
+            }
+        }
+        let norm: f64 = b_t[..k].iter().sum();
+        // A frame no state can continue from: leave it at zero (the posteriors' check fails).
+        let inv = if norm > 0.0 { 1.0 / norm } else { 0.0 };
+        for b in b_t[..k].iter_mut() {
+            let v = *b * inv;
+            *b = if v < LOST { 0.0 } else { v };
+        }
+        self.beta_norm[t] = norm;
+    }
+
+    /// [`Self::step`] with whole rows padded to S in registers (see [`ScaledForward::step_fixed`]).
+    #[inline(always)]
+    fn step_fixed<const S: usize>(&mut self, t: usize, t_len: usize) {
+        if t + 1 == t_len {
+            return self.step(t, t_len);
+        }
+        let k = self.chain.k;
+        let next: [f64; S] = padded(&self.beta[(t + 1) * k..(t + 2) * k]);
+        let e: [f64; S] = padded(&self.emit[(t + 1) * k..(t + 2) * k]);
+        let mut w = [0.0f64; S];
+        for c in 0..S {
+            w[c] = e[c] * next[c];
+        }
+        self.w[t * k..(t + 1) * k].copy_from_slice(&w[..k]);
+        let u = mix_fixed::<S>(&w[..k], &self.chain.trans_t_pad);
+        let norm = tree_sum(&u);
+        let inv = if norm > 0.0 { 1.0 / norm } else { 0.0 };
+        for (b, &v) in self.beta[t * k..(t + 1) * k].iter_mut().zip(&u) {
+            let x = v * inv;
+            *b = if x < LOST { 0.0 } else { x };
+        }
+        self.beta_norm[t] = norm;
+    }
+}
+
+/// The forward recursion over all frames with the kernel for padded width S (0: the general
+/// one); false when it gave up.
+#[inline(always)]
+fn forward_pass<const S: usize>(fwd: &mut ScaledForward, t_len: usize) -> bool {
+    for t in 0..t_len {
+        let ok = if S == 0 { fwd.step(t) } else { fwd.step_fixed::<S>(t) };
+        if !ok {
+            return false;
+        }
+    }
+    true
+}
+
+/// The backward recursion over all frames (see [`forward_pass`]).
+#[inline(always)]
+fn backward_pass<const S: usize>(bwd: &mut ScaledBackward, t_len: usize) {
+    for t in (0..t_len).rev() {
+        if S == 0 { bwd.step(t, t_len) } else { bwd.step_fixed::<S>(t, t_len) }
+    }
+}
+
+/// Both recursions interleaved in one loop: forward frame i with backward frame T-1-i, two
+/// independent chains of dependent operations in flight. No closures here: they would not be
+/// compiled for the caller's target features.
+#[inline(always)]
+fn fused_passes<const S: usize>(fwd: &mut ScaledForward, bwd: &mut ScaledBackward, t_len: usize) -> bool {
+    for i in 0..t_len {
+        let ok = if S == 0 { fwd.step(i) } else { fwd.step_fixed::<S>(i) };
+        if !ok {
+            return false;
+        }
+        let t = t_len - 1 - i;
+        if S == 0 { bwd.step(t, t_len) } else { bwd.step_fixed::<S>(t, t_len) }
+    }
+    true
+}
+
+/// [`forward_pass`] and [`backward_pass`] on two threads, each compiled for AVX2 when present.
+fn split_passes<const S: usize>(fwd: &mut ScaledForward, bwd: &mut ScaledBackward, t_len: usize) -> bool {
+    #[cfg(target_arch = "x86_64")]
+    if std::arch::is_x86_feature_detected!("avx2") {
+        #[target_feature(enable = "avx2")]
+        unsafe fn forward_avx2<const S: usize>(fwd: &mut ScaledForward, t_len: usize) -> bool {
+            forward_pass::<S>(fwd, t_len)
+        }
+        #[target_feature(enable = "avx2")]
+        unsafe fn backward_avx2<const S: usize>(bwd: &mut ScaledBackward, t_len: usize) {
+            backward_pass::<S>(bwd, t_len)
+        }
+        // SAFETY: AVX2 is present (checked just above).
+        let (ok, ()) =
+            rayon::join(|| unsafe { forward_avx2::<S>(fwd, t_len) }, || unsafe { backward_avx2::<S>(bwd, t_len) });
+        return ok;
+    }
+    let (ok, ()) = rayon::join(|| forward_pass::<S>(fwd, t_len), || backward_pass::<S>(bwd, t_len));
+    ok
+}
+
+/// Runs both recursions: on two threads for a long sequence when `split` allows, interleaved in one
+/// loop otherwise. False when the forward pass gave up.
+#[inline(always)]
+fn run_recursions<const S: usize>(
+    fwd: &mut ScaledForward,
+    bwd: &mut ScaledBackward,
+    t_len: usize,
+    split: bool,
+) -> bool {
+    if split && t_len >= SPLIT_FRAMES { split_passes::<S>(fwd, bwd, t_len) } else { fused_passes::<S>(fwd, bwd, t_len) }
 }
 
 /// Rabiner's scaled forward-backward in probability space, or `None` when what scaling dropped
-/// might matter (see [`scaled_forward`]).
+/// might matter (see [`ScaledForward`]). The forward and backward recursions are independent
+/// (each frame normalised on its own); they run interleaved in one loop, which keeps two chains of
+/// dependent operations in flight, or on two threads when `split` allows it for a long sequence.
 #[inline(always)]
 fn forward_backward_scaled(
     chain: &Chain,
     logb: &[f64],
-    lattice: &mut Lattice,
+    lattice: &mut ScaledLattice,
     gamma: &mut [f64],
     xi_sum: Option<&mut [f64]>,
+    split: bool,
 ) -> Option<f64> {
     let k = chain.k;
     let t_len = logb.len() / k;
-    let ll = scaled_forward(chain, logb, false, lattice)?;
-    let Lattice { log_alpha: alpha, log_beta: beta, log_w: emit, drop_bound, w: w_all, .. } = lattice;
+    let ScaledLattice {
+        emit,
+        shift,
+        alpha,
+        drop_bound,
+        beta,
+        beta_norm,
+        w,
+        alpha_xi,
+        patches,
+        patch_emit,
+        pred,
+        local,
+        lost,
+        reach,
+    } = lattice;
+    scaled_emissions(chain, logb, emit, shift, reach);
+    alpha.resize(t_len * k, 0.0);
+    drop_bound.resize(t_len, 0.0);
     beta.resize(t_len * k, 0.0);
-    w_all.resize(t_len * k, 0.0);
-    // Backward for every state, dropped ones included (their values weigh the drops), with the
-    // posteriors of each frame as soon as its backward values exist. Backward values below LOST
-    // are flushed: mass η flushed at (t, i) changes the results by at most α_t(i)·η ≤ 1e-290.
-    // w_j = emit_{t+1}(j) β_{t+1}(j) is kept per frame for the ξ sums.
-    beta[(t_len - 1) * k..].fill(1.0);
-    let mut dropped = drop_bound[t_len - 1];
-    for t in (0..t_len).rev() {
-        if t + 1 < t_len {
-            let (head, tail) = beta.split_at_mut((t + 1) * k);
-            let next = &tail[..k];
-            let e = &emit[(t + 1) * k..(t + 2) * k];
-            let w = &mut w_all[t * k..(t + 1) * k];
-            for ((w, &e), &b) in w.iter_mut().zip(e).zip(next) {
-                *w = e * b;
-            }
-            let b_t = &mut head[t * k..];
-            if chain.mix_dense() {
-                // β_t = Σ_j w_j A[:, j].
-                mix_rows(w, &chain.trans_t_pad, &mut b_t[..k]);
-            } else {
-                for i in 0..k {
-                    b_t[i] = chain.succs[i].iter().map(|&(j, a)| a * w[j]).sum::<f64>();
-                }
-            }
-            let mut b_max = 0.0f64;
-            for b in b_t[..k].iter_mut() {
-                if *b < LOST {
-                    *b = 0.0;
-                }
-                b_max = b_max.max(*b);
-            }
-            dropped += drop_bound[t] * b_max;
+    beta_norm.resize(t_len, 0.0);
+    w.resize(t_len * k, 0.0);
+    pred.resize(k, 0.0);
+    local.resize(k, 0.0);
+    lost.clear();
+    lost.resize(k, false);
+    patches.clear();
+    patch_emit.clear();
+    let mut fwd = ScaledForward {
+        chain,
+        logb,
+        emit,
+        strict: false,
+        alpha,
+        shift,
+        drop_bound,
+        patches,
+        patch_emit,
+        pred,
+        local,
+        lost,
+        reach: Reach::start(chain, reach),
+        shifts: 0.0,
+        product: LogProduct::new(),
+    };
+    let mut bwd = ScaledBackward { chain, emit, beta, beta_norm, w };
+    let ok = match if chain.mix_dense() { padded_width(k) } else { 0 } {
+        8 => run_recursions::<8>(&mut fwd, &mut bwd, t_len, split),
+        16 => run_recursions::<16>(&mut fwd, &mut bwd, t_len, split),
+        32 => run_recursions::<32>(&mut fwd, &mut bwd, t_len, split),
+        _ => run_recursions::<0>(&mut fwd, &mut bwd, t_len, split),
+    };
+    if !ok {
+        return None;
+    }
+    let ll = fwd.log_likelihood();
+    if !patches.is_empty() {
+        // Frames the forward pass redid: the backward pass must see the same factors.
+        for (p, &(t, _)) in patches.iter().enumerate() {
+            emit[t * k..(t + 1) * k].copy_from_slice(&patch_emit[p * k..(p + 1) * k]);
         }
+        let mut bwd = ScaledBackward { chain, emit, beta, beta_norm, w };
+        for t in (0..t_len).rev() {
+            bwd.step(t, t_len);
+        }
+    }
+    // Posteriors, the weight of what was dropped, and the forward values scaled for ξ.
+    let mut dropped = 0.0;
+    alpha_xi.resize(t_len * k, 0.0);
+    for t in 0..t_len {
         let (a_t, b_t) = (&alpha[t * k..(t + 1) * k], &beta[t * k..(t + 1) * k]);
         let g_t = &mut gamma[t * k..(t + 1) * k];
         let mut s = 0.0;
+        let mut b_max = 0.0f64;
         for ((g, &a), &b) in g_t.iter_mut().zip(a_t).zip(b_t) {
             *g = a * b;
             s += *g;
+            b_max = b_max.max(b);
         }
         if !(s > SAFE_SUM && s.is_finite()) {
             return None;
@@ -767,6 +1093,14 @@ fn forward_backward_scaled(
         for g in g_t.iter_mut() {
             *g *= inv;
         }
+        dropped += (drop_bound[t] * b_max + LOST) * inv;
+        if t + 1 < t_len {
+            // Σ_ij α_t(i) a_ij w_t(j) = Σ_i α_t(i) β_t(i) · norm_t.
+            let scale = inv / beta_norm[t];
+            for (x, &a) in alpha_xi[t * k..(t + 1) * k].iter_mut().zip(a_t) {
+                *x = a * scale;
+            }
+        }
     }
     if dropped.is_nan() || dropped > DROPPED_TOLERANCE {
         return None;
@@ -774,34 +1108,76 @@ fn forward_backward_scaled(
     if let Some(xi) = xi_sum
         && t_len > 1
     {
+        let n = t_len - 1;
         if chain.mix_dense() {
-            // Σ_t ξ_t(i, j) = a_ij Σ_t α_t(i) w_t(j): one K x K product over all frames.
-            let n = t_len - 1;
+            // Σ_t ξ_t(i, j) = a_ij Σ_t α'_t(i) w_t(j): one K x K product over all frames.
             let mut outer = vec![0.0; k * k];
-            let a = MatRef::from_row_major_slice(&alpha[..n * k], n, k);
-            let w = MatRef::from_row_major_slice(&w_all[..n * k], n, k);
-            matmul(MatMut::from_row_major_slice_mut(&mut outer, k, k), Accum::Replace, a.transpose(), w, 1.0, Par::Seq);
+            let a = MatRef::from_row_major_slice(&alpha_xi[..n * k], n, k);
+            let wm = MatRef::from_row_major_slice(&w[..n * k], n, k);
+            matmul(
+                MatMut::from_row_major_slice_mut(&mut outer, k, k),
+                Accum::Replace,
+                a.transpose(),
+                wm,
+                1.0,
+                Par::Seq,
+            );
             crate::gaussian::clear_upper_simd_state();
             for ((x, o), &a) in xi.iter_mut().zip(&outer).zip(&chain.trans) {
                 *x += o * a;
             }
         } else {
-            for t in 0..t_len - 1 {
-                let a_t = &alpha[t * k..(t + 1) * k];
-                let w = &w_all[t * k..(t + 1) * k];
+            for t in 0..n {
+                let a_t = &alpha_xi[t * k..(t + 1) * k];
+                let w_t = &w[t * k..(t + 1) * k];
                 for i in 0..k {
                     let ai = a_t[i];
                     if ai == 0.0 {
                         continue;
                     }
                     for &(j, a) in &chain.succs[i] {
-                        xi[i * k + j] += ai * a * w[j];
+                        xi[i * k + j] += ai * a * w_t[j];
                     }
                 }
             }
         }
     }
     Some(ll)
+}
+
+/// The scaled forward pass alone, in `strict` mode (forward-only scoring, see [`ScaledForward`]):
+/// the log-likelihood, or `None` when a drop may matter.
+fn scaled_log_likelihood(chain: &Chain, logb: &[f64], lattice: &mut ScaledLattice) -> Option<f64> {
+    let k = chain.k;
+    let t_len = logb.len() / k;
+    let ScaledLattice { emit, shift, alpha, drop_bound, patches, patch_emit, pred, local, lost, reach, .. } = lattice;
+    scaled_emissions(chain, logb, emit, shift, reach);
+    alpha.resize(t_len * k, 0.0);
+    drop_bound.resize(t_len, 0.0);
+    pred.resize(k, 0.0);
+    local.resize(k, 0.0);
+    lost.clear();
+    lost.resize(k, false);
+    patches.clear();
+    patch_emit.clear();
+    let mut fwd = ScaledForward {
+        chain,
+        logb,
+        emit,
+        strict: true,
+        alpha,
+        shift,
+        drop_bound,
+        patches,
+        patch_emit,
+        pred,
+        local,
+        lost,
+        reach: Reach::start(chain, reach),
+        shifts: 0.0,
+        product: LogProduct::new(),
+    };
+    (0..t_len).all(|t| fwd.step(t)).then(|| fwd.log_likelihood())
 }
 
 /// `v[i] = e^v[i]`, or 0 below [`EXP_CUTOFF`], written so that the compiler vectorises it
@@ -1069,7 +1445,8 @@ mod tests {
         let mut lattice = Lattice::default();
         let mut gamma = vec![0.0; logb.len()];
         let mut xi = vec![0.0; k * k];
-        forward_backward_scaled(chain, logb, &mut lattice, &mut gamma, Some(&mut xi)).map(|ll| (ll, gamma, xi))
+        forward_backward_scaled(chain, logb, &mut lattice.scaled, &mut gamma, Some(&mut xi), false)
+            .map(|ll| (ll, gamma, xi))
     }
 
     fn chain(k: usize, left_to_right: bool, rng: &mut ChaCha8Rng) -> Chain {

@@ -96,6 +96,11 @@ impl<'a> Sequences<'a> {
     pub fn all(&self) -> &'a [f64] {
         self.data
     }
+
+    /// First and one-past-last frame of every sequence.
+    pub(crate) fn bounds(&self) -> &[(usize, usize)] {
+        &self.bounds
+    }
 }
 
 /// Several sequences of discrete symbols, one after the other.

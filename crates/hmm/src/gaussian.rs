@@ -27,7 +27,8 @@ use crate::data::Sequences;
 use crate::error::{HmmError, Result};
 use crate::kmeans::kmeans;
 use crate::markov::{Topology, check_startprob, check_stochastic, check_transmat, draw, update_row};
-use crate::train::{FitReport, InitStrategy, TrainConfig, e_step};
+use crate::train::{FitReport, InitStrategy, LatticePool, TrainConfig, forward_backward_all};
+use rayon::prelude::*;
 
 /// Clears the upper halves of the vector registers after a faer product.
 ///
@@ -52,6 +53,9 @@ unsafe fn zero_upper() {
 }
 
 const LN_2PI: f64 = 1.837_877_066_409_345_3;
+/// Frames per block of the E-step's whole-data products: fixed, so that the sums come out the same
+/// whatever the number of threads.
+const ROW_BLOCK: usize = 1024;
 /// Version of the serialised form written by this build.
 pub const FORMAT_VERSION: u32 = 1;
 
@@ -450,12 +454,18 @@ impl GaussianHmm {
 
     /// T x K log emission densities of prepared data.
     fn log_emissions_prepared(&self, z: &[f64], terms: &Terms, center: &[f64], out: &mut Vec<f64>) {
+        let width = if self.covariance == Covariance::Diagonal { 2 * self.dim } else { self.dim };
+        out.clear();
+        out.resize(z.len() / width * self.n_states, 0.0);
+        self.log_emissions_into(z, terms, center, out);
+    }
+
+    /// [`Self::log_emissions_prepared`] into a slice of exactly T x K values.
+    fn log_emissions_into(&self, z: &[f64], terms: &Terms, center: &[f64], out: &mut [f64]) {
         let (k, d) = (self.n_states, self.dim);
         match terms {
             Terms::Diagonal { w, konst, .. } => {
                 let t = z.len() / (2 * d);
-                out.clear();
-                out.resize(t * k, 0.0);
                 let zr = MatRef::from_row_major_slice(z, t, 2 * d);
                 let wr = MatRef::from_row_major_slice(w, 2 * d, k);
                 let o = MatMut::from_row_major_slice_mut(out, t, k);
@@ -469,8 +479,6 @@ impl GaussianHmm {
             }
             Terms::Full { linv, konst } => {
                 let t = z.len() / d;
-                out.clear();
-                out.resize(t * k, 0.0);
                 let mut diff = vec![0.0; t * d];
                 let mut y = Mat::<f64>::zeros(t, d);
                 for s in 0..k {
@@ -542,7 +550,7 @@ impl GaussianHmm {
             let z = self.prepare(seqs.get(i), center);
             self.log_emissions_prepared(&z, terms, center, &mut logb);
             let mut gamma = vec![0.0; logb.len()];
-            total += forward_backward(chain, &logb, &mut lattice, &mut gamma, None);
+            total += forward_backward(chain, &logb, &mut lattice, &mut gamma, None, false);
             post.extend_from_slice(&gamma);
         }
         Ok((total, post))
@@ -607,21 +615,34 @@ impl GaussianHmm {
         self.initialize(seqs, config, &floor, &data_var)?;
         self.cache = std::sync::OnceLock::new();
 
-        let prepared: Vec<Vec<f64>> = (0..seqs.len()).map(|i| self.prepare(seqs.get(i), &center)).collect();
+        // The E-step works on the whole data at once: emissions and statistics as products over
+        // fixed blocks of frames (in parallel, summed in block order, so the result does not
+        // depend on the number of threads), forward-backward in parallel over sequences.
+        let full = self.covariance == Covariance::Full;
+        let z = self.prepare(seqs.all(), &center);
+        let width = z.len() / seqs.frames();
+        let mut logb = vec![0.0; seqs.frames() * k];
+        let mut gamma = vec![0.0; seqs.frames() * k];
+        let pool = LatticePool::new();
         let mut report = FitReport::new();
         loop {
             let chain = self.chain();
             let terms = self.terms(&center)?;
-            let full = self.covariance == Covariance::Full;
-            let stats = e_step(
-                seqs.len(),
-                &chain,
-                config.parallel,
-                |i, out| self.log_emissions_prepared(&prepared[i], &terms, &center, out),
-                |i, gamma| gaussian_stats(&prepared[i], gamma, k, d, full),
-            )?;
+            let emissions = |(out, z): (&mut [f64], &[f64])| self.log_emissions_into(z, &terms, &center, out);
+            if config.parallel {
+                logb.par_chunks_mut(ROW_BLOCK * k).zip(z.par_chunks(ROW_BLOCK * width)).for_each(emissions);
+            } else {
+                logb.chunks_mut(ROW_BLOCK * k).zip(z.chunks(ROW_BLOCK * width)).for_each(emissions);
+            }
+            let stats = forward_backward_all(&chain, seqs.bounds(), &logb, &mut gamma, config.parallel, &pool)?;
+            let block_stats = |(z, g): (&[f64], &[f64])| gaussian_stats(z, g, k, d, full);
+            let parts: Vec<GaussianStats> = if config.parallel {
+                z.par_chunks(ROW_BLOCK * width).zip(gamma.par_chunks(ROW_BLOCK * k)).map(block_stats).collect()
+            } else {
+                z.chunks(ROW_BLOCK * width).zip(gamma.chunks(ROW_BLOCK * k)).map(block_stats).collect()
+            };
             let mut acc = GaussianStats::zeros(k, d, full);
-            for s in &stats.emission {
+            for s in &parts {
                 acc.add(s);
             }
             if config.update.start {

@@ -4,6 +4,8 @@
 use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 
+use std::sync::Mutex;
+
 use crate::core::{Chain, Lattice, forward_backward};
 use crate::error::{HmmError, Result};
 
@@ -202,7 +204,7 @@ where
         let mut lattice = Lattice::default();
         let mut gamma = vec![0.0; logb.len()];
         let mut trans = vec![0.0; k * k];
-        let ll = forward_backward(chain, &logb, &mut lattice, &mut gamma, Some(&mut trans));
+        let ll = forward_backward(chain, &logb, &mut lattice, &mut gamma, Some(&mut trans), false);
         if !ll.is_finite() {
             return Err(HmmError::ZeroProbability { sequence: i });
         }
@@ -231,6 +233,80 @@ where
             *a += b;
         }
         out.emission.push(s.emission);
+    }
+    Ok(out)
+}
+
+/// Forward-backward scratch buffers, one per worker thread, kept across EM iterations so that
+/// training does not reallocate (and page-fault) its lattices every iteration.
+pub(crate) struct LatticePool(Vec<Mutex<Lattice>>);
+
+impl LatticePool {
+    pub fn new() -> Self {
+        Self((0..rayon::current_num_threads() + 1).map(|_| Mutex::new(Lattice::default())).collect())
+    }
+
+    /// Runs `f` with this thread's lattice (the calling thread, outside the pool, uses the last).
+    fn with<R>(&self, f: impl FnOnce(&mut Lattice) -> R) -> R {
+        let last = self.0.len() - 1;
+        let i = rayon::current_thread_index().map_or(last, |i| i.min(last));
+        // Uncontended unless the pool grew since `new`; a poisoned lock only means another
+        // sequence panicked, and the buffers are scratch.
+        let mut guard = self.0[i].lock().unwrap_or_else(|e| e.into_inner());
+        f(&mut guard)
+    }
+}
+
+/// What the transition half of the M-step needs, summed over sequences in order.
+pub(crate) struct ChainStats {
+    pub log_likelihood: f64,
+    pub start: Vec<f64>,
+    pub trans: Vec<f64>,
+}
+
+/// Forward-backward over every sequence of a whole-data emission matrix (`logb`, frames x K, the
+/// sequences one after the other as `bounds` says), in parallel over sequences; writes every
+/// frame's posteriors to `gamma` and returns the summed likelihood and start/transition counts.
+pub(crate) fn forward_backward_all(
+    chain: &Chain,
+    bounds: &[(usize, usize)],
+    logb: &[f64],
+    gamma: &mut [f64],
+    parallel: bool,
+    pool: &LatticePool,
+) -> Result<ChainStats> {
+    let k = chain.k;
+    let mut parts: Vec<(usize, &mut [f64])> = Vec::with_capacity(bounds.len());
+    let mut rest = gamma;
+    for (i, &(a, b)) in bounds.iter().enumerate() {
+        let (head, tail) = rest.split_at_mut((b - a) * k);
+        parts.push((i, head));
+        rest = tail;
+    }
+    // Per sequence: log-likelihood, then the first frame's posteriors and the K x K counts.
+    let one = |(i, g): (usize, &mut [f64])| -> Result<(f64, Vec<f64>)> {
+        let (a, b) = bounds[i];
+        let mut counts = vec![0.0; k + k * k];
+        let (start, trans) = counts.split_at_mut(k);
+        let ll = pool.with(|lattice| forward_backward(chain, &logb[a * k..b * k], lattice, g, Some(trans), parallel));
+        if !ll.is_finite() {
+            return Err(HmmError::ZeroProbability { sequence: i });
+        }
+        start.copy_from_slice(&g[..k]);
+        Ok((ll, counts))
+    };
+    let results: Vec<Result<(f64, Vec<f64>)>> = if parallel && bounds.len() > 1 {
+        parts.into_par_iter().map(one).collect()
+    } else {
+        parts.into_iter().map(one).collect()
+    };
+    let mut out = ChainStats { log_likelihood: 0.0, start: vec![0.0; k], trans: vec![0.0; k * k] };
+    for r in results {
+        let (ll, counts) = r?;
+        out.log_likelihood += ll;
+        for (x, c) in out.start.iter_mut().chain(out.trans.iter_mut()).zip(&counts) {
+            *x += c;
+        }
     }
     Ok(out)
 }
