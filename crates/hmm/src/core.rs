@@ -27,6 +27,7 @@
 
 use faer::linalg::matmul::matmul;
 use faer::{Accum, MatMut, MatRef, Par};
+use rayon::prelude::*;
 
 /// Below this a probability-space sum may have lost mass to underflowed terms; redo it in log space.
 const SAFE_SUM: f64 = 1e-280;
@@ -198,14 +199,6 @@ fn tree_sum<const S: usize>(v: &[f64; S]) -> f64 {
         }
     }
     a[0]
-}
-
-/// The first K values of `src` in an S-wide array, zeros after.
-#[inline(always)]
-fn padded<const S: usize>(src: &[f64]) -> [f64; S] {
-    let mut a = [0.0f64; S];
-    a[..src.len()].copy_from_slice(src);
-    a
 }
 
 /// Running product of positive factors kept as mantissa and binary exponent, so that the sum of
@@ -509,8 +502,69 @@ fn forward_backward_any(
     split: bool,
 ) -> f64 {
     let k = chain.k;
+    let (st, t_len) = (scaled_stride(chain), logb.len() / k);
+    let (mut emit, mut shift) = (std::mem::take(&mut lattice.scaled.emit), std::mem::take(&mut lattice.scaled.shift));
+    emit.resize(t_len * st, 0.0);
+    shift.resize(t_len, 0.0);
+    emission_factors(logb, k, st, &mut emit, &mut shift);
+    let ll = forward_backward_factors_any(chain, logb, &mut emit, &mut shift, lattice, gamma, xi_sum, split);
+    lattice.scaled.emit = emit;
+    lattice.scaled.shift = shift;
+    ll
+}
+
+/// [`forward_backward`] given the emission factors of the scaled pass ([`emission_factors`] with
+/// [`scaled_stride`]; computed by the caller, e.g. in parallel over a whole data set). The
+/// factors of frames the forward pass redid are overwritten.
+#[allow(clippy::too_many_arguments)]
+pub(crate) fn forward_backward_factors(
+    chain: &Chain,
+    logb: &[f64],
+    emit: &mut [f64],
+    shift: &mut [f64],
+    lattice: &mut Lattice,
+    gamma: &mut [f64],
+    xi_sum: Option<&mut [f64]>,
+    split: bool,
+) -> f64 {
+    #[cfg(target_arch = "x86_64")]
+    if std::arch::is_x86_feature_detected!("avx2") {
+        #[target_feature(enable = "avx2")]
+        #[allow(clippy::too_many_arguments)]
+        unsafe fn avx2(
+            chain: &Chain,
+            logb: &[f64],
+            emit: &mut [f64],
+            shift: &mut [f64],
+            lattice: &mut Lattice,
+            gamma: &mut [f64],
+            xi_sum: Option<&mut [f64]>,
+            split: bool,
+        ) -> f64 {
+            forward_backward_factors_any(chain, logb, emit, shift, lattice, gamma, xi_sum, split)
+        }
+        // SAFETY: AVX2 is present (checked just above).
+        return unsafe { avx2(chain, logb, emit, shift, lattice, gamma, xi_sum, split) };
+    }
+    forward_backward_factors_any(chain, logb, emit, shift, lattice, gamma, xi_sum, split)
+}
+
+#[inline(always)]
+#[allow(clippy::too_many_arguments)]
+fn forward_backward_factors_any(
+    chain: &Chain,
+    logb: &[f64],
+    emit: &mut [f64],
+    shift: &mut [f64],
+    lattice: &mut Lattice,
+    gamma: &mut [f64],
+    xi_sum: Option<&mut [f64]>,
+    split: bool,
+) -> f64 {
+    let k = chain.k;
     let mut xi_local = xi_sum.as_ref().map(|_| vec![0.0; k * k]);
-    match forward_backward_scaled(chain, logb, &mut lattice.scaled, gamma, xi_local.as_deref_mut(), split) {
+    match forward_backward_scaled(chain, logb, emit, shift, &mut lattice.scaled, gamma, xi_local.as_deref_mut(), split)
+    {
         Some(ll) => {
             if let (Some(dst), Some(src)) = (xi_sum, xi_local) {
                 for (d, s) in dst.iter_mut().zip(src) {
@@ -603,21 +657,21 @@ const EXP_CUTOFF_LINEAR: f64 = 1e-304;
 const SPLIT_FRAMES: usize = 2048;
 
 /// Scratch of the scaled pass (see [`forward_backward_scaled`]), kept apart from the exact passes'.
+/// Its T x K arrays have rows of `stride` values: the padded width S for the fixed-width kernels
+/// (padding zero), so that every row loads and stores as whole vectors; K otherwise.
 #[derive(Debug, Default)]
 pub(crate) struct ScaledLattice {
-    /// Emission factors e_t(j) = exp(log b_t(j) − shift_t), T x K, and the shifts.
+    /// Emission factors e_t(j) = exp(log b_t(j) − shift_t), and the shifts.
     emit: Vec<f64>,
     shift: Vec<f64>,
-    /// Normalised forward values, T x K, and a bound on the mass each frame dropped.
+    /// Normalised forward values, and a bound on the mass each frame dropped.
     alpha: Vec<f64>,
     drop_bound: Vec<f64>,
     /// Backward values normalised to sum 1 per frame, their normalisers, and w_t = e_{t+1} ⊙ β_{t+1}.
     beta: Vec<f64>,
     beta_norm: Vec<f64>,
     w: Vec<f64>,
-    /// Forward values scaled for the ξ product.
-    alpha_xi: Vec<f64>,
-    /// Frames the forward pass redid relative to the best fed state: frame, shift, K factors.
+    /// Frames the forward pass redid relative to the best fed state: frame and shift, K factors.
     patches: Vec<(usize, f64)>,
     patch_emit: Vec<f64>,
     pred: Vec<f64>,
@@ -664,37 +718,36 @@ impl Reach {
     }
 }
 
-/// Emission factors of the whole sequence, relative to each frame's best reachable state, in one
-/// vectorised pass ([`exp_in_place`]).
-#[inline(always)]
-fn scaled_emissions(chain: &Chain, logb: &[f64], emit: &mut Vec<f64>, shift: &mut Vec<f64>, reach: &mut Vec<bool>) {
-    let k = chain.k;
-    let t_len = logb.len() / k;
-    emit.resize(t_len * k, 0.0);
-    shift.resize(t_len, 0.0);
-    let mut r = Reach::start(chain, reach);
-    for t in 0..t_len {
-        if t > 0 {
-            r.step(chain);
+/// Emission factors of a block of frames (log emissions `logb`, rows of K): e_t(j) =
+/// exp(log b_t(j) − shift_t) with shift_t the frame's largest log emission, in rows of `stride`
+/// values (padding zero), exponentials vectorised ([`exp_in_place`]). A frame whose fed states all
+/// fall too far below its best state is redone by the forward pass (see [`ScaledForward`]).
+pub(crate) fn emission_factors(logb: &[f64], k: usize, stride: usize, emit: &mut [f64], shift: &mut [f64]) {
+    #[cfg(target_arch = "x86_64")]
+    if std::arch::is_x86_feature_detected!("avx2") {
+        #[target_feature(enable = "avx2")]
+        unsafe fn avx2(logb: &[f64], k: usize, stride: usize, emit: &mut [f64], shift: &mut [f64]) {
+            emission_factors_any(logb, k, stride, emit, shift)
         }
-        let row = &logb[t * k..(t + 1) * k];
-        let e_row = &mut emit[t * k..(t + 1) * k];
-        if r.all {
-            let m = row.iter().fold(f64::NEG_INFINITY, |m, &v| if v > m { v } else { m });
-            shift[t] = m;
-            for (e, &v) in e_row.iter_mut().zip(row) {
-                *e = v - m;
-            }
-        } else {
-            let m = row.iter().zip(&r.states).fold(f64::NEG_INFINITY, |m, (&v, &ok)| if ok && v > m { v } else { m });
-            shift[t] = m;
-            for ((e, &v), &ok) in e_row.iter_mut().zip(row).zip(&r.states) {
-                *e = if ok { v - m } else { f64::NEG_INFINITY };
-            }
-        }
+        // SAFETY: AVX2 is present (checked just above).
+        return unsafe { avx2(logb, k, stride, emit, shift) };
     }
-    *reach = r.states;
-    exp_in_place(emit);
+    emission_factors_any(logb, k, stride, emit, shift)
+}
+
+#[inline(always)]
+fn emission_factors_any(logb: &[f64], k: usize, stride: usize, emit: &mut [f64], shift: &mut [f64]) {
+    for ((row, e_row), m_out) in logb.chunks_exact(k).zip(emit.chunks_exact_mut(stride)).zip(shift.iter_mut()) {
+        let m = row.iter().fold(f64::NEG_INFINITY, |m, &v| if v > m { v } else { m });
+        *m_out = m;
+        let (e, pad) = e_row.split_at_mut(k);
+        for (e, &v) in e.iter_mut().zip(row) {
+            *e = v - m;
+        }
+        pad.fill(f64::NEG_INFINITY);
+    }
+    // One pass over the whole block (padding becomes 0): no short loops per row.
+    exp_in_place(&mut emit[..shift.len() * stride]);
 }
 
 /// The scaled forward recursion, one frame per [`ScaledForward::step`]: normalised forward values,
@@ -719,6 +772,7 @@ struct ScaledForward<'a> {
     chain: &'a Chain,
     logb: &'a [f64],
     emit: &'a [f64],
+    stride: usize,
     strict: bool,
     alpha: &'a mut [f64],
     shift: &'a mut [f64],
@@ -738,12 +792,12 @@ impl ScaledForward<'_> {
     #[inline(always)]
     fn step(&mut self, t: usize) -> bool {
         let chain = self.chain;
-        let k = chain.k;
+        let (k, st) = (chain.k, self.stride);
         if t == 0 {
             self.pred.copy_from_slice(&chain.start_prob);
         } else {
             self.reach.step(chain);
-            let prev = &self.alpha[(t - 1) * k..t * k];
+            let prev = &self.alpha[(t - 1) * st..(t - 1) * st + k];
             if chain.mix_dense() {
                 mix_rows(prev, &chain.trans_pad, self.pred);
             } else {
@@ -766,9 +820,9 @@ impl ScaledForward<'_> {
                 }
             }
         }
-        let mut e_row = &self.emit[t * k..(t + 1) * k];
+        let mut e_row = &self.emit[t * st..t * st + k];
         let mut sum: f64 = e_row.iter().zip(self.pred.iter()).map(|(e, p)| e * p).sum();
-        if sum <= SAFE_SUM {
+        if sum.is_nan() || sum <= SAFE_SUM {
             // The fed states are far below the best reachable one: redo the frame relative to the
             // best fed state (and give up if an emission factor would overflow).
             let row = &self.logb[t * k..(t + 1) * k];
@@ -792,7 +846,7 @@ impl ScaledForward<'_> {
             e_row = self.local;
         }
         let inv = 1.0 / sum;
-        let a_row = &mut self.alpha[t * k..(t + 1) * k];
+        let a_row = &mut self.alpha[t * st..t * st + k];
         for ((a, &e), &p) in a_row.iter_mut().zip(e_row).zip(self.pred.iter()) {
             let v = e * p * inv;
             *a = if v < LOST { 0.0 } else { v };
@@ -802,26 +856,27 @@ impl ScaledForward<'_> {
                 self.lost[j] = a_row[j] == 0.0 && self.pred[j] > 0.0;
             }
         }
-        self.drop_bound[t] = k as f64 * LOST.max((EXP_CUTOFF_LINEAR + k as f64 * UNDERFLOW) * inv);
-        self.shifts += self.shift[t];
-        self.product.mul(sum);
+        self.finish(t, sum);
         true
     }
 
-    /// [`Self::step`] for chains mixed with whole rows padded to S (K ≤ 32, not strict): the
-    /// frame's vectors stay in registers and its normaliser is a pairwise sum, which shortens the
-    /// chain of dependent operations from one frame to the next. A frame that needs the slow path
-    /// goes through [`Self::step`].
+    /// [`Self::step`] for chains mixed with whole rows padded to S = stride (K ≤ 32, not strict):
+    /// whole-row vectors, a pairwise normaliser, no copies; a frame that needs the slow path goes
+    /// through [`Self::step`].
     #[inline(always)]
     fn step_fixed<const S: usize>(&mut self, t: usize) -> bool {
         let chain = self.chain;
         let k = chain.k;
         let pred: [f64; S] = if t == 0 {
-            padded(&chain.start_prob)
+            let mut p = [0.0f64; S];
+            for (c, v) in p.iter_mut().enumerate().take(k) {
+                *v = chain.start_prob[c];
+            }
+            p
         } else {
-            mix_fixed::<S>(&self.alpha[(t - 1) * k..t * k], &chain.trans_pad)
+            mix_fixed::<S>(&self.alpha[(t - 1) * S..(t - 1) * S + k], &chain.trans_pad)
         };
-        let e: [f64; S] = padded(&self.emit[t * k..(t + 1) * k]);
+        let e: &[f64; S] = self.emit[t * S..(t + 1) * S].try_into().expect("padded row");
         let mut prod = [0.0f64; S];
         for c in 0..S {
             prod[c] = e[c] * pred[c];
@@ -834,14 +889,22 @@ impl ScaledForward<'_> {
             self.reach.step(chain);
         }
         let inv = 1.0 / sum;
-        for (a, &p) in self.alpha[t * k..(t + 1) * k].iter_mut().zip(&prod) {
-            let v = p * inv;
-            *a = if v < LOST { 0.0 } else { v };
+        let a_row: &mut [f64; S] = (&mut self.alpha[t * S..(t + 1) * S]).try_into().expect("padded row");
+        for c in 0..S {
+            let v = prod[c] * inv;
+            a_row[c] = if v < LOST { 0.0 } else { v };
         }
-        self.drop_bound[t] = k as f64 * LOST.max((EXP_CUTOFF_LINEAR + k as f64 * UNDERFLOW) * inv);
+        self.finish(t, sum);
+        true
+    }
+
+    /// Bookkeeping of frame t, whose normaliser was `sum`.
+    #[inline(always)]
+    fn finish(&mut self, t: usize, sum: f64) {
+        let k = self.chain.k as f64;
+        self.drop_bound[t] = k * LOST.max((EXP_CUTOFF_LINEAR + k * UNDERFLOW) / sum);
         self.shifts += self.shift[t];
         self.product.mul(sum);
-        true
     }
 
     fn log_likelihood(&self) -> f64 {
@@ -856,6 +919,7 @@ impl ScaledForward<'_> {
 struct ScaledBackward<'a> {
     chain: &'a Chain,
     emit: &'a [f64],
+    stride: usize,
     beta: &'a mut [f64],
     beta_norm: &'a mut [f64],
     w: &'a mut [f64],
@@ -865,58 +929,62 @@ impl ScaledBackward<'_> {
     #[inline(always)]
     fn step(&mut self, t: usize, t_len: usize) {
         let chain = self.chain;
-        let k = chain.k;
+        let (k, st) = (chain.k, self.stride);
         if t + 1 == t_len {
-            self.beta[t * k..].fill(1.0 / k as f64);
+            let (row, pad) = self.beta[t * st..(t + 1) * st].split_at_mut(k);
+            row.fill(1.0 / k as f64);
+            pad.fill(0.0);
             self.beta_norm[t] = 1.0;
             return;
         }
-        let (head, tail) = self.beta.split_at_mut((t + 1) * k);
+        let (head, tail) = self.beta.split_at_mut((t + 1) * st);
         let next = &tail[..k];
-        let e = &self.emit[(t + 1) * k..(t + 2) * k];
-        let w = &mut self.w[t * k..(t + 1) * k];
+        let e = &self.emit[(t + 1) * st..(t + 1) * st + k];
+        let w = &mut self.w[t * st..t * st + k];
         for ((w, &e), &b) in w.iter_mut().zip(e).zip(next) {
             *w = e * b;
         }
-        let b_t = &mut head[t * k..];
+        let b_t = &mut head[t * st..t * st + k];
         if chain.mix_dense() {
             // β_t = Σ_j w_j A[:, j].
-            mix_rows(w, &chain.trans_t_pad, &mut b_t[..k]);
+            mix_rows(w, &chain.trans_t_pad, b_t);
         } else {
             for i in 0..k {
                 b_t[i] = chain.succs[i].iter().map(|&(j, a)| a * w[j]).sum::<f64>();
             }
         }
-        let norm: f64 = b_t[..k].iter().sum();
+        let norm: f64 = b_t.iter().sum();
         // A frame no state can continue from: leave it at zero (the posteriors' check fails).
         let inv = if norm > 0.0 { 1.0 / norm } else { 0.0 };
-        for b in b_t[..k].iter_mut() {
+        for b in b_t.iter_mut() {
             let v = *b * inv;
             *b = if v < LOST { 0.0 } else { v };
         }
         self.beta_norm[t] = norm;
     }
 
-    /// [`Self::step`] with whole rows padded to S in registers (see [`ScaledForward::step_fixed`]).
+    /// [`Self::step`] with whole rows padded to S = stride (see [`ScaledForward::step_fixed`]).
     #[inline(always)]
     fn step_fixed<const S: usize>(&mut self, t: usize, t_len: usize) {
         if t + 1 == t_len {
             return self.step(t, t_len);
         }
         let k = self.chain.k;
-        let next: [f64; S] = padded(&self.beta[(t + 1) * k..(t + 2) * k]);
-        let e: [f64; S] = padded(&self.emit[(t + 1) * k..(t + 2) * k]);
+        let next: &[f64; S] = self.beta[(t + 1) * S..(t + 2) * S].try_into().expect("padded row");
+        let e: &[f64; S] = self.emit[(t + 1) * S..(t + 2) * S].try_into().expect("padded row");
         let mut w = [0.0f64; S];
         for c in 0..S {
             w[c] = e[c] * next[c];
         }
-        self.w[t * k..(t + 1) * k].copy_from_slice(&w[..k]);
+        let w_row: &mut [f64; S] = (&mut self.w[t * S..(t + 1) * S]).try_into().expect("padded row");
+        *w_row = w;
         let u = mix_fixed::<S>(&w[..k], &self.chain.trans_t_pad);
         let norm = tree_sum(&u);
         let inv = if norm > 0.0 { 1.0 / norm } else { 0.0 };
-        for (b, &v) in self.beta[t * k..(t + 1) * k].iter_mut().zip(&u) {
-            let x = v * inv;
-            *b = if x < LOST { 0.0 } else { x };
+        let b_row: &mut [f64; S] = (&mut self.beta[t * S..(t + 1) * S]).try_into().expect("padded row");
+        for c in 0..S {
+            let x = u[c] * inv;
+            b_row[c] = if x < LOST { 0.0 } else { x };
         }
         self.beta_norm[t] = norm;
     }
@@ -992,14 +1060,24 @@ fn run_recursions<const S: usize>(
     if split && t_len >= SPLIT_FRAMES { split_passes::<S>(fwd, bwd, t_len) } else { fused_passes::<S>(fwd, bwd, t_len) }
 }
 
+/// Row stride of the scaled lattice for a chain: the padded width for the fixed-width kernels, K
+/// for the general ones.
+#[inline(always)]
+pub(crate) fn scaled_stride(chain: &Chain) -> usize {
+    if chain.mix_dense() && chain.k <= 32 { padded_width(chain.k) } else { chain.k }
+}
+
 /// Rabiner's scaled forward-backward in probability space, or `None` when what scaling dropped
 /// might matter (see [`ScaledForward`]). The forward and backward recursions are independent
 /// (each frame normalised on its own); they run interleaved in one loop, which keeps two chains of
 /// dependent operations in flight, or on two threads when `split` allows it for a long sequence.
 #[inline(always)]
+#[allow(clippy::too_many_arguments)]
 fn forward_backward_scaled(
     chain: &Chain,
     logb: &[f64],
+    emit: &mut [f64],
+    shift: &mut [f64],
     lattice: &mut ScaledLattice,
     gamma: &mut [f64],
     xi_sum: Option<&mut [f64]>,
@@ -1007,28 +1085,15 @@ fn forward_backward_scaled(
 ) -> Option<f64> {
     let k = chain.k;
     let t_len = logb.len() / k;
-    let ScaledLattice {
-        emit,
-        shift,
-        alpha,
-        drop_bound,
-        beta,
-        beta_norm,
-        w,
-        alpha_xi,
-        patches,
-        patch_emit,
-        pred,
-        local,
-        lost,
-        reach,
-    } = lattice;
-    scaled_emissions(chain, logb, emit, shift, reach);
-    alpha.resize(t_len * k, 0.0);
+    let st = scaled_stride(chain);
+    let ScaledLattice { alpha, drop_bound, beta, beta_norm, w, patches, patch_emit, pred, local, lost, reach, .. } =
+        lattice;
+    // No clearing: every row the passes read is written first (padding included).
+    for v in [&mut *alpha, &mut *beta, &mut *w] {
+        v.resize(t_len * st, 0.0);
+    }
     drop_bound.resize(t_len, 0.0);
-    beta.resize(t_len * k, 0.0);
     beta_norm.resize(t_len, 0.0);
-    w.resize(t_len * k, 0.0);
     pred.resize(k, 0.0);
     local.resize(k, 0.0);
     lost.clear();
@@ -1039,6 +1104,7 @@ fn forward_backward_scaled(
         chain,
         logb,
         emit,
+        stride: st,
         strict: false,
         alpha,
         shift,
@@ -1052,8 +1118,8 @@ fn forward_backward_scaled(
         shifts: 0.0,
         product: LogProduct::new(),
     };
-    let mut bwd = ScaledBackward { chain, emit, beta, beta_norm, w };
-    let ok = match if chain.mix_dense() { padded_width(k) } else { 0 } {
+    let mut bwd = ScaledBackward { chain, emit, stride: st, beta, beta_norm, w };
+    let ok = match if chain.mix_dense() && k <= 32 { st } else { 0 } {
         8 => run_recursions::<8>(&mut fwd, &mut bwd, t_len, split),
         16 => run_recursions::<16>(&mut fwd, &mut bwd, t_len, split),
         32 => run_recursions::<32>(&mut fwd, &mut bwd, t_len, split),
@@ -1066,19 +1132,76 @@ fn forward_backward_scaled(
     if !patches.is_empty() {
         // Frames the forward pass redid: the backward pass must see the same factors.
         for (p, &(t, _)) in patches.iter().enumerate() {
-            emit[t * k..(t + 1) * k].copy_from_slice(&patch_emit[p * k..(p + 1) * k]);
+            emit[t * st..t * st + k].copy_from_slice(&patch_emit[p * k..(p + 1) * k]);
         }
-        let mut bwd = ScaledBackward { chain, emit, beta, beta_norm, w };
+        let mut bwd = ScaledBackward { chain, emit, stride: st, beta, beta_norm, w };
         for t in (0..t_len).rev() {
             bwd.step(t, t_len);
         }
     }
-    // Posteriors, the weight of what was dropped, and the forward values scaled for ξ.
+    // Posteriors, the weight of what was dropped and the transition counts, in fixed blocks of
+    // frames (in parallel when allowed; summed in block order either way, so the result does not
+    // depend on it).
+    let (alpha, beta, w, drop_bound, beta_norm) = (&*alpha, &*beta, &*w, &*drop_bound, &*beta_norm);
+    let want_xi = xi_sum.is_some();
+    let block = |(b, g): (usize, &mut [f64])| {
+        combine_block(chain, st, b * COMBINE_FRAMES, t_len, alpha, beta, w, drop_bound, beta_norm, g, want_xi)
+    };
+    let parts: Vec<Option<(f64, Vec<f64>)>> = if split && t_len >= SPLIT_FRAMES {
+        gamma.par_chunks_mut(COMBINE_FRAMES * k).enumerate().map(block).collect()
+    } else {
+        gamma.chunks_mut(COMBINE_FRAMES * k).enumerate().map(block).collect()
+    };
     let mut dropped = 0.0;
-    alpha_xi.resize(t_len * k, 0.0);
-    for t in 0..t_len {
-        let (a_t, b_t) = (&alpha[t * k..(t + 1) * k], &beta[t * k..(t + 1) * k]);
-        let g_t = &mut gamma[t * k..(t + 1) * k];
+    let mut xi_total = vec![0.0; if want_xi { k * k } else { 0 }];
+    for part in parts {
+        let (d, x) = part?;
+        dropped += d;
+        for (a, b) in xi_total.iter_mut().zip(&x) {
+            *a += b;
+        }
+    }
+    if dropped.is_nan() || dropped > DROPPED_TOLERANCE {
+        return None;
+    }
+    if let Some(xi) = xi_sum {
+        for (x, t) in xi.iter_mut().zip(&xi_total) {
+            *x += t;
+        }
+    }
+    Some(ll)
+}
+
+/// Frames per block of the scaled pass's last step (posteriors and transition counts).
+const COMBINE_FRAMES: usize = 1024;
+
+/// Posteriors of the frames from `t0` (as many as `gamma` holds), the weight of what scaling
+/// dropped there, and their transition counts Σ_t ξ_t(i, j) (K x K, if `want_xi`); `None` when a
+/// frame has no posterior mass.
+#[allow(clippy::too_many_arguments)]
+#[inline(always)]
+fn combine_block(
+    chain: &Chain,
+    st: usize,
+    t0: usize,
+    t_len: usize,
+    alpha: &[f64],
+    beta: &[f64],
+    w: &[f64],
+    drop_bound: &[f64],
+    beta_norm: &[f64],
+    gamma: &mut [f64],
+    want_xi: bool,
+) -> Option<(f64, Vec<f64>)> {
+    let k = chain.k;
+    let n = gamma.len() / k;
+    // Frames of this block that have a successor, and their forward values scaled for ξ.
+    let n_xi = n.min(t_len - 1 - t0.min(t_len - 1));
+    let mut alpha_xi = vec![0.0; if want_xi { n_xi * st } else { 0 }];
+    let mut dropped = 0.0;
+    for (i, g_t) in gamma.chunks_exact_mut(k).enumerate() {
+        let t = t0 + i;
+        let (a_t, b_t) = (&alpha[t * st..t * st + k], &beta[t * st..t * st + k]);
         let mut s = 0.0;
         let mut b_max = 0.0f64;
         for ((g, &a), &b) in g_t.iter_mut().zip(a_t).zip(b_t) {
@@ -1094,55 +1217,43 @@ fn forward_backward_scaled(
             *g *= inv;
         }
         dropped += (drop_bound[t] * b_max + LOST) * inv;
-        if t + 1 < t_len {
+        if want_xi && i < n_xi {
             // Σ_ij α_t(i) a_ij w_t(j) = Σ_i α_t(i) β_t(i) · norm_t.
             let scale = inv / beta_norm[t];
-            for (x, &a) in alpha_xi[t * k..(t + 1) * k].iter_mut().zip(a_t) {
+            for (x, &a) in alpha_xi[i * st..i * st + k].iter_mut().zip(a_t) {
                 *x = a * scale;
             }
         }
     }
-    if dropped.is_nan() || dropped > DROPPED_TOLERANCE {
-        return None;
-    }
-    if let Some(xi) = xi_sum
-        && t_len > 1
-    {
-        let n = t_len - 1;
+    let mut xi = vec![0.0; if want_xi { k * k } else { 0 }];
+    if want_xi && n_xi > 0 {
+        let w = &w[t0 * st..(t0 + n_xi) * st];
         if chain.mix_dense() {
-            // Σ_t ξ_t(i, j) = a_ij Σ_t α'_t(i) w_t(j): one K x K product over all frames.
-            let mut outer = vec![0.0; k * k];
-            let a = MatRef::from_row_major_slice(&alpha_xi[..n * k], n, k);
-            let wm = MatRef::from_row_major_slice(&w[..n * k], n, k);
-            matmul(
-                MatMut::from_row_major_slice_mut(&mut outer, k, k),
-                Accum::Replace,
-                a.transpose(),
-                wm,
-                1.0,
-                Par::Seq,
-            );
+            // Σ_t ξ_t(i, j) = a_ij Σ_t α'_t(i) w_t(j): one K x K product over the block's frames.
+            let a = MatRef::from_row_major_slice_with_stride(&alpha_xi, n_xi, k, st);
+            let wm = MatRef::from_row_major_slice_with_stride(w, n_xi, k, st);
+            matmul(MatMut::from_row_major_slice_mut(&mut xi, k, k), Accum::Replace, a.transpose(), wm, 1.0, Par::Seq);
             crate::gaussian::clear_upper_simd_state();
-            for ((x, o), &a) in xi.iter_mut().zip(&outer).zip(&chain.trans) {
-                *x += o * a;
+            for (x, &a) in xi.iter_mut().zip(&chain.trans) {
+                *x *= a;
             }
         } else {
-            for t in 0..n {
-                let a_t = &alpha_xi[t * k..(t + 1) * k];
-                let w_t = &w[t * k..(t + 1) * k];
-                for i in 0..k {
-                    let ai = a_t[i];
+            for i in 0..n_xi {
+                let a_t = &alpha_xi[i * st..i * st + k];
+                let w_t = &w[i * st..i * st + k];
+                for s in 0..k {
+                    let ai = a_t[s];
                     if ai == 0.0 {
                         continue;
                     }
-                    for &(j, a) in &chain.succs[i] {
-                        xi[i * k + j] += ai * a * w_t[j];
+                    for &(j, a) in &chain.succs[s] {
+                        xi[s * k + j] += ai * a * w_t[j];
                     }
                 }
             }
         }
     }
-    Some(ll)
+    Some((dropped, xi))
 }
 
 /// The scaled forward pass alone, in `strict` mode (forward-only scoring, see [`ScaledForward`]):
@@ -1151,7 +1262,9 @@ fn scaled_log_likelihood(chain: &Chain, logb: &[f64], lattice: &mut ScaledLattic
     let k = chain.k;
     let t_len = logb.len() / k;
     let ScaledLattice { emit, shift, alpha, drop_bound, patches, patch_emit, pred, local, lost, reach, .. } = lattice;
-    scaled_emissions(chain, logb, emit, shift, reach);
+    emit.resize(t_len * k, 0.0);
+    shift.resize(t_len, 0.0);
+    emission_factors(logb, k, k, emit, shift);
     alpha.resize(t_len * k, 0.0);
     drop_bound.resize(t_len, 0.0);
     pred.resize(k, 0.0);
@@ -1164,6 +1277,7 @@ fn scaled_log_likelihood(chain: &Chain, logb: &[f64], lattice: &mut ScaledLattic
         chain,
         logb,
         emit,
+        stride: k,
         strict: true,
         alpha,
         shift,
@@ -1445,8 +1559,20 @@ mod tests {
         let mut lattice = Lattice::default();
         let mut gamma = vec![0.0; logb.len()];
         let mut xi = vec![0.0; k * k];
-        forward_backward_scaled(chain, logb, &mut lattice.scaled, &mut gamma, Some(&mut xi), false)
-            .map(|ll| (ll, gamma, xi))
+        let (st, t_len) = (scaled_stride(chain), logb.len() / k);
+        let (mut emit, mut shift) = (vec![0.0; t_len * st], vec![0.0; t_len]);
+        emission_factors(logb, k, st, &mut emit, &mut shift);
+        forward_backward_scaled(
+            chain,
+            logb,
+            &mut emit,
+            &mut shift,
+            &mut lattice.scaled,
+            &mut gamma,
+            Some(&mut xi),
+            false,
+        )
+        .map(|ll| (ll, gamma, xi))
     }
 
     fn chain(k: usize, left_to_right: bool, rng: &mut ChaCha8Rng) -> Chain {

@@ -21,7 +21,8 @@ use rand_distr::{Distribution, StandardNormal};
 use serde::{Deserialize, Serialize};
 
 use crate::core::{
-    Chain, ForwardState, Lattice, argmax, forward_backward, forward_log_likelihood, forward_step, viterbi,
+    Chain, ForwardState, Lattice, argmax, emission_factors, forward_backward, forward_log_likelihood, forward_step,
+    scaled_stride, viterbi,
 };
 use crate::data::Sequences;
 use crate::error::{HmmError, Result};
@@ -621,20 +622,44 @@ impl GaussianHmm {
         let full = self.covariance == Covariance::Full;
         let z = self.prepare(seqs.all(), &center);
         let width = z.len() / seqs.frames();
-        let mut logb = vec![0.0; seqs.frames() * k];
-        let mut gamma = vec![0.0; seqs.frames() * k];
+        let n = seqs.frames();
+        let st = scaled_stride(&self.chain());
+        let (mut logb, mut gamma) = (vec![0.0; n * k], vec![0.0; n * k]);
+        let (mut emit, mut shift) = (vec![0.0; n * st], vec![0.0; n]);
         let pool = LatticePool::new();
         let mut report = FitReport::new();
         loop {
             let chain = self.chain();
             let terms = self.terms(&center)?;
-            let emissions = |(out, z): (&mut [f64], &[f64])| self.log_emissions_into(z, &terms, &center, out);
+            // Log emissions, then the scaled pass's emission factors while the block is in cache.
+            type Block<'a> = (((&'a mut [f64], &'a [f64]), &'a mut [f64]), &'a mut [f64]);
+            let emissions = |(((out, z), e), m): Block| {
+                self.log_emissions_into(z, &terms, &center, out);
+                emission_factors(out, k, st, e, m);
+            };
             if config.parallel {
-                logb.par_chunks_mut(ROW_BLOCK * k).zip(z.par_chunks(ROW_BLOCK * width)).for_each(emissions);
+                logb.par_chunks_mut(ROW_BLOCK * k)
+                    .zip(z.par_chunks(ROW_BLOCK * width))
+                    .zip(emit.par_chunks_mut(ROW_BLOCK * st))
+                    .zip(shift.par_chunks_mut(ROW_BLOCK))
+                    .for_each(emissions);
             } else {
-                logb.chunks_mut(ROW_BLOCK * k).zip(z.chunks(ROW_BLOCK * width)).for_each(emissions);
+                logb.chunks_mut(ROW_BLOCK * k)
+                    .zip(z.chunks(ROW_BLOCK * width))
+                    .zip(emit.chunks_mut(ROW_BLOCK * st))
+                    .zip(shift.chunks_mut(ROW_BLOCK))
+                    .for_each(emissions);
             }
-            let stats = forward_backward_all(&chain, seqs.bounds(), &logb, &mut gamma, config.parallel, &pool)?;
+            let stats = forward_backward_all(
+                &chain,
+                seqs.bounds(),
+                &logb,
+                &mut emit,
+                &mut shift,
+                &mut gamma,
+                config.parallel,
+                &pool,
+            )?;
             let block_stats = |(z, g): (&[f64], &[f64])| gaussian_stats(z, g, k, d, full);
             let parts: Vec<GaussianStats> = if config.parallel {
                 z.par_chunks(ROW_BLOCK * width).zip(gamma.par_chunks(ROW_BLOCK * k)).map(block_stats).collect()

@@ -6,7 +6,7 @@ use serde::{Deserialize, Serialize};
 
 use std::sync::Mutex;
 
-use crate::core::{Chain, Lattice, forward_backward};
+use crate::core::{Chain, Lattice, forward_backward, forward_backward_factors, scaled_stride};
 use crate::error::{HmmError, Result};
 
 /// Which parameter groups an operation touches (hmmlearn's `params` / `init_params` letters
@@ -265,30 +265,41 @@ pub(crate) struct ChainStats {
 }
 
 /// Forward-backward over every sequence of a whole-data emission matrix (`logb`, frames x K, the
-/// sequences one after the other as `bounds` says), in parallel over sequences; writes every
-/// frame's posteriors to `gamma` and returns the summed likelihood and start/transition counts.
+/// sequences one after the other as `bounds` says) and its emission factors (`emit`, `shift`: see
+/// [`crate::core::emission_factors`]), in parallel over sequences; writes every frame's posteriors
+/// to `gamma` and returns the summed likelihood and start/transition counts.
+#[allow(clippy::too_many_arguments)]
 pub(crate) fn forward_backward_all(
     chain: &Chain,
     bounds: &[(usize, usize)],
     logb: &[f64],
+    emit: &mut [f64],
+    shift: &mut [f64],
     gamma: &mut [f64],
     parallel: bool,
     pool: &LatticePool,
 ) -> Result<ChainStats> {
     let k = chain.k;
-    let mut parts: Vec<(usize, &mut [f64])> = Vec::with_capacity(bounds.len());
-    let mut rest = gamma;
+    let st = scaled_stride(chain);
+    let mut parts = Vec::with_capacity(bounds.len());
+    let (mut g_rest, mut e_rest, mut s_rest) = (gamma, emit, shift);
     for (i, &(a, b)) in bounds.iter().enumerate() {
-        let (head, tail) = rest.split_at_mut((b - a) * k);
-        parts.push((i, head));
-        rest = tail;
+        let n = b - a;
+        let (g, gt) = g_rest.split_at_mut(n * k);
+        let (e, et) = e_rest.split_at_mut(n * st);
+        let (s, stail) = s_rest.split_at_mut(n);
+        parts.push((i, g, e, s));
+        (g_rest, e_rest, s_rest) = (gt, et, stail);
     }
     // Per sequence: log-likelihood, then the first frame's posteriors and the K x K counts.
-    let one = |(i, g): (usize, &mut [f64])| -> Result<(f64, Vec<f64>)> {
+    type Part<'a> = (usize, &'a mut [f64], &'a mut [f64], &'a mut [f64]);
+    let one = |(i, g, e, s): Part| -> Result<(f64, Vec<f64>)> {
         let (a, b) = bounds[i];
         let mut counts = vec![0.0; k + k * k];
         let (start, trans) = counts.split_at_mut(k);
-        let ll = pool.with(|lattice| forward_backward(chain, &logb[a * k..b * k], lattice, g, Some(trans), parallel));
+        let ll = pool.with(|lattice| {
+            forward_backward_factors(chain, &logb[a * k..b * k], e, s, lattice, g, Some(trans), parallel)
+        });
         if !ll.is_finite() {
             return Err(HmmError::ZeroProbability { sequence: i });
         }
