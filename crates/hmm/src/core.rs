@@ -724,19 +724,21 @@ impl Reach {
 /// fall too far below its best state is redone by the forward pass (see [`ScaledForward`]).
 pub(crate) fn emission_factors(logb: &[f64], k: usize, stride: usize, emit: &mut [f64], shift: &mut [f64]) {
     #[cfg(target_arch = "x86_64")]
-    if std::arch::is_x86_feature_detected!("avx2") {
-        #[target_feature(enable = "avx2")]
-        unsafe fn avx2(logb: &[f64], k: usize, stride: usize, emit: &mut [f64], shift: &mut [f64]) {
-            emission_factors_any(logb, k, stride, emit, shift)
+    if std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("fma") {
+        #[target_feature(enable = "avx2,fma")]
+        unsafe fn avx2_fma(logb: &[f64], k: usize, stride: usize, emit: &mut [f64], shift: &mut [f64]) {
+            emission_factors_any::<true>(logb, k, stride, emit, shift)
         }
-        // SAFETY: AVX2 is present (checked just above).
-        return unsafe { avx2(logb, k, stride, emit, shift) };
+        // SAFETY: AVX2 and FMA are present (checked just above).
+        return unsafe { avx2_fma(logb, k, stride, emit, shift) };
     }
-    emission_factors_any(logb, k, stride, emit, shift)
+    emission_factors_any::<false>(logb, k, stride, emit, shift)
 }
 
+/// [`emission_factors`]; `FMA` (fused multiply-adds in the exponential) only where the caller is
+/// compiled for FMA, since elsewhere `mul_add` is a library call.
 #[inline(always)]
-fn emission_factors_any(logb: &[f64], k: usize, stride: usize, emit: &mut [f64], shift: &mut [f64]) {
+fn emission_factors_any<const FMA: bool>(logb: &[f64], k: usize, stride: usize, emit: &mut [f64], shift: &mut [f64]) {
     for ((row, e_row), m_out) in logb.chunks_exact(k).zip(emit.chunks_exact_mut(stride)).zip(shift.iter_mut()) {
         let m = row.iter().fold(f64::NEG_INFINITY, |m, &v| if v > m { v } else { m });
         *m_out = m;
@@ -747,7 +749,9 @@ fn emission_factors_any(logb: &[f64], k: usize, stride: usize, emit: &mut [f64],
         pad.fill(f64::NEG_INFINITY);
     }
     // One pass over the whole block (padding becomes 0): no short loops per row.
-    exp_in_place(&mut emit[..shift.len() * stride]);
+    for x in emit[..shift.len() * stride].iter_mut() {
+        *x = exp_kernel::<FMA>(*x);
+    }
 }
 
 /// The scaled forward recursion, one frame per [`ScaledForward::step`]: normalised forward values,
@@ -1300,12 +1304,14 @@ fn scaled_log_likelihood(chain: &Chain, logb: &[f64], lattice: &mut ScaledLattic
 #[inline(always)]
 pub(crate) fn exp_in_place(v: &mut [f64]) {
     for x in v.iter_mut() {
-        *x = exp_kernel(*x);
+        *x = exp_kernel::<false>(*x);
     }
 }
 
+/// One exponential of [`exp_in_place`]; `FMA` evaluates the reduction and the polynomial with
+/// fused multiply-adds (see [`emission_factors_any`]).
 #[inline(always)]
-fn exp_kernel(x: f64) -> f64 {
+fn exp_kernel<const FMA: bool>(x: f64) -> f64 {
     // fdlibm's split of ln 2: the high part has 32 trailing zero bits, so n · LN2_HI is exact.
     const LN2_HI: f64 = f64::from_bits(0x3fe6_2e42_fee0_0000);
     const LN2_LO: f64 = f64::from_bits(0x3dea_39ef_3579_3c76);
@@ -1326,13 +1332,14 @@ fn exp_kernel(x: f64) -> f64 {
         1.0 / 479_001_600.0,
         1.0 / 6_227_020_800.0,
     ];
+    let madd = |a: f64, b: f64, c: f64| if FMA { a.mul_add(b, c) } else { a * b + c };
     let xc = x.clamp(-708.0, 709.0);
-    let kf = xc * std::f64::consts::LOG2_E + SHIFTER;
+    let kf = madd(xc, std::f64::consts::LOG2_E, SHIFTER);
     let n = kf - SHIFTER;
-    let r = (xc - n * LN2_HI) - n * LN2_LO;
+    let r = madd(-n, LN2_LO, madd(-n, LN2_HI, xc));
     let mut p = C[13];
-    for c in C[..13].iter().rev() {
-        p = p * r + c;
+    for &c in C[..13].iter().rev() {
+        p = madd(p, r, c);
     }
     let e = (kf.to_bits() as i64 - SHIFTER.to_bits() as i64 + 1023) << 52;
     let y = p * f64::from_bits(e as u64);
@@ -1639,6 +1646,19 @@ mod tests {
         let mut cut = vec![-700.5, -1e4, f64::NEG_INFINITY];
         exp_in_place(&mut cut);
         assert_eq!(cut, vec![0.0; 3]);
+        // The path the scaled pass uses (with fused multiply-adds where the CPU has them):
+        // factors relative to each row's largest value, one value per row here.
+        let mut e = vec![0.0; xs.len()];
+        let mut shift = vec![0.0; xs.len()];
+        let rows: Vec<f64> = xs.iter().flat_map(|&x| [0.0, x]).collect();
+        let mut e2 = vec![0.0; 2 * xs.len()];
+        emission_factors(&rows, 2, 2, &mut e2, &mut shift);
+        for (i, &x) in xs.iter().enumerate() {
+            e[i] = if x > 0.0 { e2[2 * i] } else { e2[2 * i + 1] };
+            let want = (-x.abs()).exp();
+            let ulp = (want.to_bits() as i64 - e[i].to_bits() as i64).abs();
+            assert!(ulp <= 2 || want < 1e-300, "factor for {x}: {} vs {want} ({ulp} ulp)", e[i]);
+        }
     }
 
     #[test]
