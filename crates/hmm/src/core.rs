@@ -720,7 +720,7 @@ impl Reach {
 
 /// Emission factors of a block of frames (log emissions `logb`, rows of K): e_t(j) =
 /// exp(log b_t(j) − shift_t) with shift_t the frame's largest log emission, in rows of `stride`
-/// values (padding zero), exponentials vectorised ([`exp_in_place`]). A frame whose fed states all
+/// values (padding zero), exponentials vectorised ([`exp_kernel`]). A frame whose fed states all
 /// fall too far below its best state is redone by the forward pass (see [`ScaledForward`]).
 pub(crate) fn emission_factors(logb: &[f64], k: usize, stride: usize, emit: &mut [f64], shift: &mut [f64]) {
     #[cfg(target_arch = "x86_64")]
@@ -1298,18 +1298,19 @@ fn scaled_log_likelihood(chain: &Chain, logb: &[f64], lattice: &mut ScaledLattic
     (0..t_len).all(|t| fwd.step(t)).then(|| fwd.log_likelihood())
 }
 
-/// `v[i] = e^v[i]`, or 0 below [`EXP_CUTOFF`], written so that the compiler vectorises it
-/// (branch-free: Cody-Waite reduction by ln 2, degree-13 Taylor polynomial on |r| ≤ ln 2 / 2,
-/// exponent assembled from the rounding constant's bits). Within 2 ulp of `f64::exp`.
-#[inline(always)]
-pub(crate) fn exp_in_place(v: &mut [f64]) {
+/// [`exp_kernel`] over a slice (tests).
+#[cfg(test)]
+fn exp_in_place(v: &mut [f64]) {
     for x in v.iter_mut() {
         *x = exp_kernel::<false>(*x);
     }
 }
 
-/// One exponential of [`exp_in_place`]; `FMA` evaluates the reduction and the polynomial with
-/// fused multiply-adds (see [`emission_factors_any`]).
+/// e^x, or 0 below [`EXP_CUTOFF`], written so that the compiler vectorises a loop of it
+/// (branch-free: Cody-Waite reduction by ln 2, degree-13 Taylor polynomial on |r| ≤ ln 2 / 2,
+/// exponent assembled from the rounding constant's bits). Within 2 ulp of `f64::exp`. `FMA`
+/// evaluates the reduction and the polynomial with fused multiply-adds (see
+/// [`emission_factors_any`]).
 #[inline(always)]
 fn exp_kernel<const FMA: bool>(x: f64) -> f64 {
     // fdlibm's split of ln 2: the high part has 32 trailing zero bits, so n · LN2_HI is exact.

@@ -637,7 +637,9 @@ impl GaussianHmm {
                 self.log_emissions_into(z, &terms, &center, out);
                 emission_factors(out, k, st, e, m);
             };
-            if config.parallel {
+            // (Threads only for more than one block: waking them costs more than a short sequence.)
+            let parallel = config.parallel && n > ROW_BLOCK;
+            if parallel {
                 logb.par_chunks_mut(ROW_BLOCK * k)
                     .zip(z.par_chunks(ROW_BLOCK * width))
                     .zip(emit.par_chunks_mut(ROW_BLOCK * st))
@@ -661,7 +663,7 @@ impl GaussianHmm {
                 &pool,
             )?;
             let block_stats = |(z, g): (&[f64], &[f64])| gaussian_stats(z, g, k, d, full);
-            let parts: Vec<GaussianStats> = if config.parallel {
+            let parts: Vec<GaussianStats> = if parallel {
                 z.par_chunks(ROW_BLOCK * width).zip(gamma.par_chunks(ROW_BLOCK * k)).map(block_stats).collect()
             } else {
                 z.chunks(ROW_BLOCK * width).zip(gamma.chunks(ROW_BLOCK * k)).map(block_stats).collect()
