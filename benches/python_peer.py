@@ -50,6 +50,22 @@ def best_of(fn, rounds):
     return best
 
 
+def best_of_both(fn_ref, fn_ours, rounds, reps=1):
+    """Best time of each, the two interleaved round by round (the machine's speed drifts): each
+    round runs one peer `reps` times back to back, then the other. A pause comes before every
+    switch: OpenBLAS's worker threads spin for a while after numpy's products and would otherwise
+    take the cores from whatever runs next."""
+    best = [float("inf"), float("inf")]
+    for _ in range(rounds):
+        for i, fn in enumerate((fn_ref, fn_ours)):
+            time.sleep(0.3)
+            for _ in range(reps):
+                t0 = time.perf_counter()
+                fn()
+                best[i] = min(best[i], time.perf_counter() - t0)
+    return best
+
+
 def features() -> np.ndarray:
     robot = mneme.Robot.humanoid()
     parts = []
@@ -96,7 +112,7 @@ def make(module, k, iters, params):
     return m
 
 
-def fit_case(name, X, lengths, k, iters, ltr, rounds):
+def fit_case(name, X, lengths, k, iters, ltr, rounds, reps=1):
     params = init_params(X, k, lengths, ltr)
     models = {}
 
@@ -105,8 +121,7 @@ def fit_case(name, X, lengths, k, iters, ltr, rounds):
             models[module.__name__] = make(module, k, iters, params).fit(X, lengths)
         return go
 
-    t_ref = best_of(fit(hmm), rounds)
-    t_ours = best_of(fit(mneme), rounds)
+    t_ref, t_ours = best_of_both(fit(hmm), fit(mneme), rounds, reps)
     ref, ours = models[hmm.__name__], models[mneme.__name__]
     h_ref, h_ours = np.array(ref.monitor_.history), np.array(ours.monitor_.history)
     agree = float(np.max(np.abs(h_ref - h_ours) / np.abs(h_ref)))
@@ -123,13 +138,11 @@ def hmm_cases(rounds):
     lengths = [100] * 60
     fit_case("B: fit, 60 x 100 frames, K=8 left-to-right, 20 iterations", X[:6000], lengths, 8, 20, True, rounds)
     fit_case("C: fit, one segment T=90, K=8 left-to-right, 15 iterations", X[3000:3090], [90], 8, 15, True,
-             rounds * 10)
-    t_ref = best_of(lambda: ref.score(X), rounds)
-    t_ours = best_of(lambda: ours.score(X), rounds)
+             rounds, reps=10)
+    t_ref, t_ours = best_of_both(lambda: ref.score(X), lambda: ours.score(X), rounds)
     print(f"| S: score, T=12000, K=10 | {1e3 * t_ref:.1f} ms | {1e3 * t_ours:.2f} ms | {t_ref / t_ours:.1f}x | "
           f"{abs(ref.score(X) - ours.score(X)) / abs(ref.score(X)):.0e} rel. |")
-    t_ref = best_of(lambda: ref.decode(X), rounds)
-    t_ours = best_of(lambda: ours.decode(X), rounds)
+    t_ref, t_ours = best_of_both(lambda: ref.decode(X), lambda: ours.decode(X), rounds)
     same = bool((ref.decode(X)[1] == ours.decode(X)[1]).all())
     print(f"| V: decode (Viterbi), T=12000, K=10 | {1e3 * t_ref:.1f} ms | {1e3 * t_ours:.2f} ms | "
           f"{t_ref / t_ours:.1f}x | paths {'identical' if same else 'DIFFER'} |")
@@ -219,7 +232,7 @@ def fk_cases(configs, rounds):
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--rounds", type=int, default=3)
+    ap.add_argument("--rounds", type=int, default=5)
     ap.add_argument("--configs", type=int, default=2000)
     ap.add_argument("--only", choices=["hmm", "fk"], help="run one half")
     args = ap.parse_args()

@@ -42,22 +42,44 @@ pub(crate) struct Chain {
     /// Row-major transition matrix, and whether it is dense enough for row-wise vector loops.
     pub trans: Vec<f64>,
     pub dense: bool,
-    /// Transposed log transition matrix: `log_trans_t[j * k + i] = ln a_ij` (Viterbi reads columns).
-    pub log_trans_t: Vec<f64>,
+    /// Logarithms of the start and transition probabilities, computed on first use (the scaled
+    /// pass, which training mostly runs, needs none).
+    logs: std::sync::OnceLock<ChainLogs>,
     /// Transition matrix and its transpose with rows padded to a multiple of [`BLOCK`] (zeros), for
     /// [`mix_rows`]: the scaled forward pass mixes rows, the backward pass columns.
     pub trans_pad: Vec<f64>,
     pub trans_t_pad: Vec<f64>,
     pub start_prob: Vec<f64>,
-    pub log_start: Vec<f64>,
-    pub log_trans: Vec<f64>,
     /// For each state j: (i, a_ij) for every nonzero a_ij.
     pub preds: Vec<Vec<(usize, f64)>>,
     /// For each state i: (j, a_ij) for every nonzero a_ij.
     pub succs: Vec<Vec<(usize, f64)>>,
 }
 
+/// Logarithms of a chain's probabilities, for the log-space recursions and Viterbi.
+#[derive(Debug, Clone)]
+pub(crate) struct ChainLogs {
+    pub log_start: Vec<f64>,
+    pub log_trans: Vec<f64>,
+    /// Transposed: `log_trans_t[j * k + i] = ln a_ij` (Viterbi reads columns).
+    pub log_trans_t: Vec<f64>,
+}
+
 impl Chain {
+    /// The logarithms of the probabilities (computed once, on first use).
+    #[inline]
+    pub fn logs(&self) -> &ChainLogs {
+        self.logs.get_or_init(|| {
+            let k = self.k;
+            let trans = &self.trans;
+            ChainLogs {
+                log_start: self.start_prob.iter().map(|p| p.ln()).collect(),
+                log_trans: trans.iter().map(|p| p.ln()).collect(),
+                log_trans_t: (0..k * k).map(|x| trans[(x % k) * k + x / k].ln()).collect(),
+            }
+        })
+    }
+
     /// Whether the scaled pass mixes with whole (padded) rows rather than predecessor lists: dense
     /// chains, and small ones of any shape, whose zeros cost less than the lists' indirection.
     #[inline(always)]
@@ -83,12 +105,10 @@ impl Chain {
             k,
             trans: trans.to_vec(),
             dense: 4 * nonzero > k * k,
-            log_trans_t: (0..k * k).map(|x| trans[(x % k) * k + x / k].ln()).collect(),
+            logs: std::sync::OnceLock::new(),
             trans_pad: pad_rows(k, |i, j| trans[i * k + j]),
             trans_t_pad: pad_rows(k, |i, j| trans[j * k + i]),
             start_prob: start.to_vec(),
-            log_start: start.iter().map(|p| p.ln()).collect(),
-            log_trans: trans.iter().map(|p| p.ln()).collect(),
             preds,
             succs,
         }
@@ -204,25 +224,25 @@ fn tree_sum<const S: usize>(v: &[f64; S]) -> f64 {
 /// Running product of positive factors kept as mantissa and binary exponent, so that the sum of
 /// their logarithms costs one logarithm in all (at the end) instead of one per factor.
 #[derive(Debug, Clone, Copy)]
-struct LogProduct {
+pub(crate) struct LogProduct {
     mantissa: f64,
     exponent: i64,
 }
 
 impl LogProduct {
-    fn new() -> Self {
+    pub fn new() -> Self {
         Self { mantissa: 1.0, exponent: 0 }
     }
 
     /// Multiplies by a positive normal `x`.
     #[inline(always)]
-    fn mul(&mut self, x: f64) {
+    pub fn mul(&mut self, x: f64) {
         let bits = (self.mantissa * x).to_bits();
         self.exponent += ((bits >> 52) & 0x7ff) as i64 - 1023;
         self.mantissa = f64::from_bits((bits & 0x000f_ffff_ffff_ffff) | (1023 << 52));
     }
 
-    fn ln(self) -> f64 {
+    pub fn ln(self) -> f64 {
         self.exponent as f64 * std::f64::consts::LN_2 + self.mantissa.ln()
     }
 }
@@ -289,6 +309,7 @@ impl ForwardState {
 #[inline]
 pub(crate) fn forward_step(chain: &Chain, state: &mut ForwardState, logb: &[f64], first: bool) -> f64 {
     let k = chain.k;
+    let logs = chain.logs();
     let mut shift = f64::NEG_INFINITY;
     let mut any_slow = first;
     if chain.dense && !first {
@@ -306,7 +327,7 @@ pub(crate) fn forward_step(chain: &Chain, state: &mut ForwardState, logb: &[f64]
     for j in 0..k {
         if first {
             state.fast[j] = false;
-            state.slow[j] = chain.log_start[j] + logb[j];
+            state.slow[j] = logs.log_start[j] + logb[j];
             shift = shift.max(state.slow[j]);
             continue;
         }
@@ -330,14 +351,14 @@ pub(crate) fn forward_step(chain: &Chain, state: &mut ForwardState, logb: &[f64]
             }
             let mut m = f64::NEG_INFINITY;
             for &(i, _) in &chain.preds[j] {
-                m = m.max(state.prev_log[i] + chain.log_trans[i * k + j]);
+                m = m.max(state.prev_log[i] + logs.log_trans[i * k + j]);
             }
             let lp = if m == f64::NEG_INFINITY {
                 m
             } else {
                 let mut t = 0.0;
                 for &(i, _) in &chain.preds[j] {
-                    t += (state.prev_log[i] + chain.log_trans[i * k + j] - m).exp();
+                    t += (state.prev_log[i] + logs.log_trans[i * k + j] - m).exp();
                 }
                 m + t.ln()
             };
@@ -406,16 +427,17 @@ pub(crate) fn forward_log_likelihood(
 /// precision): the common case when a motion is scored against another's model.
 fn log_forward_sparse(chain: &Chain, logb: &[f64], la: &mut Vec<f64>) -> f64 {
     let k = chain.k;
+    let logs = chain.logs();
     let t_len = logb.len() / k;
     la.resize(t_len * k, 0.0);
     for j in 0..k {
-        la[j] = chain.log_start[j] + logb[j];
+        la[j] = logs.log_start[j] + logb[j];
     }
     for t in 1..t_len {
         for j in 0..k {
             let mut acc = f64::NEG_INFINITY;
             for &(i, _) in &chain.preds[j] {
-                acc = log_add(acc, la[(t - 1) * k + i] + chain.log_trans[i * k + j]);
+                acc = log_add(acc, la[(t - 1) * k + i] + logs.log_trans[i * k + j]);
             }
             la[t * k + j] = acc + logb[t * k + j];
         }
@@ -596,6 +618,7 @@ fn forward_backward_log_sparse(
     xi_sum: Option<&mut [f64]>,
 ) -> f64 {
     let k = chain.k;
+    let logs = chain.logs();
     let t_len = logb.len() / k;
     let ll = log_forward_sparse(chain, logb, &mut lattice.log_alpha);
     if ll == f64::NEG_INFINITY {
@@ -608,7 +631,7 @@ fn forward_backward_log_sparse(
         for i in 0..k {
             let mut acc = f64::NEG_INFINITY;
             for &(j, _) in &chain.succs[i] {
-                acc = log_add(acc, chain.log_trans[i * k + j] + logb[(t + 1) * k + j] + lb[(t + 1) * k + j]);
+                acc = log_add(acc, logs.log_trans[i * k + j] + logb[(t + 1) * k + j] + lb[(t + 1) * k + j]);
             }
             lb[t * k + i] = acc;
         }
@@ -637,7 +660,7 @@ fn forward_backward_log_sparse(
                 }
                 for &(j, _) in &chain.succs[i] {
                     xi[i * k + j] +=
-                        exp_or_zero(a + chain.log_trans[i * k + j] + logb[(t + 1) * k + j] + lb[(t + 1) * k + j]);
+                        exp_or_zero(a + logs.log_trans[i * k + j] + logb[(t + 1) * k + j] + lb[(t + 1) * k + j]);
                 }
             }
         }
@@ -1148,13 +1171,23 @@ fn forward_backward_scaled(
     // depend on it).
     let (alpha, beta, w, drop_bound, beta_norm) = (&*alpha, &*beta, &*w, &*drop_bound, &*beta_norm);
     let want_xi = xi_sum.is_some();
-    let block = |(b, g): (usize, &mut [f64])| {
-        combine_block(chain, st, b * COMBINE_FRAMES, t_len, alpha, beta, w, drop_bound, beta_norm, g, want_xi)
-    };
     let parts: Vec<Option<(f64, Vec<f64>)>> = if split && t_len >= SPLIT_FRAMES {
-        gamma.par_chunks_mut(COMBINE_FRAMES * k).enumerate().map(block).collect()
+        gamma
+            .par_chunks_mut(COMBINE_FRAMES * k)
+            .enumerate()
+            .map(|(b, g)| {
+                let t0 = b * COMBINE_FRAMES;
+                combine_block_dispatch(chain, st, t0, t_len, alpha, beta, w, drop_bound, beta_norm, g, want_xi)
+            })
+            .collect()
     } else {
-        gamma.chunks_mut(COMBINE_FRAMES * k).enumerate().map(block).collect()
+        // A plain loop (a closure would not be compiled for the caller's target features).
+        let mut parts = Vec::with_capacity(t_len.div_ceil(COMBINE_FRAMES));
+        for (b, g) in gamma.chunks_mut(COMBINE_FRAMES * k).enumerate() {
+            let t0 = b * COMBINE_FRAMES;
+            parts.push(combine_block(chain, st, t0, t_len, alpha, beta, w, drop_bound, beta_norm, g, want_xi));
+        }
+        parts
     };
     let mut dropped = 0.0;
     let mut xi_total = vec![0.0; if want_xi { k * k } else { 0 }];
@@ -1178,6 +1211,46 @@ fn forward_backward_scaled(
 
 /// Frames per block of the scaled pass's last step (posteriors and transition counts).
 const COMBINE_FRAMES: usize = 1024;
+
+/// [`combine_block`] compiled for AVX2 when present (for the worker threads).
+#[allow(clippy::too_many_arguments)]
+fn combine_block_dispatch(
+    chain: &Chain,
+    st: usize,
+    t0: usize,
+    t_len: usize,
+    alpha: &[f64],
+    beta: &[f64],
+    w: &[f64],
+    drop_bound: &[f64],
+    beta_norm: &[f64],
+    gamma: &mut [f64],
+    want_xi: bool,
+) -> Option<(f64, Vec<f64>)> {
+    #[cfg(target_arch = "x86_64")]
+    if std::arch::is_x86_feature_detected!("avx2") {
+        #[target_feature(enable = "avx2")]
+        #[allow(clippy::too_many_arguments)]
+        unsafe fn avx2(
+            chain: &Chain,
+            st: usize,
+            t0: usize,
+            t_len: usize,
+            alpha: &[f64],
+            beta: &[f64],
+            w: &[f64],
+            drop_bound: &[f64],
+            beta_norm: &[f64],
+            gamma: &mut [f64],
+            want_xi: bool,
+        ) -> Option<(f64, Vec<f64>)> {
+            combine_block(chain, st, t0, t_len, alpha, beta, w, drop_bound, beta_norm, gamma, want_xi)
+        }
+        // SAFETY: AVX2 is present (checked just above).
+        return unsafe { avx2(chain, st, t0, t_len, alpha, beta, w, drop_bound, beta_norm, gamma, want_xi) };
+    }
+    combine_block(chain, st, t0, t_len, alpha, beta, w, drop_bound, beta_norm, gamma, want_xi)
+}
 
 /// Posteriors of the frames from `t0` (as many as `gamma` holds), the weight of what scaling
 /// dropped there, and their transition counts Σ_t ξ_t(i, j) (K x K, if `want_xi`); `None` when a
@@ -1356,6 +1429,7 @@ fn forward_backward_exact(
     xi_sum: Option<&mut [f64]>,
 ) -> f64 {
     let k = chain.k;
+    let logs = chain.logs();
     let t_len = logb.len() / k;
     lattice.log_alpha.resize(t_len * k, 0.0);
     lattice.log_beta.resize(t_len * k, 0.0);
@@ -1395,14 +1469,14 @@ fn forward_backward_exact(
             } else {
                 let mut m = f64::NEG_INFINITY;
                 for &(j, _) in &chain.succs[i] {
-                    m = m.max(chain.log_trans[i * k + j] + lw[j]);
+                    m = m.max(logs.log_trans[i * k + j] + lw[j]);
                 }
                 if m == f64::NEG_INFINITY {
                     m
                 } else {
                     let mut acc = 0.0;
                     for &(j, _) in &chain.succs[i] {
-                        acc += (chain.log_trans[i * k + j] + lw[j] - m).exp();
+                        acc += (logs.log_trans[i * k + j] + lw[j] - m).exp();
                     }
                     m + acc.ln()
                 }
@@ -1450,7 +1524,7 @@ fn forward_backward_exact(
             } else {
                 for i in 0..k {
                     for &(j, _) in &chain.succs[i] {
-                        xi[i * k + j] += exp_or_zero(la[t * k + i] + chain.log_trans[i * k + j] + lw[j]);
+                        xi[i * k + j] += exp_or_zero(la[t * k + i] + logs.log_trans[i * k + j] + lw[j]);
                     }
                 }
             }
@@ -1478,10 +1552,11 @@ fn next_weights(logb: &[f64], lb: &[f64], ln: &[f64], t: usize, k: usize, lw: &m
 /// as hmmlearn does). Returns −∞ and an arbitrary path when the sequence is impossible.
 pub(crate) fn viterbi(chain: &Chain, logb: &[f64], path: &mut Vec<usize>) -> f64 {
     let k = chain.k;
+    let logs = chain.logs();
     let t_len = logb.len() / k;
     let mut delta = vec![0.0; t_len * k];
     for j in 0..k {
-        delta[j] = chain.log_start[j] + logb[j];
+        delta[j] = logs.log_start[j] + logb[j];
     }
     for t in 1..t_len {
         let (done, next) = delta.split_at_mut(t * k);
@@ -1489,7 +1564,7 @@ pub(crate) fn viterbi(chain: &Chain, logb: &[f64], path: &mut Vec<usize>) -> f64
         for j in 0..k {
             let mut best = f64::NEG_INFINITY;
             if chain.dense {
-                for (&p, &l) in prev.iter().zip(&chain.log_trans_t[j * k..(j + 1) * k]) {
+                for (&p, &l) in prev.iter().zip(&logs.log_trans_t[j * k..(j + 1) * k]) {
                     let v = p + l;
                     if v > best {
                         best = v;
@@ -1497,7 +1572,7 @@ pub(crate) fn viterbi(chain: &Chain, logb: &[f64], path: &mut Vec<usize>) -> f64
                 }
             } else {
                 for &(i, _) in &chain.preds[j] {
-                    let v = prev[i] + chain.log_trans[i * k + j];
+                    let v = prev[i] + logs.log_trans[i * k + j];
                     if v > best {
                         best = v;
                     }
@@ -1517,7 +1592,7 @@ pub(crate) fn viterbi(chain: &Chain, logb: &[f64], path: &mut Vec<usize>) -> f64
         let mut best = f64::NEG_INFINITY;
         let mut arg = 0;
         for (i, &d) in row.iter().enumerate() {
-            let v = d + chain.log_trans[i * k + state];
+            let v = d + logs.log_trans[i * k + state];
             if v > best {
                 best = v;
                 arg = i;

@@ -21,8 +21,8 @@ use rand_distr::{Distribution, StandardNormal};
 use serde::{Deserialize, Serialize};
 
 use crate::core::{
-    Chain, ForwardState, Lattice, argmax, emission_factors, forward_backward, forward_log_likelihood, forward_step,
-    scaled_stride, viterbi,
+    Chain, ForwardState, Lattice, LogProduct, argmax, emission_factors, forward_backward, forward_log_likelihood,
+    forward_step, scaled_stride, viterbi,
 };
 use crate::data::Sequences;
 use crate::error::{HmmError, Result};
@@ -407,15 +407,27 @@ impl GaussianHmm {
                 let mut konst = vec![0.0; k];
                 for s in 0..k {
                     let mut c = -0.5 * d as f64 * LN_2PI;
+                    let vars = &self.covars[s * d..(s + 1) * d];
                     for j in 0..d {
-                        let var = self.covars[s * d + j];
+                        let var = vars[j];
                         let mu = self.means[s * d + j] - center[j];
                         let p = 1.0 / var;
                         w[j * k + s] = -0.5 * p;
                         w[(d + j) * k + s] = mu * p;
-                        c -= 0.5 * (var.ln() + mu * mu * p);
+                        c -= 0.5 * mu * mu * p;
                     }
-                    konst[s] = c;
+                    // ln Π var with one logarithm (training rebuilds these terms every iteration).
+                    let log_det = if vars.iter().all(|v| v.is_normal()) {
+                        vars.iter()
+                            .fold(LogProduct::new(), |mut acc, &v| {
+                                acc.mul(v);
+                                acc
+                            })
+                            .ln()
+                    } else {
+                        vars.iter().map(|v| v.ln()).sum()
+                    };
+                    konst[s] = c - 0.5 * log_det;
                 }
                 Ok(Terms::Diagonal { w, konst })
             }

@@ -273,12 +273,12 @@ class GaussianHMM(_BaseHMM):
             rust_init += "".join(c for c in "st" if self._needs_init(c, {"s": "startprob_", "t": "transmat_"}[c]))
         if self._needs_init("m", "means_"):
             rust_init += "m"
-        if self._needs_init("c", "covars_") and not (self.topology != "ergodic" and "m" in rust_init):
+        if self._needs_init("c", "_covars_") and not (self.topology != "ergodic" and "m" in rust_init):
             cv = np.cov(X.T) + self.min_covar * np.eye(d) if n > 1 else np.eye(d) * (1.0 + self.min_covar)
             cv = np.atleast_2d(cv)
             self._covars_ = np.tile(np.diag(cv), (self.n_components, 1)) if self.covariance_type == "diag" \
                 else np.tile(cv, (self.n_components, 1, 1))
-        elif self._needs_init("c", "covars_"):
+        elif self._needs_init("c", "_covars_"):
             rust_init += "c"
         model = _mneme.GaussianModel(self.n_components, d, self.covariance_type, self.topology)
         model.set(
