@@ -112,7 +112,7 @@ def make(module, k, iters, params):
     return m
 
 
-def fit_case(name, X, lengths, k, iters, ltr, rounds, reps=1):
+def fit_case(name, X, lengths, k, iters, ltr, rounds, reps=3):
     params = init_params(X, k, lengths, ltr)
     models = {}
 
@@ -139,10 +139,10 @@ def hmm_cases(rounds):
     fit_case("B: fit, 60 x 100 frames, K=8 left-to-right, 20 iterations", X[:6000], lengths, 8, 20, True, rounds)
     fit_case("C: fit, one segment T=90, K=8 left-to-right, 15 iterations", X[3000:3090], [90], 8, 15, True,
              rounds, reps=10)
-    t_ref, t_ours = best_of_both(lambda: ref.score(X), lambda: ours.score(X), rounds)
+    t_ref, t_ours = best_of_both(lambda: ref.score(X), lambda: ours.score(X), rounds, 3)
     print(f"| S: score, T=12000, K=10 | {1e3 * t_ref:.1f} ms | {1e3 * t_ours:.2f} ms | {t_ref / t_ours:.1f}x | "
           f"{abs(ref.score(X) - ours.score(X)) / abs(ref.score(X)):.0e} rel. |")
-    t_ref, t_ours = best_of_both(lambda: ref.decode(X), lambda: ours.decode(X), rounds)
+    t_ref, t_ours = best_of_both(lambda: ref.decode(X), lambda: ours.decode(X), rounds, 3)
     same = bool((ref.decode(X)[1] == ours.decode(X)[1]).all())
     print(f"| V: decode (Viterbi), T=12000, K=10 | {1e3 * t_ref:.1f} ms | {1e3 * t_ours:.2f} ms | "
           f"{t_ref / t_ours:.1f}x | paths {'identical' if same else 'DIFFER'} |")

@@ -118,11 +118,19 @@ impl Chain {
 /// Column block of [`mix_rows`]: eight doubles, held in registers across the whole sum.
 const BLOCK: usize = 8;
 
-/// Row stride of the padded transition matrices: 8, 16 or 32 (a power of two, for the fixed-width
-/// kernels) up to 32 states, a multiple of [`BLOCK`] beyond.
+/// Row stride of the padded transition matrices: 4, 8, 12, 16, 24 or 32 (the fixed-width kernels'
+/// widths) up to 32 states, a multiple of [`BLOCK`] beyond. Narrow padding keeps the scaled pass's
+/// arrays (and the memory traffic through them) close to K wide.
 #[inline(always)]
 fn padded_width(k: usize) -> usize {
-    if k <= 32 { k.next_power_of_two().max(BLOCK) } else { k.div_ceil(BLOCK) * BLOCK }
+    match k {
+        0..=4 => 4,
+        5..=8 => 8,
+        9..=12 => 12,
+        13..=16 => 16,
+        17..=24 => 24,
+        _ => k.div_ceil(BLOCK) * BLOCK,
+    }
 }
 
 /// K x K matrix `f(i, j)` with each row padded with zeros to [`padded_width`].
@@ -149,8 +157,12 @@ fn mix_rows(x: &[f64], m: &[f64], out: &mut [f64]) {
         mix_block::<{ 2 * BLOCK }>(x, m, stride, jb, out);
         jb += 2 * BLOCK;
     }
-    if jb < stride {
+    if jb + BLOCK <= stride {
         mix_block::<BLOCK>(x, m, stride, jb, out);
+        jb += BLOCK;
+    }
+    if jb < stride {
+        mix_block::<4>(x, m, stride, jb, out);
     }
 }
 
@@ -207,18 +219,17 @@ fn mix_fixed<const S: usize>(x: &[f64], m: &[f64]) -> [f64; S] {
     even
 }
 
-/// Pairwise sum of S values (S a power of two): log2(S) dependent additions instead of S.
+/// Sum of S values (S a multiple of 4) in four lanes, then pairwise: S/4 + 1 dependent additions
+/// instead of S.
 #[inline(always)]
 fn tree_sum<const S: usize>(v: &[f64; S]) -> f64 {
-    let mut a = *v;
-    let mut n = S;
-    while n > 1 {
-        n /= 2;
-        for i in 0..n {
-            a[i] += a[i + n];
+    let mut lanes = [v[0], v[1], v[2], v[3]];
+    for c in (4..S).step_by(4) {
+        for l in 0..4 {
+            lanes[l] += v[c + l];
         }
     }
-    a[0]
+    (lanes[0] + lanes[2]) + (lanes[1] + lanes[3])
 }
 
 /// Running product of positive factors kept as mantissa and binary exponent, so that the sum of
@@ -1147,8 +1158,11 @@ fn forward_backward_scaled(
     };
     let mut bwd = ScaledBackward { chain, emit, stride: st, beta, beta_norm, w };
     let ok = match if chain.mix_dense() && k <= 32 { st } else { 0 } {
+        4 => run_recursions::<4>(&mut fwd, &mut bwd, t_len, split),
         8 => run_recursions::<8>(&mut fwd, &mut bwd, t_len, split),
+        12 => run_recursions::<12>(&mut fwd, &mut bwd, t_len, split),
         16 => run_recursions::<16>(&mut fwd, &mut bwd, t_len, split),
+        24 => run_recursions::<24>(&mut fwd, &mut bwd, t_len, split),
         32 => run_recursions::<32>(&mut fwd, &mut bwd, t_len, split),
         _ => run_recursions::<0>(&mut fwd, &mut bwd, t_len, split),
     };
