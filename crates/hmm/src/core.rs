@@ -2,14 +2,17 @@
 //! probabilities, so Gaussian and categorical models use the same code.
 //!
 //! All results are exact over the whole double range; three paths get there cheaply:
-//! * forward-backward first runs Rabiner's classic scaled recursion: the emission factors of the
-//!   whole sequence in one vectorised pass, then per frame one mixing product (whole padded rows,
-//!   summed in registers) and a normalisation, nothing transcendental. Scaling drops what falls
-//!   below 1e-290 of a frame's mass; the backward pass is computed for dropped states too, and
-//!   since the recursions are linear, mass δ dropped at (t, j) moves the likelihood and every
-//!   posterior by at most δ·β_t(j). The result is kept when the bound on all drops together is
-//!   below 1e-20 (a state the data later returns to, which only dropped mass could reach, fails
-//!   it); otherwise the sequence goes to
+//! * forward-backward first runs Rabiner's classic scaled recursion when every transition
+//!   probability is at least 1e-200: the emission factors of the whole sequence in one vectorised
+//!   pass, then per frame one mixing product (whole padded rows, summed in registers) and a
+//!   normalisation, nothing transcendental; forward and backward independent, interleaved or on
+//!   two threads. Scaling drops what falls below 1e-290 of a frame's mass, but every state
+//!   receives at least the smallest transition probability ε of the previous frame's mass, so
+//!   the drops of all frames together bound the relative error of every value by Σ drops / ε; the
+//!   result is kept when that is below 1e-20. Chains with (near-)impossible transitions, such as
+//!   left-to-right ones, cannot refill a state that fell behind, and a dropped state the data
+//!   returns to would be lost for good (the forward and backward passes can each drop the other's
+//!   evidence for it); they go, like a failed check, to
 //! * the exact pass (for sparse chains: a plain log-space recursion that combines each state's one
 //!   or two neighbours with log-add-exp, rarely needing an exponential), in which every state
 //!   carries its log forward (and backward) value and the mixing sums use probability space only
@@ -679,8 +682,8 @@ fn forward_backward_log_sparse(
     ll
 }
 
-/// Forward-backward keeps the scaled result only if the posterior mass of everything scaling
-/// dropped is at most this (absolute, summed over all frames; see [`ScaledForward`]).
+/// Forward-backward keeps the scaled result only if the bound on every value's relative error from
+/// what scaling dropped is at most this (see [`ScaledForward`]).
 const DROPPED_TOLERANCE: f64 = 1e-20;
 /// The most one product that underflows can lose: the smallest normal double.
 const UNDERFLOW: f64 = 2.3e-308;
@@ -752,6 +755,16 @@ impl Reach {
     }
 }
 
+/// The smallest of `values` over the states that may hold mass (+∞ if none).
+#[inline(always)]
+fn min_reachable(values: &[f64], reach: &Reach) -> f64 {
+    if reach.all {
+        values.iter().fold(f64::INFINITY, |m, &v| if v < m { v } else { m })
+    } else {
+        values.iter().zip(&reach.states).fold(f64::INFINITY, |m, (&v, &ok)| if ok && v < m { v } else { m })
+    }
+}
+
 /// Emission factors of a block of frames (log emissions `logb`, rows of K): e_t(j) =
 /// exp(log b_t(j) − shift_t) with shift_t the frame's largest log emission, in rows of `stride`
 /// values (padding zero), exponentials vectorised ([`exp_kernel`]). A frame whose fed states all
@@ -792,16 +805,17 @@ fn emission_factors_any<const FMA: bool>(logb: &[f64], k: usize, stride: usize, 
 /// the log-likelihood as shifts plus the log of the product of frame normalisers.
 ///
 /// Scaling drops mass: forward values below [`LOST`] (flushed to keep clear of subnormals),
-/// emission factors below e^-700 and products that underflow.
+/// emission factors below e^-700 and products that underflow. `drop_bound[t]` bounds what frame t
+/// dropped, relative to its normalised mass (K times the largest single drop: LOST, e^-700 or an
+/// underflowed product, over the frame normaliser).
 /// * `strict` (forward-only scoring): a state that may have been fed by dropped mass must keep more
 ///   than [`LOST_MARGIN`], so that the drop is negligible beside it; otherwise the pass fails.
-/// * otherwise the drops are bounded and left to [`forward_backward_scaled`] to weigh: by
-///   linearity, mass δ dropped at (t, j) changes the likelihood and every posterior by at most
-///   δ·β_t(j) / Σ_i α_t(i) β_t(i) (β: the backward values, which the backward pass computes for
-///   dropped states too). `drop_bound[t]` bounds the total mass frame t dropped (K times the
-///   largest single drop: LOST, e^-700 or an underflowed product, over the frame normaliser), so
-///   `drop_bound[t] · max_j β_t(j)` bounds its effect. A state is therefore dropped only when its
-///   future cannot lift it back.
+/// * otherwise (forward-backward, chains whose smallest transition probability ε is at least
+///   [`MIN_TRANSITION`]): every state receives at least ε of each frame's normalised mass, so if
+///   every value carries relative error at most c before frame t, it carries at most
+///   c + drop_bound[t] / ε after it (the recursion is linear and positive). Summed over frames
+///   (with the backward pass's own flushing, counted the same way) this must stay below
+///   [`DROPPED_TOLERANCE`] for [`forward_backward_scaled`] to keep its result.
 ///
 /// A frame whose fed states all fall too far below the best reachable state is redone relative to
 /// the best fed state; its factors are recorded as a patch (the backward pass may already have
@@ -823,6 +837,8 @@ struct ScaledForward<'a> {
     reach: Reach,
     shifts: f64,
     product: LogProduct,
+    /// Bound on every forward value's relative error from what scaling dropped (see above).
+    error: f64,
 }
 
 impl ScaledForward<'_> {
@@ -894,8 +910,8 @@ impl ScaledForward<'_> {
                 self.lost[j] = a_row[j] == 0.0 && self.pred[j] > 0.0;
             }
         }
-        self.finish(t, sum);
-        true
+        let fed_min = min_reachable(&self.pred[..k], &self.reach);
+        self.finish(t, sum, fed_min)
     }
 
     /// [`Self::step`] for chains mixed with whole rows padded to S = stride (K ≤ 32, not strict):
@@ -926,34 +942,49 @@ impl ScaledForward<'_> {
         if t > 0 {
             self.reach.step(chain);
         }
+        let fed_min = min_reachable(&pred[..k], &self.reach);
         let inv = 1.0 / sum;
         let a_row: &mut [f64; S] = (&mut self.alpha[t * S..(t + 1) * S]).try_into().expect("padded row");
         for c in 0..S {
             let v = prod[c] * inv;
             a_row[c] = if v < LOST { 0.0 } else { v };
         }
-        self.finish(t, sum);
-        true
+        self.finish(t, sum, fed_min)
     }
 
-    /// Bookkeeping of frame t, whose normaliser was `sum`.
+    /// Bookkeeping of frame t, whose normaliser was `sum` and whose smallest mixing sum over the
+    /// states that may hold mass was `fed_min`: what the previous frame dropped (and products
+    /// that underflowed) is at most this frame's error bound times every state's share.
+    /// False (give up) once the bound exceeds [`DROPPED_TOLERANCE`] outside `strict` mode, which
+    /// does not use it: a chain that cannot refill a dropped state (left-to-right, once a state
+    /// falls behind) stops at the first such frame instead of finishing a pass that will be redone.
     #[inline(always)]
-    fn finish(&mut self, t: usize, sum: f64) {
+    fn finish(&mut self, t: usize, sum: f64, fed_min: f64) -> bool {
         let k = self.chain.k as f64;
-        self.drop_bound[t] = k * LOST.max((EXP_CUTOFF_LINEAR + k * UNDERFLOW) / sum);
+        if t > 0 {
+            self.error += (self.drop_bound[t - 1] + k * UNDERFLOW) / fed_min;
+        }
+        self.drop_bound[t] = k * LOST.max(EXP_CUTOFF_LINEAR / sum);
         self.shifts += self.shift[t];
         self.product.mul(sum);
+        self.strict || self.error <= DROPPED_TOLERANCE
     }
 
     fn log_likelihood(&self) -> f64 {
         self.shifts + self.product.ln()
     }
+
+    /// The error bound including the last frame's drops (weighed by its uniform backward values).
+    fn error_bound(&self) -> f64 {
+        self.error + self.drop_bound.last().copied().unwrap_or(0.0)
+    }
 }
 
 /// The backward recursion, one frame per [`ScaledBackward::step`] (frames in reverse order), each
 /// frame normalised on its own (to sum 1), so that it needs nothing from the forward pass.
-/// Values below [`LOST`] are flushed: mass η flushed at (t, i) moves the results by at most
-/// α_t(i)·η / Σ_i α_t(i) β_t(i), counted with the forward drops.
+/// Values below [`LOST`] are flushed; with every transition at least ε, each state of frame t-1
+/// receives at least ε·Σ_j w_t(j), so the flushing of frame t adds at most K·LOST / (ε·Σ_j w_t(j))
+/// to every value's relative error (`flush_bound` keeps the sum without the 1/ε).
 struct ScaledBackward<'a> {
     chain: &'a Chain,
     emit: &'a [f64],
@@ -961,6 +992,8 @@ struct ScaledBackward<'a> {
     beta: &'a mut [f64],
     beta_norm: &'a mut [f64],
     w: &'a mut [f64],
+    /// Bound on every backward value's relative error from the flushing (see above).
+    error: f64,
 }
 
 impl ScaledBackward<'_> {
@@ -982,6 +1015,7 @@ impl ScaledBackward<'_> {
         for ((w, &e), &b) in w.iter_mut().zip(e).zip(next) {
             *w = e * b;
         }
+        let e_max = e.iter().fold(0.0f64, |m, &v| m.max(v));
         let b_t = &mut head[t * st..t * st + k];
         if chain.mix_dense() {
             // β_t = Σ_j w_j A[:, j].
@@ -991,6 +1025,8 @@ impl ScaledBackward<'_> {
                 b_t[i] = chain.succs[i].iter().map(|&(j, a)| a * w[j]).sum::<f64>();
             }
         }
+        let u_min = b_t.iter().fold(f64::INFINITY, |m, &v| if v < m { v } else { m });
+        self.error += k as f64 * LOST * e_max / u_min;
         let norm: f64 = b_t.iter().sum();
         // A frame no state can continue from: leave it at zero (the posteriors' check fails).
         let inv = if norm > 0.0 { 1.0 / norm } else { 0.0 };
@@ -1016,7 +1052,10 @@ impl ScaledBackward<'_> {
         }
         let w_row: &mut [f64; S] = (&mut self.w[t * S..(t + 1) * S]).try_into().expect("padded row");
         *w_row = w;
+        let e_max = e.iter().fold(0.0f64, |m, &v| m.max(v));
         let u = mix_fixed::<S>(&w[..k], &self.chain.trans_t_pad);
+        let u_min = u[..k].iter().fold(f64::INFINITY, |m, &v| if v < m { v } else { m });
+        self.error += k as f64 * LOST * e_max / u_min;
         let norm = tree_sum(&u);
         let inv = if norm > 0.0 { 1.0 / norm } else { 0.0 };
         let b_row: &mut [f64; S] = (&mut self.beta[t * S..(t + 1) * S]).try_into().expect("padded row");
@@ -1155,8 +1194,9 @@ fn forward_backward_scaled(
         reach: Reach::start(chain, reach),
         shifts: 0.0,
         product: LogProduct::new(),
+        error: 0.0,
     };
-    let mut bwd = ScaledBackward { chain, emit, stride: st, beta, beta_norm, w };
+    let mut bwd = ScaledBackward { chain, emit, stride: st, beta, beta_norm, w, error: 0.0 };
     let ok = match if chain.mix_dense() && k <= 32 { st } else { 0 } {
         4 => run_recursions::<4>(&mut fwd, &mut bwd, t_len, split),
         8 => run_recursions::<8>(&mut fwd, &mut bwd, t_len, split),
@@ -1170,28 +1210,37 @@ fn forward_backward_scaled(
         return None;
     }
     let ll = fwd.log_likelihood();
+    let fwd_error = fwd.error_bound();
+    let mut bwd_error = bwd.error;
     if !patches.is_empty() {
         // Frames the forward pass redid: the backward pass must see the same factors.
         for (p, &(t, _)) in patches.iter().enumerate() {
             emit[t * st..t * st + k].copy_from_slice(&patch_emit[p * k..(p + 1) * k]);
         }
-        let mut bwd = ScaledBackward { chain, emit, stride: st, beta, beta_norm, w };
+        let mut bwd = ScaledBackward { chain, emit, stride: st, beta, beta_norm, w, error: 0.0 };
         for t in (0..t_len).rev() {
             bwd.step(t, t_len);
         }
+        bwd_error = bwd.error;
     }
-    // Posteriors, the weight of what was dropped and the transition counts, in fixed blocks of
+    // The first frame's flushed backward values, weighed by its posterior mass.
+    let s0: f64 = alpha[..k].iter().zip(&beta[..k]).map(|(a, b)| a * b).sum();
+    let error = fwd_error + bwd_error + k as f64 * LOST / s0;
+    if error.is_nan() || error > DROPPED_TOLERANCE {
+        return None;
+    }
+    // Posteriors and transition counts, in fixed blocks of
     // frames (in parallel when allowed; summed in block order either way, so the result does not
     // depend on it).
-    let (alpha, beta, w, drop_bound, beta_norm) = (&*alpha, &*beta, &*w, &*drop_bound, &*beta_norm);
+    let (alpha, beta, w, beta_norm) = (&*alpha, &*beta, &*w, &*beta_norm);
     let want_xi = xi_sum.is_some();
-    let parts: Vec<Option<(f64, Vec<f64>)>> = if split && t_len >= SPLIT_FRAMES {
+    let parts: Vec<Option<Vec<f64>>> = if split && t_len >= SPLIT_FRAMES {
         gamma
             .par_chunks_mut(COMBINE_FRAMES * k)
             .enumerate()
             .map(|(b, g)| {
                 let t0 = b * COMBINE_FRAMES;
-                combine_block_dispatch(chain, st, t0, t_len, alpha, beta, w, drop_bound, beta_norm, g, want_xi)
+                combine_block_dispatch(chain, st, t0, t_len, alpha, beta, w, beta_norm, g, want_xi)
             })
             .collect()
     } else {
@@ -1199,21 +1248,15 @@ fn forward_backward_scaled(
         let mut parts = Vec::with_capacity(t_len.div_ceil(COMBINE_FRAMES));
         for (b, g) in gamma.chunks_mut(COMBINE_FRAMES * k).enumerate() {
             let t0 = b * COMBINE_FRAMES;
-            parts.push(combine_block(chain, st, t0, t_len, alpha, beta, w, drop_bound, beta_norm, g, want_xi));
+            parts.push(combine_block(chain, st, t0, t_len, alpha, beta, w, beta_norm, g, want_xi));
         }
         parts
     };
-    let mut dropped = 0.0;
     let mut xi_total = vec![0.0; if want_xi { k * k } else { 0 }];
     for part in parts {
-        let (d, x) = part?;
-        dropped += d;
-        for (a, b) in xi_total.iter_mut().zip(&x) {
+        for (a, b) in xi_total.iter_mut().zip(&part?) {
             *a += b;
         }
-    }
-    if dropped.is_nan() || dropped > DROPPED_TOLERANCE {
-        return None;
     }
     if let Some(xi) = xi_sum {
         for (x, t) in xi.iter_mut().zip(&xi_total) {
@@ -1236,11 +1279,10 @@ fn combine_block_dispatch(
     alpha: &[f64],
     beta: &[f64],
     w: &[f64],
-    drop_bound: &[f64],
     beta_norm: &[f64],
     gamma: &mut [f64],
     want_xi: bool,
-) -> Option<(f64, Vec<f64>)> {
+) -> Option<Vec<f64>> {
     #[cfg(target_arch = "x86_64")]
     if std::arch::is_x86_feature_detected!("avx2") {
         #[target_feature(enable = "avx2")]
@@ -1253,22 +1295,20 @@ fn combine_block_dispatch(
             alpha: &[f64],
             beta: &[f64],
             w: &[f64],
-            drop_bound: &[f64],
             beta_norm: &[f64],
             gamma: &mut [f64],
             want_xi: bool,
-        ) -> Option<(f64, Vec<f64>)> {
-            combine_block(chain, st, t0, t_len, alpha, beta, w, drop_bound, beta_norm, gamma, want_xi)
+        ) -> Option<Vec<f64>> {
+            combine_block(chain, st, t0, t_len, alpha, beta, w, beta_norm, gamma, want_xi)
         }
         // SAFETY: AVX2 is present (checked just above).
-        return unsafe { avx2(chain, st, t0, t_len, alpha, beta, w, drop_bound, beta_norm, gamma, want_xi) };
+        return unsafe { avx2(chain, st, t0, t_len, alpha, beta, w, beta_norm, gamma, want_xi) };
     }
-    combine_block(chain, st, t0, t_len, alpha, beta, w, drop_bound, beta_norm, gamma, want_xi)
+    combine_block(chain, st, t0, t_len, alpha, beta, w, beta_norm, gamma, want_xi)
 }
 
-/// Posteriors of the frames from `t0` (as many as `gamma` holds), the weight of what scaling
-/// dropped there, and their transition counts Σ_t ξ_t(i, j) (K x K, if `want_xi`); `None` when a
-/// frame has no posterior mass.
+/// Posteriors of the frames from `t0` (as many as `gamma` holds) and their transition counts
+/// Σ_t ξ_t(i, j) (K x K, if `want_xi`); `None` when a frame has no posterior mass.
 #[allow(clippy::too_many_arguments)]
 #[inline(always)]
 fn combine_block(
@@ -1279,26 +1319,22 @@ fn combine_block(
     alpha: &[f64],
     beta: &[f64],
     w: &[f64],
-    drop_bound: &[f64],
     beta_norm: &[f64],
     gamma: &mut [f64],
     want_xi: bool,
-) -> Option<(f64, Vec<f64>)> {
+) -> Option<Vec<f64>> {
     let k = chain.k;
     let n = gamma.len() / k;
     // Frames of this block that have a successor, and their forward values scaled for ξ.
     let n_xi = n.min(t_len - 1 - t0.min(t_len - 1));
     let mut alpha_xi = vec![0.0; if want_xi { n_xi * st } else { 0 }];
-    let mut dropped = 0.0;
     for (i, g_t) in gamma.chunks_exact_mut(k).enumerate() {
         let t = t0 + i;
         let (a_t, b_t) = (&alpha[t * st..t * st + k], &beta[t * st..t * st + k]);
         let mut s = 0.0;
-        let mut b_max = 0.0f64;
         for ((g, &a), &b) in g_t.iter_mut().zip(a_t).zip(b_t) {
             *g = a * b;
             s += *g;
-            b_max = b_max.max(b);
         }
         if !(s > SAFE_SUM && s.is_finite()) {
             return None;
@@ -1307,7 +1343,6 @@ fn combine_block(
         for g in g_t.iter_mut() {
             *g *= inv;
         }
-        dropped += (drop_bound[t] * b_max + LOST) * inv;
         if want_xi && i < n_xi {
             // Σ_ij α_t(i) a_ij w_t(j) = Σ_i α_t(i) β_t(i) · norm_t.
             let scale = inv / beta_norm[t];
@@ -1344,7 +1379,7 @@ fn combine_block(
             }
         }
     }
-    Some((dropped, xi))
+    Some(xi)
 }
 
 /// The scaled forward pass alone, in `strict` mode (forward-only scoring, see [`ScaledForward`]):
@@ -1381,6 +1416,7 @@ fn scaled_log_likelihood(chain: &Chain, logb: &[f64], lattice: &mut ScaledLattic
         reach: Reach::start(chain, reach),
         shifts: 0.0,
         product: LogProduct::new(),
+        error: 0.0,
     };
     (0..t_len).all(|t| fwd.step(t)).then(|| fwd.log_likelihood())
 }
@@ -1777,45 +1813,87 @@ mod tests {
             }
         }
         // The test must exercise both outcomes.
-        assert!(answered > 200 && declined > 0, "answered {answered}, declined {declined}");
+        assert!(answered > 100 && declined > 0, "answered {answered}, declined {declined}");
     }
 
     #[test]
     fn a_dropped_state_the_data_returns_to_is_not_lost() {
-        // Left-to-right, 4 states, starting in state 0: the data first favours state 3 by 10 nats
-        // per frame for `away` frames (the forward mass leaves state 0, which falls below 1e-290
-        // after ~67 frames and is dropped), then favours state 0 by 10 nats per frame for `back`
-        // frames. The chain cannot re-enter state 0, so only the dropped mass can explain the
-        // return: for long returns the exact posteriors put it back on state 0 for the whole
-        // sequence. The scaled pass must decline whenever that matters, or agree. (Without the
-        // weighing of dropped mass, `away` = 68-70 with long returns gives wrong posteriors.)
+        // 4 states, starting in state 0: the data first favours state 3 by 10 nats per frame for
+        // `away` frames (the forward mass leaves state 0, which falls below 1e-290 after ~67
+        // frames and is dropped), then favours state 0 by 10 nats per frame for `back` frames.
+        // Left-to-right (`eps` = 0), only the dropped mass can explain the return: for long
+        // returns the exact posteriors put it back on state 0 for the whole sequence, and the
+        // scaled pass must decline once state 0 is dropped. With every transition at least `eps`,
+        // state 0 is refilled each frame and the scaled pass must answer, and agree with the
+        // exact pass, returns included.
         let k = 4;
-        let mut trans = vec![0.0; k * k];
-        for i in 0..k {
-            trans[i * k + i] = if i + 1 < k { 0.9 } else { 1.0 };
-            if i + 1 < k {
-                trans[i * k + i + 1] = 0.1;
-            }
-        }
-        let c = Chain::new(&[1.0, 0.0, 0.0, 0.0], &trans);
-        let (mut answered, mut declined) = (0, 0);
-        for (away, back) in (66..74).flat_map(|a| (0..=100).step_by(2).map(move |b| (a, b))) {
-            let mut logb = Vec::new();
-            for t in 0..away + back {
-                let (zero, three) = if t < away { (-10.0, 0.0) } else { (10.0, 0.0) };
-                logb.extend_from_slice(&[zero, -20.0, -20.0, three]);
-            }
-            let (ll, gamma, xi) = exact(&c, &logb);
-            match scaled(&c, &logb) {
-                Some((ll_s, gamma_s, xi_s)) => {
-                    answered += 1;
-                    assert!((ll_s - ll).abs() <= 1e-12 * ll.abs(), "away {away}, back {back}: ll {ll_s} vs {ll}");
-                    assert!(close(&gamma_s, &gamma, 1e-11), "away {away}, back {back}: posteriors differ");
-                    assert!(close(&xi_s, &xi, 1e-10), "away {away}, back {back}: transition counts differ");
+        for eps in [0.0, 1e-250, 1e-150, 1e-3] {
+            let mut trans = vec![eps; k * k];
+            for i in 0..k {
+                trans[i * k + i] = if i + 1 < k { 0.9 } else { 1.0 };
+                if i + 1 < k {
+                    trans[i * k + i + 1] = 0.1;
                 }
-                None => declined += 1,
+                let sum: f64 = trans[i * k..(i + 1) * k].iter().sum();
+                trans[i * k..(i + 1) * k].iter_mut().for_each(|a| *a /= sum);
+            }
+            let c = Chain::new(&[1.0, 0.0, 0.0, 0.0], &trans);
+            let (mut answered, mut declined) = (0, 0);
+            for (away, back) in (60..76).step_by(3).flat_map(|a| (0..=100).step_by(4).map(move |b| (a, b))) {
+                let mut logb = Vec::new();
+                for t in 0..away + back {
+                    let (zero, three) = if t < away { (-10.0, 0.0) } else { (10.0, 0.0) };
+                    logb.extend_from_slice(&[zero, -20.0, -20.0, three]);
+                }
+                let (ll, gamma, xi) = exact(&c, &logb);
+                match scaled(&c, &logb) {
+                    Some((ll_s, gamma_s, xi_s)) => {
+                        answered += 1;
+                        let case = format!("eps {eps:e}, away {away}, back {back}");
+                        assert!((ll_s - ll).abs() <= 1e-12 * ll.abs(), "{case}: ll {ll_s} vs {ll}");
+                        assert!(close(&gamma_s, &gamma, 1e-11), "{case}: posteriors differ");
+                        assert!(close(&xi_s, &xi, 1e-10), "{case}: transition counts differ");
+                    }
+                    None => declined += 1,
+                }
+            }
+            if eps == 0.0 {
+                assert!(declined > 0, "left-to-right: a dropped state cannot be vouched for");
+            } else {
+                assert_eq!(declined, 0, "eps {eps:e}: refilled states need no exact pass");
+                assert!(answered > 0);
             }
         }
-        assert!(answered > 0 && declined > 0, "answered {answered}, declined {declined}");
+    }
+
+    mod window {
+        include!("testdata/left_to_right_return.rs");
+    }
+
+    #[test]
+    fn left_to_right_return_to_a_skipped_state() {
+        // A real failure (see the data file): the absorbing last state fits the first 62 frames
+        // best, state 5 the rest. A scaled pass drops the early route through states 1-6 (e^-700
+        // behind) in the forward direction and state 7 near the end in the backward direction:
+        // each removes the other's evidence. Forward-backward must match the exact pass.
+        let k = 8;
+        let mut trans = vec![0.0; k * k];
+        for (i, &stay) in window::STAY.iter().enumerate() {
+            trans[i * k + i] = stay;
+            if i + 1 < k {
+                trans[i * k + i + 1] = 1.0 - stay;
+            }
+        }
+        let mut start = vec![0.0; k];
+        start[0] = 1.0;
+        let c = Chain::new(&start, &trans);
+        let logb: Vec<f64> = window::LOGB.iter().flatten().copied().collect();
+        let (ll, gamma, _) = exact(&c, &logb);
+        let mut lattice = Lattice::default();
+        let mut g = vec![0.0; logb.len()];
+        let mut xi = vec![0.0; k * k];
+        let ll_fb = forward_backward(&c, &logb, &mut lattice, &mut g, Some(&mut xi), false);
+        assert!((ll_fb - ll).abs() <= 1e-9 * ll.abs(), "forward-backward {ll_fb} vs exact {ll}");
+        assert!(close(&g, &gamma, 1e-9));
     }
 }
