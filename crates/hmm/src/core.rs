@@ -631,6 +631,33 @@ fn forward_backward_log_sparse(
     gamma: &mut [f64],
     xi_sum: Option<&mut [f64]>,
 ) -> f64 {
+    #[cfg(target_arch = "x86_64")]
+    if std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("fma") {
+        #[target_feature(enable = "avx2,fma")]
+        unsafe fn avx2_fma(
+            chain: &Chain,
+            logb: &[f64],
+            lattice: &mut Lattice,
+            gamma: &mut [f64],
+            xi_sum: Option<&mut [f64]>,
+        ) -> f64 {
+            forward_backward_log_sparse_any::<true>(chain, logb, lattice, gamma, xi_sum)
+        }
+        // SAFETY: AVX2 and FMA are present (checked just above).
+        return unsafe { avx2_fma(chain, logb, lattice, gamma, xi_sum) };
+    }
+    forward_backward_log_sparse_any::<false>(chain, logb, lattice, gamma, xi_sum)
+}
+
+/// [`forward_backward_log_sparse`]; `FMA` as in [`emission_factors_any`].
+#[inline(always)]
+fn forward_backward_log_sparse_any<const FMA: bool>(
+    chain: &Chain,
+    logb: &[f64],
+    lattice: &mut Lattice,
+    gamma: &mut [f64],
+    xi_sum: Option<&mut [f64]>,
+) -> f64 {
     let k = chain.k;
     let logs = chain.logs();
     let t_len = logb.len() / k;
@@ -650,33 +677,44 @@ fn forward_backward_log_sparse(
             lb[t * k + i] = acc;
         }
     }
-    for t in 0..t_len {
-        let row = &mut gamma[t * k..(t + 1) * k];
-        let mut s = 0.0;
-        for i in 0..k {
-            row[i] = exp_or_zero(la[t * k + i] + lb[t * k + i] - ll);
-            s += row[i];
-        }
+    // Posteriors and transition terms as logarithms first, then all exponentials in one
+    // vectorised pass ([`exp_kernel`]).
+    for ((g, &a), &b) in gamma.iter_mut().zip(la.iter()).zip(lb.iter()) {
+        *g = a + b - ll;
+    }
+    for g in gamma.iter_mut() {
+        *g = exp_kernel::<FMA>(*g);
+    }
+    for row in gamma.chunks_exact_mut(k) {
+        let s: f64 = row.iter().sum();
         if s > 0.0 {
             for g in row.iter_mut() {
                 *g /= s;
             }
         }
     }
-    if let Some(xi) = xi_sum {
-        for t in 0..t_len - 1 {
-            for i in 0..k {
+    if let Some(xi) = xi_sum
+        && t_len > 1
+    {
+        let edges: Vec<(usize, usize)> =
+            (0..k).flat_map(|i| chain.succs[i].iter().map(move |&(j, _)| (i, j))).collect();
+        let n = edges.len();
+        let terms = &mut lattice.w;
+        terms.clear();
+        terms.resize((t_len - 1) * n, 0.0);
+        for (t, row) in terms.chunks_exact_mut(n).enumerate() {
+            for (x, &(i, j)) in row.iter_mut().zip(&edges) {
                 // No cut-off on the forward term alone: with densities (log b > 0) the backward
                 // term can make up for a forward term far below e^-700.
-                let a = la[t * k + i] - ll;
-                if a == f64::NEG_INFINITY {
-                    continue;
-                }
-                for &(j, _) in &chain.succs[i] {
-                    xi[i * k + j] +=
-                        exp_or_zero(a + logs.log_trans[i * k + j] + logb[(t + 1) * k + j] + lb[(t + 1) * k + j]);
-                }
+                *x = la[t * k + i] - ll + logs.log_trans[i * k + j] + logb[(t + 1) * k + j] + lb[(t + 1) * k + j];
             }
+        }
+        for x in terms.iter_mut() {
+            *x = exp_kernel::<FMA>(*x);
+        }
+        // Summed frame by frame for each transition, in frame order.
+        for (e, &(i, j)) in edges.iter().enumerate() {
+            xi[i * k + j] += terms.iter().skip(e).step_by(n).sum::<f64>();
         }
     }
     ll
