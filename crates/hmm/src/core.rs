@@ -2,17 +2,16 @@
 //! probabilities, so Gaussian and categorical models use the same code.
 //!
 //! All results are exact over the whole double range; three paths get there cheaply:
-//! * forward-backward first runs Rabiner's classic scaled recursion when every transition
-//!   probability is at least 1e-200: the emission factors of the whole sequence in one vectorised
-//!   pass, then per frame one mixing product (whole padded rows, summed in registers) and a
-//!   normalisation, nothing transcendental; forward and backward independent, interleaved or on
-//!   two threads. Scaling drops what falls below 1e-290 of a frame's mass, but every state
-//!   receives at least the smallest transition probability ε of the previous frame's mass, so
-//!   the drops of all frames together bound the relative error of every value by Σ drops / ε; the
-//!   result is kept when that is below 1e-20. Chains with (near-)impossible transitions, such as
-//!   left-to-right ones, cannot refill a state that fell behind, and a dropped state the data
-//!   returns to would be lost for good (the forward and backward passes can each drop the other's
-//!   evidence for it); they go, like a failed check, to
+//! * forward-backward first runs Rabiner's classic scaled recursion: the emission factors of the
+//!   whole sequence in one vectorised pass, then per frame one mixing product (whole padded rows,
+//!   summed in registers) and a normalisation, nothing transcendental; forward and backward
+//!   independent, interleaved or on two threads. Scaling drops what falls below 1e-290 of a
+//!   frame's mass; a bound on every value's relative error follows from the drops of each frame
+//!   over the smallest mixing sum any reachable state received at the next, and the result is kept
+//!   when it is below 1e-20. Ergodic chains refill every state each frame and pass; left-to-right
+//!   chains cannot refill a state that fell behind, where a state the data returns to would be
+//!   lost for good (the forward and backward passes can each drop the other's evidence for it).
+//!   They stop at the first such frame and go, like any failed check, to
 //! * the exact pass (for sparse chains: a plain log-space recursion that combines each state's one
 //!   or two neighbours with log-add-exp, rarely needing an exponential), in which every state
 //!   carries its log forward (and backward) value and the mixing sums use probability space only
@@ -848,12 +847,17 @@ fn emission_factors_any<const FMA: bool>(logb: &[f64], k: usize, stride: usize, 
 /// underflowed product, over the frame normaliser).
 /// * `strict` (forward-only scoring): a state that may have been fed by dropped mass must keep more
 ///   than [`LOST_MARGIN`], so that the drop is negligible beside it; otherwise the pass fails.
-/// * otherwise (forward-backward, chains whose smallest transition probability ε is at least
-///   [`MIN_TRANSITION`]): every state receives at least ε of each frame's normalised mass, so if
-///   every value carries relative error at most c before frame t, it carries at most
-///   c + drop_bound[t] / ε after it (the recursion is linear and positive). Summed over frames
-///   (with the backward pass's own flushing, counted the same way) this must stay below
-///   [`DROPPED_TOLERANCE`] for [`forward_backward_scaled`] to keep its result.
+/// * otherwise (forward-backward) a bound, by induction over frames: if every reachable state's
+///   mixing sum at frame t is within a factor 1 + C[t] of the exact one, the states kept at t are
+///   within 1 + C[t] of exact, and each state dropped at t holds at most (1 + C[t])·`drop_bound[t]`/K.
+///   So at frame t+1 what the drops took from any state's mixing sum is at most `drop_bound[t]`,
+///   and relative to the smallest mixing sum any reachable state got there (`fed_min`):
+///   `C[t+1] = C[t] + (drop_bound[t] + K·UNDERFLOW) / fed_min`. The share of the posteriors that
+///   went through a dropped state is bounded the same way (it is what that state passes on), at
+///   the last frame by `drop_bound[T-1]`. Ergodic chains refill every state each frame and keep
+///   C tiny; a left-to-right chain cannot refill a state that fell behind (its mixing sum is 0)
+///   and fails at once. The backward pass is bounded the same way (see [`ScaledBackward`]); the
+///   sum must stay below [`DROPPED_TOLERANCE`] for [`forward_backward_scaled`] to keep its result.
 ///
 /// A frame whose fed states all fall too far below the best reachable state is redone relative to
 /// the best fed state; its factors are recorded as a patch (the backward pass may already have
@@ -1020,9 +1024,10 @@ impl ScaledForward<'_> {
 
 /// The backward recursion, one frame per [`ScaledBackward::step`] (frames in reverse order), each
 /// frame normalised on its own (to sum 1), so that it needs nothing from the forward pass.
-/// Values below [`LOST`] are flushed; with every transition at least ε, each state of frame t-1
-/// receives at least ε·Σ_j w_t(j), so the flushing of frame t adds at most K·LOST / (ε·Σ_j w_t(j))
-/// to every value's relative error (`flush_bound` keeps the sum without the 1/ε).
+/// Values below [`LOST`] are flushed. As for the forward pass (see [`ScaledForward`]): what the
+/// flushing of frame t+1 took from any state's sum at frame t is at most K·LOST·max_j e_{t+1}(j)
+/// (emission factors cut below e^-700 are covered by it), so the relative error grows by that over
+/// the smallest sum of frame t (`error`).
 struct ScaledBackward<'a> {
     chain: &'a Chain,
     emit: &'a [f64],
