@@ -848,8 +848,8 @@ fn emission_factors_any<const FMA: bool>(logb: &[f64], k: usize, stride: usize, 
 /// * `strict` (forward-only scoring): a state that may have been fed by dropped mass must keep more
 ///   than [`LOST_MARGIN`], so that the drop is negligible beside it; otherwise the pass fails.
 /// * otherwise (forward-backward) a bound, by induction over frames: if every reachable state's
-///   mixing sum at frame t is within a factor 1 + C[t] of the exact one, the states kept at t are
-///   within 1 + C[t] of exact, and each state dropped at t holds at most (1 + C[t])·`drop_bound[t]`/K.
+///   mixing sum at frame t is within a factor 1 + `C[t]` of the exact one, the states kept at t are
+///   within 1 + `C[t]` of exact, and each state dropped at t holds at most (1 + `C[t]`)·`drop_bound[t]`/K.
 ///   So at frame t+1 what the drops took from any state's mixing sum is at most `drop_bound[t]`,
 ///   and relative to the smallest mixing sum any reachable state got there (`fed_min`):
 ///   `C[t+1] = C[t] + (drop_bound[t] + K·UNDERFLOW) / fed_min`. The share of the posteriors that
