@@ -170,6 +170,16 @@ fn mix_rows(x: &[f64], m: &[f64], out: &mut [f64]) {
 
 #[inline(always)]
 fn mix_block<const W: usize>(x: &[f64], m: &[f64], stride: usize, jb: usize, out: &mut [f64]) {
+    let sums = mix_columns::<W>(x, m, stride, jb);
+    let k = x.len();
+    out[jb..k.min(jb + W)].copy_from_slice(&sums[..k.min(jb + W) - jb]);
+}
+
+/// `Σ_i x_i · m[i, jb..jb + W]` for a row-padded matrix of row stride `stride`: the columns are
+/// summed in fixed-size accumulators, even and odd rows apart (two independent chains of
+/// additions), so the whole sum stays in registers.
+#[inline(always)]
+fn mix_columns<const W: usize>(x: &[f64], m: &[f64], stride: usize, jb: usize) -> [f64; W] {
     let k = x.len();
     let row = |i: usize| -> &[f64; W] { m[i * stride + jb..i * stride + jb + W].try_into().expect("padded row") };
     let (mut even, mut odd) = ([0.0f64; W], [0.0f64; W]);
@@ -188,37 +198,17 @@ fn mix_block<const W: usize>(x: &[f64], m: &[f64], stride: usize, jb: usize, out
             even[c] += x0 * r0[c];
         }
     }
-    for (c, o) in out[jb..k.min(jb + W)].iter_mut().enumerate() {
-        *o = even[c] + odd[c];
+    for c in 0..W {
+        even[c] += odd[c];
     }
+    even
 }
 
 /// `Σ_i x_i · m[i, :]` over all S columns of a matrix padded to S = [`padded_width`] (K ≤ 32):
 /// the fixed-width kernel of the scaled recursions, whole rows in registers.
 #[inline(always)]
 fn mix_fixed<const S: usize>(x: &[f64], m: &[f64]) -> [f64; S] {
-    let k = x.len();
-    let row = |i: usize| -> &[f64; S] { m[i * S..(i + 1) * S].try_into().expect("padded row") };
-    let (mut even, mut odd) = ([0.0f64; S], [0.0f64; S]);
-    let mut i = 0;
-    while i + 1 < k {
-        let (x0, x1, r0, r1) = (x[i], x[i + 1], row(i), row(i + 1));
-        for c in 0..S {
-            even[c] += x0 * r0[c];
-            odd[c] += x1 * r1[c];
-        }
-        i += 2;
-    }
-    if i < k {
-        let (x0, r0) = (x[i], row(i));
-        for c in 0..S {
-            even[c] += x0 * r0[c];
-        }
-    }
-    for c in 0..S {
-        even[c] += odd[c];
-    }
-    even
+    mix_columns::<S>(x, m, S, 0)
 }
 
 /// Sum of S values (S a multiple of 4) in four lanes, then pairwise: S/4 + 1 dependent additions
@@ -738,13 +728,20 @@ pub(crate) struct ScaledLattice {
     /// Emission factors e_t(j) = exp(log b_t(j) − shift_t), and the shifts.
     emit: Vec<f64>,
     shift: Vec<f64>,
-    /// Normalised forward values, and a bound on the mass each frame dropped.
-    alpha: Vec<f64>,
-    drop_bound: Vec<f64>,
+    /// The forward pass's buffers.
+    fwd: ForwardBuffers,
     /// Backward values normalised to sum 1 per frame, their normalisers, and w_t = e_{t+1} ⊙ β_{t+1}.
     beta: Vec<f64>,
     beta_norm: Vec<f64>,
     w: Vec<f64>,
+}
+
+/// Buffers of [`ScaledForward`].
+#[derive(Debug, Default)]
+struct ForwardBuffers {
+    /// Normalised forward values, and a bound on the mass each frame dropped.
+    alpha: Vec<f64>,
+    drop_bound: Vec<f64>,
     /// Frames the forward pass redid relative to the best fed state: frame and shift, K factors.
     patches: Vec<(usize, f64)>,
     patch_emit: Vec<f64>,
@@ -883,7 +880,49 @@ struct ScaledForward<'a> {
     error: f64,
 }
 
-impl ScaledForward<'_> {
+impl<'a> ScaledForward<'a> {
+    /// A pass over `logb` (T x K) with its emission factors in rows of `stride`, sizing `buffers`.
+    fn new(
+        chain: &'a Chain,
+        logb: &'a [f64],
+        emit: &'a [f64],
+        shift: &'a mut [f64],
+        stride: usize,
+        strict: bool,
+        buffers: &'a mut ForwardBuffers,
+    ) -> Self {
+        let (k, t_len) = (chain.k, logb.len() / chain.k);
+        let ForwardBuffers { alpha, drop_bound, patches, patch_emit, pred, local, lost, reach } = buffers;
+        // No clearing: every row the pass reads is written first (padding included).
+        alpha.resize(t_len * stride, 0.0);
+        drop_bound.resize(t_len, 0.0);
+        pred.resize(k, 0.0);
+        local.resize(k, 0.0);
+        lost.clear();
+        lost.resize(k, false);
+        patches.clear();
+        patch_emit.clear();
+        Self {
+            chain,
+            logb,
+            emit,
+            stride,
+            strict,
+            alpha,
+            shift,
+            drop_bound,
+            patches,
+            patch_emit,
+            pred,
+            local,
+            lost,
+            reach: Reach::start(chain, reach),
+            shifts: 0.0,
+            product: LogProduct::new(),
+            error: 0.0,
+        }
+    }
+
     /// Frame t (frames in order from 0); false when the pass must give up.
     #[inline(always)]
     fn step(&mut self, t: usize) -> bool {
@@ -1206,39 +1245,12 @@ fn forward_backward_scaled(
     let k = chain.k;
     let t_len = logb.len() / k;
     let st = scaled_stride(chain);
-    let ScaledLattice { alpha, drop_bound, beta, beta_norm, w, patches, patch_emit, pred, local, lost, reach, .. } =
-        lattice;
-    // No clearing: every row the passes read is written first (padding included).
-    for v in [&mut *alpha, &mut *beta, &mut *w] {
+    let ScaledLattice { fwd: buffers, beta, beta_norm, w, .. } = lattice;
+    for v in [&mut *beta, &mut *w] {
         v.resize(t_len * st, 0.0);
     }
-    drop_bound.resize(t_len, 0.0);
     beta_norm.resize(t_len, 0.0);
-    pred.resize(k, 0.0);
-    local.resize(k, 0.0);
-    lost.clear();
-    lost.resize(k, false);
-    patches.clear();
-    patch_emit.clear();
-    let mut fwd = ScaledForward {
-        chain,
-        logb,
-        emit,
-        stride: st,
-        strict: false,
-        alpha,
-        shift,
-        drop_bound,
-        patches,
-        patch_emit,
-        pred,
-        local,
-        lost,
-        reach: Reach::start(chain, reach),
-        shifts: 0.0,
-        product: LogProduct::new(),
-        error: 0.0,
-    };
+    let mut fwd = ScaledForward::new(chain, logb, emit, shift, st, false, buffers);
     let mut bwd = ScaledBackward { chain, emit, stride: st, beta, beta_norm, w, error: 0.0 };
     let ok = match if chain.mix_dense() && k <= 32 { st } else { 0 } {
         4 => run_recursions::<4>(&mut fwd, &mut bwd, t_len, split),
@@ -1255,6 +1267,7 @@ fn forward_backward_scaled(
     let ll = fwd.log_likelihood();
     let fwd_error = fwd.error_bound();
     let mut bwd_error = bwd.error;
+    let ForwardBuffers { alpha, patches, patch_emit, .. } = buffers;
     if !patches.is_empty() {
         // Frames the forward pass redid: the backward pass must see the same factors.
         for (p, &(t, _)) in patches.iter().enumerate() {
@@ -1430,37 +1443,11 @@ fn combine_block(
 fn scaled_log_likelihood(chain: &Chain, logb: &[f64], lattice: &mut ScaledLattice) -> Option<f64> {
     let k = chain.k;
     let t_len = logb.len() / k;
-    let ScaledLattice { emit, shift, alpha, drop_bound, patches, patch_emit, pred, local, lost, reach, .. } = lattice;
+    let ScaledLattice { emit, shift, fwd: buffers, .. } = lattice;
     emit.resize(t_len * k, 0.0);
     shift.resize(t_len, 0.0);
     emission_factors(logb, k, k, emit, shift);
-    alpha.resize(t_len * k, 0.0);
-    drop_bound.resize(t_len, 0.0);
-    pred.resize(k, 0.0);
-    local.resize(k, 0.0);
-    lost.clear();
-    lost.resize(k, false);
-    patches.clear();
-    patch_emit.clear();
-    let mut fwd = ScaledForward {
-        chain,
-        logb,
-        emit,
-        stride: k,
-        strict: true,
-        alpha,
-        shift,
-        drop_bound,
-        patches,
-        patch_emit,
-        pred,
-        local,
-        lost,
-        reach: Reach::start(chain, reach),
-        shifts: 0.0,
-        product: LogProduct::new(),
-        error: 0.0,
-    };
+    let mut fwd = ScaledForward::new(chain, logb, emit, shift, k, true, buffers);
     (0..t_len).all(|t| fwd.step(t)).then(|| fwd.log_likelihood())
 }
 
