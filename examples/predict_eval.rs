@@ -68,8 +68,8 @@ fn main() {
         full_config: LibraryConfig { threshold: threshold * 2.0, ..gmm(prior) },
     };
     let methods = vec![
-        EarlyMethod::Tree { config: LearnerConfig::at_rate(rate), novelty: f64::INFINITY },
-        EarlyMethod::Tree { config: LearnerConfig::at_rate(rate), novelty: 25.0 },
+        EarlyMethod::Tree { config: Box::new(LearnerConfig::at_rate(rate)), novelty: f64::INFINITY },
+        EarlyMethod::Tree { config: Box::new(LearnerConfig::at_rate(rate)), novelty: 25.0 },
         EarlyMethod::Gmm(gmm(LibraryPrior::Ratio)),
         two(LibraryPrior::Ratio),
         two(LibraryPrior::Uniform),

@@ -93,7 +93,7 @@ fn early_protocol_on_fixture_motions() {
     let (trajectories, dim) = trajectories(&["walk", "punch", "kick", "jump"], 4, 2);
     let gmm = LibraryConfig { prior: LibraryPrior::Ratio, rate: 30.0, seed: 2, ..LibraryConfig::default() };
     let methods = vec![
-        EarlyMethod::Tree { config: LearnerConfig::at_rate(30.0), novelty: 25.0 },
+        EarlyMethod::Tree { config: Box::new(LearnerConfig::at_rate(30.0)), novelty: 25.0 },
         EarlyMethod::Gmm(gmm),
         EarlyMethod::ConstantVelocity,
     ];

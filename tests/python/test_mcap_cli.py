@@ -165,7 +165,7 @@ def test_replay_result_holds_segments_events_visuals_and_memory(files):
     (_, _, m), = msgs["/mneme/memory"]
     memory = cbor2.loads(m.data)
     info = meta["mneme.snapshot"]
-    assert int(info["bytes"]) == len(m.data) and int(info["memory_version"]) == memory["version"] == 1
+    assert int(info["bytes"]) == len(m.data) and int(info["memory_version"]) == memory["version"] == 2
     assert memory["epochs"] == 2 and memory["dim"] == len(json.loads(msgs["/mneme/features"][0][2].data)["values"])
     assert len(memory["tree"]["nodes"]) == len(report["tree"]["nodes"])
     prims = report["tree"]["primitives"]

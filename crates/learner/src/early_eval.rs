@@ -34,8 +34,8 @@ pub enum EarlyMethod {
     /// whose novelty exceeds `novelty` (nats per frame below the best candidate's own level) is
     /// answered "unseen motion" (no class; it still gets a prediction).
     Tree {
-        /// Learner (tree) settings.
-        config: LearnerConfig,
+        /// Learner (tree) settings (boxed: the other variants are small).
+        config: Box<LearnerConfig>,
         /// Novelty threshold (`f64::INFINITY`: always name a class).
         novelty: f64,
     },
@@ -182,7 +182,7 @@ fn run_method(
         _ => None,
     };
     if let EarlyMethod::Tree { config, .. } = method {
-        let mut m = Learner::new(dim, Vec::new(), LearnerConfig { rate, ..config.clone() })?.into_memory();
+        let mut m = Learner::new(dim, Vec::new(), LearnerConfig { rate, ..(**config).clone() })?.into_memory();
         m.calibration = Some(KlCalibration { standardizer: standardizer.clone(), sigma: 1.0, switch_cost: 1.0 });
         memory = Some(m);
     }

@@ -1,7 +1,8 @@
 //! The on-line learning pipeline: frames in, events out.
 //!
-//! Feature frames are pushed one at a time into the Kohlmorgen-Lemm segmenter; each final boundary
-//! closes a segment, which is standardised with the segmenter's calibration and inserted into the
+//! Feature frames are pushed one at a time; the Kohlmorgen-Lemm segmenter sees them averaged down
+//! to about `segment_rate` (its cost per second of stream grows with the square of its rate, so a
+//! 1 kHz rig costs what a 60 Hz one does); each final boundary closes a segment, which is standardised with the segmenter's calibration and inserted into the
 //! clustering tree; the primitive it lands in extends the motion graph. The segmenter is scaffolded
 //! with the tree's current leaves (one known state per primitive, rebuilt whenever the leaves
 //! change), memory is consolidated by rehearsal every `consolidate_every` segments, and while a
@@ -14,7 +15,7 @@
 //! ([`Learner::from_memory`]). Nothing here does I/O.
 
 use mneme_graph::MotionGraph;
-use mneme_segment::{KlCalibration, KlConfig, KlSegmenter, KnownState, Segmenter};
+use mneme_segment::{KlCalibration, KlConfig, KlSegmenter, KnownState, SegmentBoundary, Segmenter, check_frame};
 use mneme_tree::{EarlyRecognizer, ExemplarId, NodeId, PrimitiveTree, TreeConfig, TreeEvent};
 use serde::{Deserialize, Serialize};
 use thiserror::Error;
@@ -35,7 +36,11 @@ mod predict;
 mod summary;
 
 /// Version of the [`Memory`] format.
-pub const MEMORY_VERSION: u32 = 1;
+pub const MEMORY_VERSION: u32 = 2;
+
+/// Oldest [`Memory`] version this build reads ([`Memory::upgraded`]): version 1 had no
+/// `segment_rate` and segmented at the input rate, which it keeps.
+pub const OLDEST_MEMORY_VERSION: u32 = 1;
 
 /// Errors of the pipeline.
 #[derive(Debug, Error, Clone, PartialEq)]
@@ -94,6 +99,10 @@ pub struct LearnerConfig {
     /// Segments are averaged down to about this rate (Hz) before they become HMMs, so that model
     /// cost does not grow with the capture rate (block means of `round(rate / tree_rate)` frames).
     pub tree_rate: f64,
+    /// The segmenter sees the stream averaged down to about this rate (Hz; block means of
+    /// `round(rate / segment_rate)` frames, boundaries mapped back to input frames): its window
+    /// and history are in seconds, so its cost per second grows with the square of its rate.
+    pub segment_rate: f64,
 }
 
 impl Default for LearnerConfig {
@@ -109,6 +118,7 @@ impl Default for LearnerConfig {
             early_every: 0,
             max_known_states: 16,
             tree_rate: 30.0,
+            segment_rate: 120.0,
         }
     }
 }
@@ -135,7 +145,10 @@ impl LearnerConfig {
         if !(self.tree_rate.is_finite() && self.tree_rate > 0.0) {
             return Err(LearnerError::Config("tree_rate must be positive".into()));
         }
-        self.segmenter.rate = self.rate;
+        if !(self.segment_rate.is_finite() && self.segment_rate > 0.0) {
+            return Err(LearnerError::Config("segment_rate must be positive".into()));
+        }
+        self.segmenter.rate = self.rate / self.segment_decimation() as f64;
         self.tree.rate = self.rate / self.decimation() as f64;
         Ok(self)
     }
@@ -143,6 +156,11 @@ impl LearnerConfig {
     /// Frames averaged into one tree frame.
     pub fn decimation(&self) -> usize {
         ((self.rate / self.tree_rate).round() as usize).max(1)
+    }
+
+    /// Frames averaged into one segmenter frame.
+    pub fn segment_decimation(&self) -> usize {
+        ((self.rate / self.segment_rate).round() as usize).max(1)
     }
 }
 
@@ -290,6 +308,13 @@ pub struct Learner {
     segmenter: KlSegmenter,
     /// Raw frames since the current segment's start (bounded by `max_segment`).
     open: Vec<f64>,
+    /// Sum of the raw frames of the segmenter's block in progress, and how many there are.
+    block_sum: Vec<f64>,
+    block_frames: usize,
+    /// The block's mean, as the segmenter gets it.
+    block_mean: Vec<f64>,
+    /// Boundaries of one segmenter step (reused).
+    boundaries: Vec<SegmentBoundary>,
     open_start: usize,
     epoch_frame: usize,
     early: Option<Predictor>,
@@ -320,12 +345,7 @@ impl Learner {
 
     /// Resumes from a stored memory (its calibration and known primitives are reused).
     pub fn from_memory(memory: Memory) -> Result<Self> {
-        if memory.version != MEMORY_VERSION {
-            return Err(LearnerError::Memory(format!(
-                "version {} (this build reads {MEMORY_VERSION})",
-                memory.version
-            )));
-        }
+        let memory = memory.upgraded()?;
         if memory.tree.dim() != memory.dim {
             return Err(LearnerError::Memory("tree and memory disagree on the dimension".into()));
         }
@@ -333,10 +353,15 @@ impl Learner {
             Some(c) => KlSegmenter::with_calibration(memory.dim, memory.config.segmenter.clone(), c.clone())?,
             None => KlSegmenter::new(memory.dim, memory.config.segmenter.clone())?,
         };
+        let dim = memory.dim;
         let mut learner = Self {
             memory,
             segmenter,
             open: Vec::new(),
+            block_sum: vec![0.0; dim],
+            block_frames: 0,
+            block_mean: vec![0.0; dim],
+            boundaries: Vec::new(),
             open_start: 0,
             epoch_frame: 0,
             early: None,
@@ -374,26 +399,24 @@ impl Learner {
     /// Feeds one feature frame; events go to `out`. A bad frame is rejected with an error and
     /// counted; the learner is unchanged.
     pub fn push(&mut self, frame: &[f64], out: &mut Vec<LearnerEvent>) -> Result<()> {
-        let mut boundaries = Vec::new();
-        let t = std::time::Instant::now();
-        let pushed = self.segmenter.push(frame, &mut boundaries);
-        self.timing.segmenter += t.elapsed().as_secs_f64();
-        if let Err(e) = pushed {
+        let index = self.epoch_frame;
+        if let Err(e) = check_frame(frame, self.memory.dim, index) {
             self.memory.counters.rejected_frames += 1;
             return Err(e.into());
         }
         self.memory.counters.frames += 1;
-        let index = self.epoch_frame;
         self.epoch_frame += 1;
         self.open.extend_from_slice(frame);
-        if self.memory.calibration.is_none()
-            && let Some(c) = self.segmenter.calibration()
-        {
-            self.memory.calibration = Some(c.clone());
-            self.refresh_scaffold()?;
+        let factor = self.memory.config.segment_decimation();
+        self.block_frames += 1;
+        if factor == 1 {
+            self.block_mean.copy_from_slice(frame);
+        } else {
+            self.block_sum.iter_mut().zip(frame).for_each(|(s, v)| *s += v);
         }
-        for b in boundaries {
-            self.close_segment(b.frame.max(self.open_start), b.decided_at, out)?;
+        if self.block_frames == factor {
+            self.segment_block(false)?;
+            self.close_boundaries(index, out)?;
         }
         let max_len = (self.memory.config.max_segment * self.memory.config.rate).round() as usize;
         if index + 1 - self.open_start >= max_len {
@@ -407,17 +430,14 @@ impl Learner {
     /// Ends the current presentation of the stream: settles the last boundaries and closes the last
     /// segment. The next push starts a new epoch (frame 0) with the memory kept.
     pub fn flush(&mut self, out: &mut Vec<LearnerEvent>) -> Result<()> {
-        let mut boundaries = Vec::new();
-        self.segmenter.flush(&mut boundaries);
-        if self.memory.calibration.is_none()
-            && let Some(c) = self.segmenter.calibration()
-        {
-            self.memory.calibration = Some(c.clone());
-        }
         let last = self.epoch_frame.saturating_sub(1);
-        for b in boundaries {
-            self.close_segment(b.frame.max(self.open_start), b.decided_at, out)?;
+        if self.block_frames > 0 {
+            // A last, shorter block (never with a factor of 1, whose blocks are whole frames).
+            self.segment_block(false)?;
+            self.close_boundaries(last, out)?;
         }
+        self.segment_block(true)?;
+        self.close_boundaries(last, out)?;
         if self.epoch_frame > self.open_start {
             self.close_segment(self.epoch_frame, last, out)?;
         }
@@ -433,6 +453,51 @@ impl Learner {
         self.epoch_frame = 0;
         self.last_primitive = None;
         self.memory.epochs += 1;
+        Ok(())
+    }
+
+    /// Gives the segmenter the mean of the block in progress (or, with `flush`, ends its stream),
+    /// collecting its boundaries; takes the calibration once the segmenter has one.
+    fn segment_block(&mut self, flush: bool) -> Result<()> {
+        let t = std::time::Instant::now();
+        let pushed = if flush {
+            self.segmenter.flush(&mut self.boundaries);
+            Ok(())
+        } else {
+            if self.memory.config.segment_decimation() > 1 {
+                let n = self.block_frames as f64;
+                for (m, s) in self.block_mean.iter_mut().zip(&mut self.block_sum) {
+                    *m = *s / n;
+                    *s = 0.0;
+                }
+            }
+            self.block_frames = 0;
+            self.segmenter.push(&self.block_mean, &mut self.boundaries)
+        };
+        self.timing.segmenter += t.elapsed().as_secs_f64();
+        // The frame was checked; a segmenter error here is a bug in the block mean.
+        pushed?;
+        if self.memory.calibration.is_none()
+            && let Some(c) = self.segmenter.calibration()
+        {
+            self.memory.calibration = Some(c.clone());
+            if !flush {
+                self.refresh_scaffold()?;
+            }
+        }
+        Ok(())
+    }
+
+    /// Closes a segment at each boundary the segmenter reported, in input frames (a segmenter
+    /// frame `s` starts at input frame `s · factor`); `index` is the input frame being pushed.
+    fn close_boundaries(&mut self, index: usize, out: &mut Vec<LearnerEvent>) -> Result<()> {
+        let factor = self.memory.config.segment_decimation();
+        let mut boundaries = std::mem::take(&mut self.boundaries);
+        for b in boundaries.drain(..) {
+            let decided_at = (b.decided_at * factor + factor - 1).min(index);
+            self.close_segment((b.frame * factor).max(self.open_start), decided_at, out)?;
+        }
+        self.boundaries = boundaries;
         Ok(())
     }
 
@@ -610,7 +675,10 @@ impl Learner {
         let Some(cal) = &self.memory.calibration else { return Ok(()) };
         let tree = &self.memory.tree;
         let dim = self.memory.dim;
-        let factor = self.memory.config.decimation();
+        // Tree frames to segmenter frames: `num / den` of these per tree frame.
+        let (mut num, mut den) = (self.memory.config.decimation(), self.memory.config.segment_decimation());
+        let g = gcd(num, den);
+        (num, den) = (num / g, den / g);
         let unscale = |z: &[f64]| -> Vec<f64> {
             z.iter()
                 .zip(cal.standardizer.mean.iter().zip(&cal.standardizer.scale))
@@ -627,15 +695,15 @@ impl Learner {
             let mut frames: Vec<Vec<f64>> = Vec::new();
             for e in node.exemplars.iter().take(3) {
                 let ex = &tree.exemplars()[e];
-                // Back to the stream's rate: linear interpolation between tree frames.
+                // To the segmenter's rate: linear interpolation between tree frames, frame `j` at
+                // tree time `j · den / num`.
                 let rows: Vec<&[f64]> = ex.frames.chunks_exact(dim).collect();
-                for (i, row) in rows.iter().enumerate() {
-                    let next = rows.get(i + 1).unwrap_or(row);
-                    for k in 0..factor {
-                        let a = k as f64 / factor as f64;
-                        let z: Vec<f64> = row.iter().zip(next.iter()).map(|(x, y)| x + a * (y - x)).collect();
-                        frames.push(unscale(&z));
-                    }
+                for j in 0..rows.len() * num / den {
+                    let (i, k) = ((j * den) / num, (j * den) % num);
+                    let (row, next) = (rows[i], rows.get(i + 1).unwrap_or(&rows[i]));
+                    let a = k as f64 / num as f64;
+                    let z: Vec<f64> = row.iter().zip(next.iter()).map(|(x, y)| x + a * (y - x)).collect();
+                    frames.push(unscale(&z));
                 }
             }
             if frames.len() > self.segmenter.geometry().embedding_span() {
@@ -684,6 +752,24 @@ impl Learner {
 }
 
 impl Memory {
+    /// This memory in the current format ([`MEMORY_VERSION`]), from any version back to
+    /// [`OLDEST_MEMORY_VERSION`], behaving as it did: a version-1 memory keeps segmenting at its
+    /// input rate (`segment_rate = rate`).
+    pub fn upgraded(mut self) -> Result<Self> {
+        match self.version {
+            MEMORY_VERSION => Ok(self),
+            1 => {
+                self.config.segment_rate = self.config.rate;
+                self.config = self.config.normalised()?;
+                self.version = MEMORY_VERSION;
+                Ok(self)
+            }
+            v => Err(LearnerError::Memory(format!(
+                "unsupported version {v} (this build reads {OLDEST_MEMORY_VERSION} to {MEMORY_VERSION})"
+            ))),
+        }
+    }
+
     /// Frame labels of one epoch's segments (`frames` rows): each row gets the primitive of the
     /// segment it belongs to, -1 where none applies.
     pub fn frame_labels(&self, epoch: u32, frames: usize) -> Vec<i64> {
@@ -767,6 +853,11 @@ impl Memory {
         }
         Ok(t)
     }
+}
+
+/// Greatest common divisor.
+fn gcd(a: usize, b: usize) -> usize {
+    if b == 0 { a } else { gcd(b, a % b) }
 }
 
 /// Standardises `raw` (row-major, `dim` channels) and averages blocks of `factor` frames (a last,

@@ -6,6 +6,10 @@ use mneme_kinematics::{Clip, FeatureSpec, bundled_humanoid};
 use mneme_learner::{Learner, LearnerConfig, LearnerError, LearnerEvent, Memory, WalkMode};
 
 fn stream() -> (Vec<Vec<f64>>, Vec<String>) {
+    stream_at(30.0)
+}
+
+fn stream_at(rate: f64) -> (Vec<Vec<f64>>, Vec<String>) {
     let model = bundled_humanoid().unwrap();
     let dir = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../../fixtures/motions");
     let clips: Vec<LabeledClip> = ["walk", "punch", "jump", "kick", "cartwheel"]
@@ -16,7 +20,7 @@ fn stream() -> (Vec<Vec<f64>>, Vec<String>) {
         })
         .collect();
     let spec = FeatureSpec::heading_invariant(&model);
-    let config = StreamConfig { rate: 30.0, warp: 0.1, noise: 0.01, max_cycles: 2, seed: 3, ..Default::default() };
+    let config = StreamConfig { rate, warp: 0.1, noise: 0.01, max_cycles: 2, seed: 3, ..Default::default() };
     let s = build_stream(&model, &clips, &shuffled_order(clips.len(), 3, 3), &spec, &config).unwrap();
     (s.features, s.channels)
 }
@@ -142,4 +146,60 @@ fn pose_pipeline_rejects_bad_poses_and_time_going_backwards() {
     // A learner of the wrong width is refused.
     let narrow = Learner::new(3, Vec::new(), LearnerConfig::at_rate(30.0)).unwrap();
     assert!(PosePipeline::new(model, narrow).is_err());
+}
+
+/// Segment starts (s) of the first epoch of `frames` at `rate`, and the primitives learned.
+fn cuts(frames: &[Vec<f64>], channels: &[String], rate: f64) -> (Vec<f64>, usize, LearnerConfig) {
+    let mut learner = Learner::new(frames[0].len(), channels.to_vec(), LearnerConfig::at_rate(rate)).unwrap();
+    let events = run_epoch(&mut learner, frames);
+    let starts = events
+        .iter()
+        .filter_map(|e| match e {
+            LearnerEvent::SegmentClosed { segment, decided_at } => {
+                assert!(*decided_at < frames.len() && segment.end <= frames.len());
+                Some(segment.start as f64 / rate)
+            }
+            _ => None,
+        })
+        .collect();
+    let m = learner.memory();
+    (starts, m.tree.primitives().len(), m.config.clone())
+}
+
+#[test]
+fn a_faster_capture_rate_is_segmented_at_the_segment_rate_with_the_same_cuts() {
+    // The same clips and order sampled at 60 and 960 Hz: the segmenter sees 60 and 120 Hz (block
+    // means of 8 frames at 960 Hz), its boundaries map back to input frames, and the cuts agree.
+    let (slow, channels) = stream_at(60.0);
+    let (fast, _) = stream_at(960.0);
+    assert!(fast.len() > 15 * slow.len());
+    let (a, pa, ca) = cuts(&slow, &channels, 60.0);
+    let (b, pb, cb) = cuts(&fast, &channels, 960.0);
+    assert_eq!((ca.segment_decimation(), cb.segment_decimation()), (1, 8));
+    assert_eq!((ca.segmenter.rate, cb.segmenter.rate), (60.0, 120.0));
+    assert!(a.len() >= 10, "{a:?}");
+    let near = |x: f64, ys: &[f64]| ys.iter().any(|y| (x - y).abs() <= 0.25);
+    let matched = b.iter().filter(|&&x| near(x, &a)).count();
+    assert!(matched * 10 >= b.len() * 9 && b.len() * 10 <= a.len() * 11, "60 Hz {a:?}\n960 Hz {b:?}");
+    assert!(pa >= 2 && pb >= 2 && pa.abs_diff(pb) <= 1, "{pa} vs {pb} primitives");
+}
+
+#[test]
+fn older_memory_versions_load_and_unknown_ones_fail() {
+    let (frames, channels) = stream();
+    let mut learner = Learner::new(frames[0].len(), channels, LearnerConfig::at_rate(30.0)).unwrap();
+    run_epoch(&mut learner, &frames[..frames.len() / 2]);
+    let mut json: serde_json::Value = serde_json::to_value(learner.memory()).unwrap();
+    // Version 1 had no segment_rate and segmented at the input rate.
+    json["version"] = 1.into();
+    json["config"].as_object_mut().unwrap().remove("segment_rate");
+    json["config"]["rate"] = 120.0.into();
+    let old: Memory = serde_json::from_value(json.clone()).unwrap();
+    let up = old.upgraded().unwrap();
+    assert_eq!((up.version, up.config.segment_rate, up.config.segment_decimation()), (2, 120.0, 1));
+    assert_eq!(up.config.segmenter.rate, 120.0);
+    json["version"] = 9.into();
+    let future: Memory = serde_json::from_value(json).unwrap();
+    let e = Learner::from_memory(future).err().unwrap();
+    assert_eq!(e.to_string(), "memory: unsupported version 9 (this build reads 1 to 2)");
 }

@@ -145,8 +145,8 @@ pub enum StorageError {
         what: &'static str,
         /// The stored version.
         found: u64,
-        /// The version this build reads.
-        supported: u64,
+        /// The versions this build reads (`1`, `1 to 2`).
+        supported: String,
     },
     /// The file has no memory snapshot.
     #[error("no memory snapshot in the file")]

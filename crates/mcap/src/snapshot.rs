@@ -13,7 +13,7 @@ use std::fs;
 use std::io::{Cursor, Seek, Write};
 use std::path::{Path, PathBuf};
 
-use mneme_learner::{MEMORY_VERSION, Memory};
+use mneme_learner::{MEMORY_VERSION, Memory, OLDEST_MEMORY_VERSION};
 
 use crate::reader::read_mcap;
 use crate::writer::{Compression, McapWriter, WriterOptions};
@@ -141,26 +141,35 @@ pub fn decode_snapshot(bytes: &[u8]) -> Result<Memory> {
         return Err(StorageError::Version {
             what: "snapshot format",
             found: format,
-            supported: SNAPSHOT_FORMAT as u64,
+            supported: SNAPSHOT_FORMAT.to_string(),
         });
     }
     let version = field("memory_version")?;
-    if version != MEMORY_VERSION as u64 {
-        return Err(StorageError::Version { what: "memory version", found: version, supported: MEMORY_VERSION as u64 });
+    if !(OLDEST_MEMORY_VERSION as u64..=MEMORY_VERSION as u64).contains(&version) {
+        return Err(StorageError::Version { what: "memory version", found: version, supported: memory_versions() });
     }
     if field("bytes")? != data.len() as u64 || field("crc32")? != crc32fast::hash(data) as u64 {
         return Err(StorageError::Corrupt("snapshot payload length or CRC-32 mismatch".into()));
     }
     let memory: Memory =
         ciborium::from_reader(data).map_err(|e| StorageError::Corrupt(format!("memory payload: {e}")))?;
-    if memory.version != MEMORY_VERSION {
-        return Err(StorageError::Version {
-            what: "memory version",
-            found: memory.version as u64,
-            supported: MEMORY_VERSION as u64,
-        });
+    if memory.version as u64 != version {
+        return Err(StorageError::Corrupt(format!(
+            "snapshot metadata says memory version {version}, the payload {}",
+            memory.version
+        )));
     }
-    Ok(memory)
+    // An older memory is brought to the current format (it behaves as it did).
+    memory.upgraded().map_err(|e| StorageError::Corrupt(format!("memory payload: {e}")))
+}
+
+/// The memory versions this build reads, as the version error names them.
+fn memory_versions() -> String {
+    if OLDEST_MEMORY_VERSION == MEMORY_VERSION {
+        MEMORY_VERSION.to_string()
+    } else {
+        format!("{OLDEST_MEMORY_VERSION} to {MEMORY_VERSION}")
+    }
 }
 
 /// Reads and decodes a snapshot file.

@@ -222,14 +222,21 @@ fn damaged_snapshots_fall_back_to_the_previous_good_one() {
 fn snapshot_with(meta: &[(&str, &str)], memory: &Memory) -> Vec<u8> {
     let mut payload = Vec::new();
     ciborium::into_writer(memory, &mut payload).unwrap();
+    let version = memory.version.to_string();
+    let mut all = vec![("memory_version", version.as_str())];
+    all.extend_from_slice(meta);
+    snapshot_of(&all, &payload)
+}
+
+/// A snapshot file around a CBOR payload, with metadata fields replaced by `meta`.
+fn snapshot_of(meta: &[(&str, &str)], payload: &[u8]) -> Vec<u8> {
     let mut w = mcap::WriteOptions::new().create(Cursor::new(Vec::new())).unwrap();
     let schema = w.add_schema("mneme.Memory", "jsonschema", b"{}").unwrap();
     let ch = w.add_channel(schema, topics::MEMORY, "cbor", &BTreeMap::new()).unwrap();
     let mut m: BTreeMap<String, String> = BTreeMap::from([
         ("format".into(), "1".into()),
-        ("memory_version".into(), memory.version.to_string()),
         ("bytes".into(), payload.len().to_string()),
-        ("crc32".into(), crc32fast::hash(&payload).to_string()),
+        ("crc32".into(), crc32fast::hash(payload).to_string()),
         ("sequence".into(), "1".into()),
     ]);
     for (k, v) in meta {
@@ -237,7 +244,7 @@ fn snapshot_with(meta: &[(&str, &str)], memory: &Memory) -> Vec<u8> {
     }
     w.write_metadata(&mcap::records::Metadata { name: "mneme.snapshot".into(), metadata: m }).unwrap();
     let header = mcap::records::MessageHeader { channel_id: ch, sequence: 1, log_time: 0, publish_time: 0 };
-    w.write_to_known_channel(&header, &payload).unwrap();
+    w.write_to_known_channel(&header, payload).unwrap();
     w.finish().unwrap();
     w.into_inner().into_inner()
 }
@@ -249,11 +256,32 @@ fn unknown_versions_fail_with_a_clear_error() {
     let e = decode_snapshot(&snapshot_with(&[("format", "2")], a)).unwrap_err();
     assert_eq!(e.to_string(), "unsupported snapshot format 2 (this build reads 1)");
     let e = decode_snapshot(&snapshot_with(&[("memory_version", "7")], a)).unwrap_err();
-    assert_eq!(e.to_string(), "unsupported memory version 7 (this build reads 1)");
+    assert_eq!(e.to_string(), "unsupported memory version 7 (this build reads 1 to 2)");
     let mut old = a.clone();
     old.version = 0;
     let e = decode_snapshot(&snapshot_with(&[], &old)).unwrap_err();
-    assert_eq!(e.to_string(), "unsupported memory version 0 (this build reads 1)");
+    assert_eq!(e.to_string(), "unsupported memory version 0 (this build reads 1 to 2)");
+    // Metadata and payload disagreeing on the version is damage, not a version.
+    let e = decode_snapshot(&snapshot_with(&[("memory_version", "1")], a)).unwrap_err();
+    assert!(e.to_string().contains("metadata says memory version 1, the payload 2"), "{e}");
+    // A version-1 memory (no `segment_rate`; it segmented at the input rate) loads and keeps doing so.
+    let mut v1 = ciborium::Value::serialized(a).unwrap();
+    let fields = v1.as_map_mut().unwrap();
+    for (k, v) in fields.iter_mut() {
+        match k.as_text() {
+            Some("version") => *v = ciborium::Value::from(1u32),
+            Some("config") => v.as_map_mut().unwrap().retain(|(k, _)| k.as_text() != Some("segment_rate")),
+            _ => {}
+        }
+    }
+    let mut payload = Vec::new();
+    ciborium::into_writer(&v1, &mut payload).unwrap();
+    let back = decode_snapshot(&snapshot_of(&[("memory_version", "1")], &payload)).unwrap();
+    assert_eq!(back.version, 2);
+    assert_eq!((back.config.segment_rate, back.config.segment_decimation()), (back.config.rate, 1));
+    let mut same = back.clone();
+    same.config.segment_rate = a.config.segment_rate;
+    assert_eq!(json(&same), json(a), "the 30 Hz memory is the same memory in either version");
     // A store whose only snapshot has an unknown version says which file and why.
     let dir = tempfile::tempdir().unwrap();
     std::fs::write(dir.path().join("snapshot-0000000001.mcap"), snapshot_with(&[("format", "2")], a)).unwrap();

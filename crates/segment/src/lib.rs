@@ -77,8 +77,8 @@ pub trait Segmenter {
     fn flush(&mut self, out: &mut Vec<SegmentBoundary>);
 }
 
-/// Checks a frame before it is accepted.
-pub(crate) fn check_frame(frame: &[f64], dim: usize, index: usize) -> Result<()> {
+/// Checks a frame before it is accepted: `dim` values, all finite (`index` names it in the error).
+pub fn check_frame(frame: &[f64], dim: usize, index: usize) -> Result<()> {
     if frame.len() != dim {
         return Err(SegmentError::Dimension { frame: index, expected: dim, got: frame.len() });
     }
