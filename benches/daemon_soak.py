@@ -1,10 +1,12 @@
 #!/usr/bin/env python3
 """Daemon soak: sustained pose (or marker + IK) ingest into mnemed for minutes, with the default
 queue policy, sampling the daemon's status: frames received, learned and dropped, queue length,
-resident memory, and publish-to-ingest latency (p50 / p99 / p99.9, from wall-clock stamps that
-`mneme publish --stamp-now` puts in every frame).
+resident memory, publish-to-ingest latency (p50 / p99 / p99.9, from wall-clock stamps that
+`mneme publish --stamp-now` puts in every frame) and the daemon's CPU use (all threads, % of one
+core; the ingest thread spins around each frame's due time).
 
     python3 benches/daemon_soak.py [--rate 1000] [--minutes 10] [--markers] [--sample 30] [--poll-us 200]
+        [--spin-us 1000]
 
 The recording is built from real clips (`mneme record`) at the requested rate and looped.
 """
@@ -37,6 +39,12 @@ def status(prefix):
     raise SystemExit(f"no status from the daemon: {r.stderr}")
 
 
+def cpu_seconds(pid: int) -> float:
+    """User + system CPU time of a process (all its threads) so far."""
+    fields = pathlib.Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--rate", type=float, default=1000.0)
@@ -44,6 +52,7 @@ def main() -> None:
     ap.add_argument("--markers", action="store_true", help="publish virtual markers; the daemon solves IK")
     ap.add_argument("--sample", type=float, default=30.0, help="seconds between status samples")
     ap.add_argument("--poll-us", type=int, default=None, help="the daemon's --poll-us (default: its own)")
+    ap.add_argument("--spin-us", type=int, default=None, help="the daemon's --spin-us (default: its own)")
     args = ap.parse_args()
     subprocess.run(["cargo", "build", "--release", "--quiet", "-p", "mneme-cli", "-p", "mnemed"], cwd=ROOT, check=True)
     clips = [ROOT / f"fixtures/motions/humanoid3d_{n}.txt" for n in ("walk", "punch", "jump", "kick", "run", "spin")]
@@ -54,7 +63,8 @@ def main() -> None:
             "--rate", args.rate, "--out", rec)
         daemon = subprocess.Popen([str(BIN / "mnemed"), "--prefix", prefix, "--memory-dir", str(pathlib.Path(tmp) / "mem"),
                                    "--rate", str(args.rate), "--status-every", "0",
-                                   *(["--poll-us", str(args.poll_us)] if args.poll_us else [])],
+                                   *(["--poll-us", str(args.poll_us)] if args.poll_us else []),
+                                   *(["--spin-us", str(args.spin_us)] if args.spin_us is not None else [])],
                                   stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
         status(prefix)
         pub = [str(BIN / "mneme"), "publish", str(rec), "--prefix", prefix, "--speed", "1.0", "--loop", "--stamp-now"]
@@ -65,21 +75,23 @@ def main() -> None:
               f"{'markers + IK' if args.markers else 'poses'} at {args.rate:.0f} Hz for {args.minutes} min, "
               "default policy (drop-oldest)")
         print(f"{'t s':>6} {'received':>9} {'learned':>9} {'dropped':>8} {'queue':>6} {'frames/s':>9} "
-              f"{'p50 µs':>7} {'p99 µs':>7} {'p99.9 µs':>8} {'max µs':>8} {'RSS MB':>7}")
+              f"{'p50 µs':>7} {'p99 µs':>7} {'p99.9 µs':>8} {'max µs':>8} {'RSS MB':>7} {'CPU %':>6}")
         start = time.time()
-        last = (0.0, 0)
+        last = (0.0, 0, cpu_seconds(daemon.pid))
         samples = []
         while True:
             time.sleep(args.sample)
             s = status(prefix)
             t = time.time() - start
             rate = (s["received"] - last[1]) / max(t - last[0], 1e-9)
-            last = (t, s["received"])
+            cpu = cpu_seconds(daemon.pid)
+            load = 100.0 * (cpu - last[2]) / max(t - last[0], 1e-9)
+            last = (t, s["received"], cpu)
             lat = s["latency"]
             samples.append(s)
             print(f"{t:>6.0f} {s['received']:>9} {s['learned']:>9} {s['dropped']:>8} {s['queue_len']:>6} {rate:>9.0f} "
                   f"{lat['p50_ns'] / 1e3:>7.1f} {lat['p99_ns'] / 1e3:>7.1f} {lat['p999_ns'] / 1e3:>8.1f} "
-                  f"{lat['max_ns'] / 1e3:>8.1f} {s['rss_bytes'] / 1e6:>7.1f}", flush=True)
+                  f"{lat['max_ns'] / 1e3:>8.1f} {s['rss_bytes'] / 1e6:>7.1f} {load:>6.0f}", flush=True)
             if t >= args.minutes * 60:
                 break
         publisher.send_signal(signal.SIGINT)
@@ -88,6 +100,9 @@ def main() -> None:
             time.sleep(0.1)
         daemon.send_signal(signal.SIGTERM)
         daemon.wait(timeout=120)
+        for line in daemon.stderr.read().splitlines():
+            if "ingest:" in line:
+                print("daemon:", line.split("ingest:", 1)[-1].strip())
         rss = [x["rss_bytes"] / 1e6 for x in samples]
         print(f"final: {s['received']} received, {s['learned']} learned, {s['dropped']} dropped, "
               f"{sum(s['rejected'].values())} rejected; {s['primitives']} primitives, {s['segments']} segments; "

@@ -5,7 +5,6 @@ use std::time::{Duration, Instant};
 
 use anyhow::{Result, bail};
 use clap::Args;
-use mneme_bus::iceoryx2::prelude::PortFactory;
 use mneme_bus::{PoseFrame, ServiceNames, control};
 
 /// Arguments of `mneme publish`.
@@ -52,25 +51,14 @@ pub fn publish(args: PublishArgs) -> Result<()> {
     let rec = crate::replay::load_recording(&args.recording, &model)?;
     let node = mneme_bus::node(true)?;
     let names = ServiceNames::new(&args.prefix);
-    let service = mneme_bus::pose_service(&node, &names)?;
-    let publisher = mneme_bus::pose_publisher(&service)?;
-    let marker_service = mneme_bus::marker_service(&node, &names)?;
-    let marker_publisher = marker_service
-        .publisher_builder()
-        .backpressure_strategy(mneme_bus::iceoryx2::prelude::BackpressureStrategy::RetryUntilDelivered)
-        .create()
-        .map_err(mneme_bus::BusError::ipc)?;
+    let publisher = mneme_bus::InputPublisher::new(&node, &names)?;
     let set = mneme_kinematics::MarkerSet::from_collision_geometry(&model)?;
     let mut links = vec![mneme_kinematics::nalgebra::Isometry3::identity(); model.links.len()];
     let mut points = vec![mneme_kinematics::nalgebra::Point3::origin(); set.len()];
     let valid = vec![true; set.len()];
     let waited = Instant::now();
     let subscribers = || {
-        if args.markers {
-            marker_service.dynamic_config().number_of_subscribers()
-        } else {
-            service.dynamic_config().number_of_subscribers()
-        }
+        if args.markers { publisher.marker_subscribers() } else { publisher.pose_subscribers() }
     };
     while subscribers() == 0 {
         if waited.elapsed().as_secs_f64() > args.wait {
@@ -88,43 +76,54 @@ pub fn publish(args: PublishArgs) -> Result<()> {
     let mut sequence = 0u64;
     let mut pass = 0u64;
     let started = Instant::now();
-    loop {
+    // A termination request (SIGINT, SIGTERM) stops at the next frame: the node's wait reports it.
+    let mut stopped = false;
+    'passes: loop {
         for (t, pose) in rec.times.iter().zip(&rec.poses) {
             let at = pass as f64 * period + (t - t0);
-            if let Some(speed) = speed {
-                let due = Duration::from_secs_f64(at / speed);
-                let now = started.elapsed();
-                if due > now {
-                    std::thread::sleep(due - now);
-                }
-            }
-            let ns = if args.stamp_now {
-                std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH)?.as_nanos() as u64
-            } else {
-                mneme_mcap::nanos(at)?
+            let wait = match speed {
+                Some(speed) => Duration::from_secs_f64(at / speed).saturating_sub(started.elapsed()),
+                None => Duration::ZERO,
             };
+            if (speed.is_some() || sequence.is_multiple_of(1024)) && node.wait(wait).is_err() {
+                stopped = true;
+                break 'passes;
+            }
+            // With --stamp-now the stamp is taken when the frame is ready to go (after IK's
+            // forward kinematics for markers), so that it measures publish-to-ingest latency only.
+            let wall = || -> Result<u64> {
+                Ok(std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH)?.as_nanos() as u64)
+            };
+            let ns = mneme_mcap::nanos(at)?;
             if args.markers {
                 model.forward_kinematics(pose, &mut links)?;
                 set.positions(&links, &mut points)?;
                 let xyz: Vec<[f64; 3]> = points.iter().map(|p| [p.x, p.y, p.z]).collect();
-                let frame = mneme_bus::MarkerFrame::new(sequence, ns, args.subject, &xyz, &valid)?;
-                marker_publisher.send_copy(frame).map_err(mneme_bus::BusError::ipc)?;
+                let mut frame = mneme_bus::MarkerFrame::new(sequence, ns, args.subject, &xyz, &valid)?;
+                if args.stamp_now {
+                    frame.timestamp_ns = wall()?;
+                }
+                publisher.send_markers(frame)?;
             } else {
-                let frame = PoseFrame::from_pose(sequence, ns, args.subject, pose)?;
-                publisher.send_copy(frame).map_err(mneme_bus::BusError::ipc)?;
+                let mut frame = PoseFrame::from_pose(sequence, ns, args.subject, pose)?;
+                if args.stamp_now {
+                    frame.timestamp_ns = wall()?;
+                }
+                publisher.send_pose(frame)?;
             }
             sequence += 1;
         }
         pass += 1;
-        if !args.r#loop || node.wait(Duration::ZERO).is_err() {
+        if !args.r#loop {
             break;
         }
     }
     let secs = started.elapsed().as_secs_f64();
     let (what, topic) = if args.markers { ("marker frames", &names.markers) } else { ("poses", &names.poses) };
     println!(
-        "published {sequence} {what} to {topic} in {secs:.2} s ({:.0} frames/s)",
-        sequence as f64 / secs.max(1e-9)
+        "published {sequence} {what} to {topic} in {secs:.2} s ({:.0} frames/s){}",
+        sequence as f64 / secs.max(1e-9),
+        if stopped { "; stopped by a signal" } else { "" }
     );
     Ok(())
 }

@@ -80,6 +80,14 @@ struct Settings {
     /// Longest sleep of the ingest loop between polls of the input services (µs): the bound on
     /// the latency it adds to a frame, traded against the CPU the polling costs.
     poll_us: u64,
+    /// The ingest loop busy-polls from this long (µs) before the next frame is due (by the mean
+    /// interval between frames) until this long after it, instead of sleeping on the wake-up
+    /// event, whose wake-up takes 40-400 µs on a virtual machine; 0 never spins. A stream at 1 kHz
+    /// keeps one core spinning, one at 240 Hz about half of one; a paused stream none.
+    spin_us: u64,
+    /// Nice value of the learner and generator threads (0-19): higher lets the ingest thread and
+    /// the rig's publisher take the CPU from them at once when both cores are busy.
+    learner_nice: i32,
     /// Learner parameters for an empty memory (`rate` is taken from above).
     learner: LearnerConfig,
 }
@@ -97,6 +105,8 @@ impl Default for Settings {
             gap: 0.5,
             status_every: 10.0,
             poll_us: 200,
+            spin_us: 1000,
+            learner_nice: 10,
             learner: LearnerConfig::default(),
         }
     }
@@ -107,7 +117,7 @@ impl Default for Settings {
 #[command(name = "mnemed", version, about)]
 struct Args {
     /// TOML settings (keys: prefix, memory_dir, rate, snapshot_every, keep_snapshots, queue, policy,
-    /// gap, status_every, poll_us, and a [learner] table).
+    /// gap, status_every, poll_us, spin_us, learner_nice, and a [learner] table).
     #[arg(long)]
     config: Option<PathBuf>,
     /// Service prefix.
@@ -137,6 +147,9 @@ struct Args {
     /// Longest sleep between polls of the input services (µs).
     #[arg(long)]
     poll_us: Option<u64>,
+    /// Busy-poll from this long before the next frame is due until this long after (µs; 0: never).
+    #[arg(long)]
+    spin_us: Option<u64>,
     /// Log filter.
     #[arg(long, default_value = "info", env = "MNEME_LOG")]
     log: String,
@@ -269,11 +282,88 @@ fn settings(args: &Args) -> Result<Settings> {
     if let Some(v) = args.poll_us {
         s.poll_us = v;
     }
+    if let Some(v) = args.spin_us {
+        s.spin_us = v;
+    }
     let positive = |v: f64| v.is_finite() && v > 0.0;
-    if !positive(s.rate) || !positive(s.gap) || s.queue == 0 || s.poll_us == 0 || s.poll_us > 100_000 {
-        bail!("settings: rate and gap must be positive, the queue non-empty and poll_us in 1..=100000");
+    if !positive(s.rate)
+        || !positive(s.gap)
+        || s.queue == 0
+        || s.poll_us == 0
+        || s.poll_us > 100_000
+        || s.spin_us > 100_000
+        || !(0..=19).contains(&s.learner_nice)
+    {
+        bail!(
+            "settings: rate and gap must be positive, the queue non-empty, poll_us in 1..=100000, spin_us in 0..=100000 and learner_nice in 0..=19"
+        );
     }
     Ok(s)
+}
+
+/// Lowers the calling thread's priority to `nice` (Linux: per thread); a failure is logged only.
+fn lower_priority(nice: i32) {
+    #[cfg(target_os = "linux")]
+    {
+        // SAFETY: setpriority reads no memory of ours; `0` names the calling thread.
+        let r = unsafe { libc::setpriority(libc::PRIO_PROCESS, 0, nice) };
+        if r != 0 {
+            tracing::warn!("could not set nice {nice}: {}", std::io::Error::last_os_error());
+        }
+    }
+    #[cfg(not(target_os = "linux"))]
+    let _ = nice;
+}
+
+/// When the ingest loop busy-polls rather than sleeps: from `width` before the next frame is due
+/// (the last arrival plus the mean interval between arrivals) until `width` after. Waking a
+/// sleeping thread costs tens to hundreds of microseconds on a virtual machine; a spinning one sees
+/// a frame within a few. A stream that pauses longer than the window lets the loop sleep.
+struct SpinWindow {
+    width: Duration,
+    last: Option<Instant>,
+    /// Exponential mean of the intervals between arrivals (ns); pauses over a second are left out.
+    interval_ns: f64,
+}
+
+/// What the ingest loop does until the next frame.
+#[derive(Debug, PartialEq)]
+enum IngestWait {
+    /// Busy-poll until this instant.
+    Spin(Instant),
+    /// Sleep on the wake-up event, at most this long (`None`: up to the poll period).
+    Sleep(Option<Duration>),
+}
+
+impl SpinWindow {
+    fn new(width: Duration) -> Self {
+        Self { width, last: None, interval_ns: 0.0 }
+    }
+
+    /// A frame arrived at `now`.
+    fn arrived(&mut self, now: Instant) {
+        if let Some(last) = self.last {
+            let gap = now.saturating_duration_since(last).as_nanos() as f64;
+            if gap < 1e9 {
+                self.interval_ns += (gap - self.interval_ns) / 16.0;
+            }
+        }
+        self.last = Some(now);
+    }
+
+    /// What to do at `now`.
+    fn plan(&self, now: Instant) -> IngestWait {
+        let Some(last) = self.last.filter(|_| !self.width.is_zero()) else { return IngestWait::Sleep(None) };
+        let due = last + Duration::from_nanos(self.interval_ns as u64);
+        let open = due.checked_sub(self.width).unwrap_or(due);
+        if now >= due + self.width {
+            IngestWait::Sleep(None)
+        } else if now >= open {
+            IngestWait::Spin(due + self.width)
+        } else {
+            IngestWait::Sleep(Some(open - now))
+        }
+    }
 }
 
 /// Publish-to-ingest latencies in 1/8-octave buckets (≤ 12.5 % resolution) from 1 ns to 2⁶⁴ ns;
@@ -717,6 +807,7 @@ fn run(args: Args) -> Result<()> {
     }
     let poses = mneme_bus::pose_service(&node, &names)?;
     let subscriber = mneme_bus::pose_subscriber(&poses)?;
+    let wake = mneme_bus::wake_listener(&mneme_bus::wake_service(&node, &names)?)?;
     let marker_service = mneme_bus::marker_service(&node, &names)?;
     let marker_subscriber = marker_service
         .subscriber_builder()
@@ -737,16 +828,19 @@ fn run(args: Args) -> Result<()> {
     let (memory_tx, memory_rx) = std::sync::mpsc::channel::<(u64, GenerateRequest, Box<Memory>)>();
     let (reply_tx, reply_rx) = std::sync::mpsc::channel::<(u64, GenerateReply)>();
     let learner_thread = {
-        let (q, c, f, n, every) =
-            (queue.clone(), counters.clone(), snapshot_now.clone(), names.clone(), s.snapshot_every);
-        std::thread::Builder::new()
-            .name("learner".into())
-            .spawn(move || learn(pipeline, q, c, f, store, n, every, job_rx, memory_tx, answer_tx))?
+        let (q, c, f, n, every, nice) =
+            (queue.clone(), counters.clone(), snapshot_now.clone(), names.clone(), s.snapshot_every, s.learner_nice);
+        std::thread::Builder::new().name("learner".into()).spawn(move || {
+            lower_priority(nice);
+            learn(pipeline, q, c, f, store, n, every, job_rx, memory_tx, answer_tx)
+        })?
     };
     // The generator: one request at a time, each on its own copy of the memory.
     {
         let (model, dir) = (model.clone(), s.memory_dir.join("generated"));
+        let nice = s.learner_nice;
         std::thread::Builder::new().name("generator".into()).spawn(move || {
+            lower_priority(nice);
             for (id, request, memory) in memory_rx {
                 let reply = generate(&model, &memory, &request, &dir, id);
                 if reply_tx.send((id, reply)).is_err() {
@@ -785,8 +879,39 @@ fn run(args: Args) -> Result<()> {
     };
     let n_values = 7 + model.num_values;
     let poll = Duration::from_micros(s.poll_us);
-    while node.wait(poll).is_ok() {
+    let mut signals_checked = Instant::now();
+    let mut window = SpinWindow::new(Duration::from_micros(s.spin_us));
+    // Frames found while spinning and after sleeping (logged at the end: how well the window fits).
+    let (mut found_spinning, mut found_sleeping) = (0u64, 0u64);
+    loop {
+        let plan = window.plan(Instant::now());
+        let spinning = matches!(plan, IngestWait::Spin(_));
+        match plan {
+            IngestWait::Spin(until) => {
+                while !(subscriber.has_samples().map_err(mneme_bus::BusError::ipc)?
+                    || marker_subscriber.has_samples().map_err(mneme_bus::BusError::ipc)?)
+                    && Instant::now() < until
+                {
+                    std::hint::spin_loop();
+                }
+            }
+            // Until the spin window opens, polling meanwhile: a sleep ends on time (a high-resolution
+            // timer), where the wake-up event's timeout would round up to a scheduler tick (4 ms).
+            IngestWait::Sleep(Some(open)) => std::thread::sleep(open.min(poll)),
+            // No frame due: until a publisher wakes us (`<prefix>/wake`) or, for publishers that do
+            // not notify, a poll period (at least a tick) has passed; a signal is handled below.
+            IngestWait::Sleep(None) => {
+                if let Err(e) = wake.timed_wait(|_| {}, poll)
+                    && e != mneme_bus::iceoryx2::port::listener::ListenerWaitError::InterruptSignal
+                {
+                    tracing::warn!("waiting for input failed ({e:?}); polling instead");
+                    std::thread::sleep(poll);
+                }
+            }
+        }
+        let before = counters.received.load(Ordering::Relaxed);
         while let Some(sample) = subscriber.receive().map_err(mneme_bus::BusError::ipc)? {
+            window.arrived(Instant::now());
             let f: &PoseFrame = &sample;
             record_latency(&mut latency, f.timestamp_ns);
             let content = if f.version != BUS_VERSION {
@@ -801,6 +926,7 @@ fn run(args: Args) -> Result<()> {
             ingest.admit(content, f.sequence, f.timestamp_ns, || Item::Frame(*f));
         }
         while let Some(sample) = marker_subscriber.receive().map_err(mneme_bus::BusError::ipc)? {
+            window.arrived(Instant::now());
             let m: &MarkerFrame = &sample;
             record_latency(&mut latency, m.timestamp_ns);
             let count = m.count as usize;
@@ -814,6 +940,12 @@ fn run(args: Args) -> Result<()> {
                 None
             };
             ingest.admit(content, m.sequence, m.timestamp_ns, || Item::Markers(*m));
+        }
+        let found = counters.received.load(Ordering::Relaxed) - before;
+        if spinning {
+            found_spinning += found;
+        } else {
+            found_sleeping += found;
         }
         while let Some(request) = server.receive().map_err(mneme_bus::BusError::ipc)? {
             let kind = request.kind;
@@ -873,6 +1005,13 @@ fn run(args: Args) -> Result<()> {
         if learner_thread.is_finished() {
             break;
         }
+        // Termination requests (SIGTERM, SIGINT), checked every 10 ms: the check sleeps for 0 s.
+        if signals_checked.elapsed() >= Duration::from_millis(10) {
+            if node.wait(Duration::ZERO).is_err() {
+                break;
+            }
+            signals_checked = Instant::now();
+        }
     }
     tracing::info!("stopping: learning what is queued, then a final snapshot");
     queue.closed.store(true, Ordering::Relaxed);
@@ -882,6 +1021,7 @@ fn run(args: Args) -> Result<()> {
     }
     let st = status(&counters, &queue, started, &latency);
     tracing::info!("stopped: {} received, {} learned, {} snapshots", st.received, st.learned, st.snapshots);
+    tracing::info!("ingest: {found_spinning} frames found while spinning, {found_sleeping} after sleeping");
     Ok(())
 }
 
@@ -943,6 +1083,38 @@ mod tests {
             assert!(LatencyHistogram::upper(b) >= ns, "{ns} above its bucket's edge");
             assert!(b == 0 || LatencyHistogram::upper(b - 1) < ns, "{ns} belongs to a lower bucket");
         }
+    }
+
+    #[test]
+    fn the_ingest_spins_around_the_next_frame_and_sleeps_otherwise() {
+        let ms = Duration::from_millis;
+        let mut w = SpinWindow::new(Duration::from_micros(500));
+        let t0 = Instant::now();
+        assert_eq!(w.plan(t0), IngestWait::Sleep(None), "nothing seen yet");
+        // Frames every 4 ms: the mean interval converges to it.
+        for k in 0..200 {
+            w.arrived(t0 + ms(4 * k));
+        }
+        let last = t0 + ms(4 * 199);
+        assert!((w.interval_ns - 4e6).abs() < 1e3, "{}", w.interval_ns);
+        let due = last + Duration::from_nanos(w.interval_ns as u64);
+        let width = Duration::from_micros(500);
+        assert_eq!(w.plan(last + ms(1)), IngestWait::Sleep(Some(due - width - (last + ms(1)))));
+        assert_eq!(w.plan(due - width), IngestWait::Spin(due + width));
+        assert_eq!(w.plan(due), IngestWait::Spin(due + width));
+        assert_eq!(w.plan(due + width), IngestWait::Sleep(None), "a late frame: back to the wake-up event");
+        // A pause of minutes does not move the mean; a stream faster than the window spins throughout.
+        w.arrived(last + ms(120_000));
+        assert!((w.interval_ns - 4e6).abs() < 1e3);
+        let mut fast = SpinWindow::new(Duration::from_micros(1000));
+        for k in 0..100 {
+            fast.arrived(t0 + ms(k));
+        }
+        assert!(matches!(fast.plan(t0 + ms(99)), IngestWait::Spin(_)));
+        assert_eq!(SpinWindow::new(Duration::ZERO).plan(t0), IngestWait::Sleep(None));
+        let mut never = SpinWindow::new(Duration::ZERO);
+        never.arrived(t0);
+        assert_eq!(never.plan(t0), IngestWait::Sleep(None), "spin_us = 0 never spins");
     }
 
     #[test]

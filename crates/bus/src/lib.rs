@@ -7,6 +7,7 @@
 //! |---|---|---|---|
 //! | `<prefix>/poses` | publish-subscribe | [`PoseFrame`] (type name `mneme::PoseFrame`) | mocap -> daemon |
 //! | `<prefix>/markers` | publish-subscribe | [`MarkerFrame`] (`mneme::MarkerFrame`) | mocap -> daemon |
+//! | `<prefix>/wake` | event | (an event id, unused) | mocap -> daemon: "frames are waiting" |
 //! | `<prefix>/events` | publish-subscribe | [`EventFrame`] (`mneme::EventFrame`) | daemon -> any number of subscribers |
 //! | `<prefix>/control` | request-response | [`ControlRequest`] -> [`StatusReply`] | client <-> daemon |
 //! | `<prefix>/query` | request-response | [`QueryRequest`] -> [`QueryReply`] | client <-> daemon: a primitive, the tree or the graph as JSON |
@@ -17,11 +18,19 @@
 //! model's joint values ([`PoseFrame::from_pose`]); at most [`MAX_POSE_VALUES`]. The services are
 //! opened with the QoS of [`pose_service`] and friends on both sides, so that publishers and the
 //! daemon always agree.
+//!
+//! Between frames the daemon busy-polls around the time the next frame is due and otherwise sleeps
+//! on `<prefix>/wake`: a publisher that notifies it after each send ([`InputPublisher`] does) wakes
+//! it at once after a pause; one that does not is still read, at the daemon's next poll (`poll_us`,
+//! though no sooner than a scheduler tick while the stream is paused) and then by the spin window.
 
 use iceoryx2::node::Node;
+use iceoryx2::port::listener::Listener;
+use iceoryx2::port::notifier::Notifier;
 use iceoryx2::port::publisher::Publisher;
 use iceoryx2::port::subscriber::Subscriber;
 use iceoryx2::prelude::*;
+use iceoryx2::service::port_factory::event::PortFactory as EventFactory;
 use iceoryx2::service::port_factory::publish_subscribe::PortFactory as PubSubFactory;
 use iceoryx2::service::port_factory::request_response::PortFactory as ReqResFactory;
 use mneme_kinematics::nalgebra::{Isometry3, Quaternion, Translation3, UnitQuaternion};
@@ -622,6 +631,8 @@ pub struct ServiceNames {
     pub poses: String,
     /// `<prefix>/markers`.
     pub markers: String,
+    /// `<prefix>/wake`.
+    pub wake: String,
     /// `<prefix>/events`.
     pub events: String,
     /// `<prefix>/control`.
@@ -638,6 +649,7 @@ impl ServiceNames {
         Self {
             poses: format!("{prefix}/poses"),
             markers: format!("{prefix}/markers"),
+            wake: format!("{prefix}/wake"),
             events: format!("{prefix}/events"),
             control: format!("{prefix}/control"),
             generate: format!("{prefix}/generate"),
@@ -688,6 +700,82 @@ pub fn marker_service(
     names: &ServiceNames,
 ) -> Result<PubSubFactory<ipc::Service, MarkerFrame, ()>> {
     input_service(node, &names.markers)
+}
+
+/// The wake-up event service of the input services: publishers notify it after sending, the
+/// daemon's ingest waits on it (with its poll period as the timeout).
+pub fn wake_service(node: &Node<ipc::Service>, names: &ServiceNames) -> Result<EventFactory<ipc::Service>> {
+    node.service_builder(&name(&names.wake)?)
+        .event()
+        .max_notifiers(32)
+        .max_listeners(4)
+        .open_or_create()
+        .map_err(BusError::ipc)
+}
+
+/// The daemon's side of [`wake_service`].
+pub fn wake_listener(factory: &EventFactory<ipc::Service>) -> Result<Listener<ipc::Service>> {
+    factory.listener_builder().create().map_err(BusError::ipc)
+}
+
+/// A publisher of poses and marker frames that wakes the daemon after each send: lossless (it waits
+/// while the daemon's buffer is full) and ingested at once rather than at the daemon's next poll.
+pub struct InputPublisher {
+    poses: PubSubFactory<ipc::Service, PoseFrame, ()>,
+    markers: PubSubFactory<ipc::Service, MarkerFrame, ()>,
+    pose_publisher: Publisher<ipc::Service, PoseFrame, ()>,
+    marker_publisher: Publisher<ipc::Service, MarkerFrame, ()>,
+    wake: Notifier<ipc::Service>,
+}
+
+impl InputPublisher {
+    /// Opens (or creates) the input services under `names` on `node`.
+    pub fn new(node: &Node<ipc::Service>, names: &ServiceNames) -> Result<Self> {
+        let poses = pose_service(node, names)?;
+        let markers = marker_service(node, names)?;
+        let pose_publisher = pose_publisher(&poses)?;
+        let marker_publisher = markers
+            .publisher_builder()
+            .backpressure_strategy(BackpressureStrategy::RetryUntilDelivered)
+            .create()
+            .map_err(BusError::ipc)?;
+        let wake = wake_service(node, names)?.notifier_builder().create().map_err(BusError::ipc)?;
+        Ok(Self { poses, markers, pose_publisher, marker_publisher, wake })
+    }
+
+    /// Sends one pose frame and wakes the daemon.
+    pub fn send_pose(&self, frame: PoseFrame) -> Result<()> {
+        self.pose_publisher.send_copy(frame).map_err(BusError::ipc)?;
+        self.notify()
+    }
+
+    /// Sends pose frames, waking the daemon once after the last.
+    pub fn send_poses(&self, frames: impl IntoIterator<Item = PoseFrame>) -> Result<()> {
+        for frame in frames {
+            self.pose_publisher.send_copy(frame).map_err(BusError::ipc)?;
+        }
+        self.notify()
+    }
+
+    /// Sends one marker frame and wakes the daemon.
+    pub fn send_markers(&self, frame: MarkerFrame) -> Result<()> {
+        self.marker_publisher.send_copy(frame).map_err(BusError::ipc)?;
+        self.notify()
+    }
+
+    /// Subscribers of the poses service (the daemon is one).
+    pub fn pose_subscribers(&self) -> usize {
+        self.poses.dynamic_config().number_of_subscribers()
+    }
+
+    /// Subscribers of the markers service.
+    pub fn marker_subscribers(&self) -> usize {
+        self.markers.dynamic_config().number_of_subscribers()
+    }
+
+    fn notify(&self) -> Result<()> {
+        self.wake.notify().map(|_| ()).map_err(BusError::ipc)
+    }
 }
 
 /// The events service (overflowing: slow subscribers lose the oldest events, never the daemon).

@@ -3,7 +3,6 @@
 
 use std::time::Duration;
 
-use mneme_bus::iceoryx2::port::publisher::Publisher;
 use mneme_bus::iceoryx2::port::subscriber::Subscriber;
 use mneme_bus::iceoryx2::prelude::*;
 use mneme_bus::{
@@ -44,10 +43,8 @@ fn event<'py>(py: Python<'py>, e: &EventFrame) -> PyResult<Bound<'py, PyDict>> {
 #[pyclass(name = "Client", module = "mneme._mneme", unsendable, subclass)]
 pub struct Client {
     prefix: String,
-    poses: Publisher<ipc::Service, PoseFrame, ()>,
-    markers: Publisher<ipc::Service, MarkerFrame, ()>,
+    input: mneme_bus::InputPublisher,
     events: Subscriber<ipc::Service, EventFrame, ()>,
-    pose_subscribers: Box<dyn Fn() -> usize>,
     sequence: u64,
     marker_sequence: u64,
     _node: mneme_bus::iceoryx2::node::Node<ipc::Service>,
@@ -61,31 +58,14 @@ impl Client {
     fn new(prefix: &str) -> PyResult<Self> {
         let node = mneme_bus::node(false).map_err(bus_error)?;
         let names = ServiceNames::new(prefix);
-        let pose_service = mneme_bus::pose_service(&node, &names).map_err(bus_error)?;
-        let poses = mneme_bus::pose_publisher(&pose_service).map_err(bus_error)?;
-        let marker_service = mneme_bus::marker_service(&node, &names).map_err(bus_error)?;
-        let markers = marker_service
-            .publisher_builder()
-            .backpressure_strategy(BackpressureStrategy::RetryUntilDelivered)
-            .create()
-            .map_err(|e| bus_error(mneme_bus::BusError::ipc(e)))?;
+        let input = mneme_bus::InputPublisher::new(&node, &names).map_err(bus_error)?;
         let event_service = mneme_bus::event_service(&node, &names).map_err(bus_error)?;
         let events = event_service
             .subscriber_builder()
             .buffer_size(mneme_bus::SUBSCRIBER_BUFFER)
             .create()
             .map_err(|e| bus_error(mneme_bus::BusError::ipc(e)))?;
-        let pose_subscribers = Box::new(move || pose_service.dynamic_config().number_of_subscribers());
-        Ok(Self {
-            prefix: prefix.to_string(),
-            poses,
-            markers,
-            events,
-            pose_subscribers,
-            sequence: 0,
-            marker_sequence: 0,
-            _node: node,
-        })
+        Ok(Self { prefix: prefix.to_string(), input, events, sequence: 0, marker_sequence: 0, _node: node })
     }
 
     /// The service prefix.
@@ -97,7 +77,7 @@ impl Client {
     /// Whether a daemon (or any subscriber) listens on the poses service.
     #[getter]
     fn connected(&self) -> bool {
-        (self.pose_subscribers)() > 0
+        self.input.pose_subscribers() > 0
     }
 
     /// Publishes one pose (root position 3, quaternion w,x,y,z 4, joint values; see `Robot`).
@@ -127,7 +107,7 @@ impl Client {
             ..PoseFrame::default()
         };
         frame.values[..v.len()].copy_from_slice(&v);
-        self.poses.send_copy(frame).map_err(|e| bus_error(mneme_bus::BusError::ipc(e)))?;
+        self.input.send_pose(frame).map_err(bus_error)?;
         self.sequence = seq + 1;
         Ok(seq)
     }
@@ -174,7 +154,7 @@ impl Client {
                 ..PoseFrame::default()
             };
             frame.values[..m.cols].copy_from_slice(m.row(i));
-            self.poses.send_copy(frame).map_err(|e| bus_error(mneme_bus::BusError::ipc(e)))?;
+            self.input.send_pose(frame).map_err(bus_error)?;
             self.sequence += 1;
         }
         Ok(m.rows)
@@ -195,7 +175,7 @@ impl Client {
         let frame =
             MarkerFrame::new(self.marker_sequence, timestamp_ns.unwrap_or_else(wall_ns), subject, &points, &valid)
                 .map_err(value_error)?;
-        self.markers.send_copy(frame).map_err(|e| bus_error(mneme_bus::BusError::ipc(e)))?;
+        self.input.send_markers(frame).map_err(bus_error)?;
         self.marker_sequence += 1;
         Ok(self.marker_sequence - 1)
     }
