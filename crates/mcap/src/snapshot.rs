@@ -10,7 +10,7 @@
 
 use std::collections::BTreeMap;
 use std::fs;
-use std::io::{Cursor, Seek, Write};
+use std::io::{Cursor, Seek, SeekFrom, Write};
 use std::path::{Path, PathBuf};
 
 use mneme_learner::{MEMORY_VERSION, Memory, OLDEST_MEMORY_VERSION};
@@ -223,7 +223,8 @@ fn write_snapshot_with(path: &Path, memory: &Memory, scratch: &mut Vec<u8>) -> R
     let mut size = 0;
     atomically(path, |f| {
         let buffer = std::mem::take(scratch);
-        let mut w = McapWriter::with_buffer(std::io::BufWriter::with_capacity(1 << 20, f), SNAPSHOT_OPTIONS, buffer)?;
+        let sink = std::io::BufWriter::with_capacity(1 << 20, Writeback::new(f));
+        let mut w = McapWriter::with_buffer(sink, SNAPSHOT_OPTIONS, buffer)?;
         w.write_memory(0, memory)?;
         let (mut out, buffer) = w.finish_with_buffer()?;
         *scratch = buffer;
@@ -232,6 +233,62 @@ fn write_snapshot_with(path: &Path, memory: &Memory, scratch: &mut Vec<u8>) -> R
         Ok(())
     })?;
     Ok(size)
+}
+
+/// Bytes written between two starts of writeback.
+const WRITEBACK_STEP: u64 = 4 << 20;
+
+/// A file writer that asks the kernel to start writing back every [`WRITEBACK_STEP`] bytes as soon
+/// as they are written (Linux `sync_file_range`), so that the disk works while the rest is copied
+/// and the final fsync waits for the tail only. Elsewhere, or where the call fails, it is a plain
+/// writer; durability still comes from the fsync.
+struct Writeback<'a> {
+    file: &'a mut fs::File,
+    /// Current position, and where the range not yet handed to writeback starts.
+    position: u64,
+    pending_from: u64,
+}
+
+impl<'a> Writeback<'a> {
+    fn new(file: &'a mut fs::File) -> Self {
+        Self { file, position: 0, pending_from: 0 }
+    }
+
+    fn start_writeback(&mut self) {
+        #[cfg(target_os = "linux")]
+        {
+            use std::os::fd::AsRawFd;
+            let (from, len) =
+                (self.pending_from as libc::off64_t, (self.position - self.pending_from) as libc::off64_t);
+            // SAFETY: the descriptor is open for the lifetime of `self.file`; the call reads no memory.
+            unsafe { libc::sync_file_range(self.file.as_raw_fd(), from, len, libc::SYNC_FILE_RANGE_WRITE) };
+        }
+        self.pending_from = self.position;
+    }
+}
+
+impl Write for Writeback<'_> {
+    fn write(&mut self, buf: &[u8]) -> std::io::Result<usize> {
+        // At most a step at a time, so that one piece's writeback overlaps the copy of the next.
+        let n = self.file.write(&buf[..buf.len().min(WRITEBACK_STEP as usize)])?;
+        self.position += n as u64;
+        if self.position >= self.pending_from + WRITEBACK_STEP {
+            self.start_writeback();
+        }
+        Ok(n)
+    }
+
+    fn flush(&mut self) -> std::io::Result<()> {
+        self.file.flush()
+    }
+}
+
+impl Seek for Writeback<'_> {
+    fn seek(&mut self, to: SeekFrom) -> std::io::Result<u64> {
+        self.position = self.file.seek(to)?;
+        self.pending_from = self.pending_from.min(self.position);
+        Ok(self.position)
+    }
 }
 
 /// A snapshot file passed over while loading, and why.

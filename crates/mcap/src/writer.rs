@@ -166,12 +166,20 @@ impl<W: Write + Seek> McapWriter<W> {
     }
 
     fn put(&mut self, channel: u16, log_time: u64) -> Result<u32> {
+        let buf = std::mem::take(&mut self.buf);
+        let written = self.put_bytes(channel, log_time, &buf);
+        self.buf = buf;
+        written
+    }
+
+    /// Writes `data` as the next message on `channel`; returns its sequence number.
+    fn put_bytes(&mut self, channel: u16, log_time: u64, data: &[u8]) -> Result<u32> {
         let seq = self.sequences.entry(channel).or_insert(0);
         *seq += 1;
         let sequence = *seq;
         self.inner.write_to_known_channel(
             &mcap::records::MessageHeader { channel_id: channel, sequence, log_time, publish_time: log_time },
-            &self.buf,
+            data,
         )?;
         Ok(sequence)
     }
@@ -429,9 +437,17 @@ impl<W: Write + Seek> McapWriter<W> {
         let floats = memory.tree.stored_frames() * memory.dim * 3 / 2 + 1024 * memory.tree.exemplars().len();
         self.buf.reserve(8 * floats + (1 << 20));
         ciborium::into_writer(memory, &mut self.buf).map_err(|e| StorageError::Encode(e.to_string()))?;
-        let crc32 = crc32fast::hash(&self.buf);
         let bytes = self.buf.len() as u64;
-        let sequence = self.sequences.get(&ch).copied().unwrap_or(0) + 1;
+        // The message goes out while another thread computes its CRC-32; the metadata record that
+        // carries the CRC follows the message (readers match the two by sequence number).
+        let buf = std::mem::take(&mut self.buf);
+        let (written, crc32) = std::thread::scope(|scope| {
+            let crc = scope.spawn(|| crc32fast::hash(&buf));
+            let written = self.put_bytes(ch, log_time, &buf);
+            (written, crc.join().expect("CRC-32 thread"))
+        });
+        self.buf = buf;
+        let sequence = written?;
         let metadata = mcap::records::Metadata {
             name: SNAPSHOT_METADATA.into(),
             metadata: BTreeMap::from([
@@ -444,8 +460,6 @@ impl<W: Write + Seek> McapWriter<W> {
             ]),
         };
         self.inner.write_metadata(&metadata)?;
-        let written = self.put(ch, log_time)?;
-        debug_assert_eq!(written, sequence);
         Ok(SnapshotInfo { bytes, crc32, sequence })
     }
 
