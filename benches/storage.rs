@@ -35,6 +35,17 @@ fn snapshot(c: &mut Criterion) {
     g.bench_function("load_latest", |b| b.iter(|| store.load_latest().unwrap().unwrap()));
     g.bench_function("json_encode_for_comparison", |b| b.iter(|| serde_json::to_vec(&memory).unwrap()));
     g.finish();
+    // A larger memory: how the save scales with size (the disk's share grows with it).
+    let larger = replicated(&learned(), 270);
+    eprintln!(
+        "larger memory: {} primitives; snapshot {:.1} MB",
+        larger.tree.primitives().len(),
+        mneme::mcap::encode_snapshot(&larger).unwrap().len() as f64 / 1e6
+    );
+    let mut g = c.benchmark_group("snapshot_270_primitives");
+    g.sample_size(20);
+    g.bench_function("save_atomic_fsync", |b| b.iter(|| store.save(&larger).unwrap()));
+    g.finish();
 }
 
 criterion_group!(benches, snapshot);

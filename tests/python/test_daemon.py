@@ -78,7 +78,8 @@ def test_daemon_learns_what_replay_learns(tmp_path, mneme_bin, recording):
     d = Daemon(mneme_bin, prefix, tmp_path / "mem", "--snapshot-every", "0")
     watcher = subprocess.Popen([str(mneme_bin), "watch", "--prefix", prefix, "--seconds", "20", "--count", "5"],
                                stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-    time.sleep(0.5)  # the watcher subscribes first
+    # The watcher says when it is subscribed; events from then on reach it.
+    assert watcher.stderr.readline().startswith(f"watching {prefix}/events"), watcher.poll()
     pub = run(mneme_bin, "publish", recording, "--prefix", prefix, "--speed", "max")
     n = frames_of(recording)
     assert f"published {n} poses" in pub.stdout

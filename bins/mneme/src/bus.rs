@@ -341,6 +341,8 @@ pub fn watch(args: WatchArgs) -> Result<()> {
         .buffer_size(mneme_bus::SUBSCRIBER_BUFFER)
         .create()
         .map_err(mneme_bus::BusError::ipc)?;
+    // On stderr, once subscribed: events published from now on will be shown.
+    eprintln!("watching {}", names.events);
     let started = Instant::now();
     let mut seen = 0u64;
     use std::io::Write;

@@ -426,7 +426,7 @@ impl<W: Write + Seek> McapWriter<W> {
         Ok(())
     }
 
-    /// Writes the whole memory on `/mneme/memory` (CBOR) preceded by a `mneme.snapshot` metadata
+    /// Writes the whole memory on `/mneme/memory` (CBOR) followed by a `mneme.snapshot` metadata
     /// record with its format, memory version, length and CRC-32.
     pub fn write_memory(&mut self, log_time: u64, memory: &Memory) -> Result<SnapshotInfo> {
         let ch =
