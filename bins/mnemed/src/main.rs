@@ -83,7 +83,7 @@ struct Settings {
     /// The ingest loop busy-polls from this long (µs) before the next frame is due (by the mean
     /// interval between frames) until this long after it, instead of sleeping on the wake-up
     /// event, whose wake-up takes 40-400 µs on a virtual machine; 0 never spins. A stream at 1 kHz
-    /// keeps one core spinning, one at 240 Hz about half of one; a paused stream none.
+    /// keeps one core spinning, one at 240 Hz about a third of one; a paused stream none.
     spin_us: u64,
     /// Nice value of the learner and generator threads (0-19): higher lets the ingest thread and
     /// the rig's publisher take the CPU from them at once when both cores are busy.
@@ -331,7 +331,8 @@ struct SpinWindow {
 enum IngestWait {
     /// Busy-poll until this instant.
     Spin(Instant),
-    /// Sleep on the wake-up event, at most this long (`None`: up to the poll period).
+    /// `Some`: sleep this long, until the spin window opens (the loop caps it at the poll
+    /// period); `None`: no frame is due, wait on the wake-up event.
     Sleep(Option<Duration>),
 }
 
@@ -345,7 +346,10 @@ impl SpinWindow {
         if let Some(last) = self.last {
             let gap = now.saturating_duration_since(last).as_nanos() as f64;
             if gap < 1e9 {
-                self.interval_ns += (gap - self.interval_ns) / 16.0;
+                // The first interval seeds the mean, so that a regular stream is caught from its
+                // third frame on.
+                self.interval_ns =
+                    if self.interval_ns == 0.0 { gap } else { self.interval_ns + (gap - self.interval_ns) / 16.0 };
             }
         }
         self.last = Some(now);
@@ -1091,8 +1095,11 @@ mod tests {
         let mut w = SpinWindow::new(Duration::from_micros(500));
         let t0 = Instant::now();
         assert_eq!(w.plan(t0), IngestWait::Sleep(None), "nothing seen yet");
-        // Frames every 4 ms: the mean interval converges to it.
-        for k in 0..200 {
+        // Frames every 4 ms: the first interval seeds the mean, which stays there.
+        w.arrived(t0);
+        w.arrived(t0 + ms(4));
+        assert_eq!(w.interval_ns, 4e6);
+        for k in 2..200 {
             w.arrived(t0 + ms(4 * k));
         }
         let last = t0 + ms(4 * 199);

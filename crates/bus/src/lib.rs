@@ -746,21 +746,15 @@ impl InputPublisher {
     /// Sends one pose frame and wakes the daemon.
     pub fn send_pose(&self, frame: PoseFrame) -> Result<()> {
         self.pose_publisher.send_copy(frame).map_err(BusError::ipc)?;
-        self.notify()
-    }
-
-    /// Sends pose frames, waking the daemon once after the last.
-    pub fn send_poses(&self, frames: impl IntoIterator<Item = PoseFrame>) -> Result<()> {
-        for frame in frames {
-            self.pose_publisher.send_copy(frame).map_err(BusError::ipc)?;
-        }
-        self.notify()
+        self.notify();
+        Ok(())
     }
 
     /// Sends one marker frame and wakes the daemon.
     pub fn send_markers(&self, frame: MarkerFrame) -> Result<()> {
         self.marker_publisher.send_copy(frame).map_err(BusError::ipc)?;
-        self.notify()
+        self.notify();
+        Ok(())
     }
 
     /// Subscribers of the poses service (the daemon is one).
@@ -773,8 +767,10 @@ impl InputPublisher {
         self.markers.dynamic_config().number_of_subscribers()
     }
 
-    fn notify(&self) -> Result<()> {
-        self.wake.notify().map(|_| ()).map_err(BusError::ipc)
+    /// Wakes the daemon. A failed wake-up (say, of a daemon that was killed) is no error: the
+    /// frame was delivered and is read at the next poll.
+    fn notify(&self) {
+        let _ = self.wake.notify();
     }
 }
 

@@ -2,12 +2,12 @@
 //!
 //! Feature frames are pushed one at a time; the Kohlmorgen-Lemm segmenter sees them averaged down
 //! to about `segment_rate` (its cost per second of stream grows with the square of its rate, so a
-//! 1 kHz rig costs what a 60 Hz one does); each final boundary closes a segment, which is standardised with the segmenter's calibration and inserted into the
-//! clustering tree; the primitive it lands in extends the motion graph. The segmenter is scaffolded
-//! with the tree's current leaves (one known state per primitive, rebuilt whenever the leaves
-//! change), memory is consolidated by rehearsal every `consolidate_every` segments, and while a
-//! segment is open a [`Predictor`] ranks the primitives it may be and predicts how it continues
-//! (`early_every`). [`GmmLibrary`] is seed 003's GMM library, the second model family and the
+//! 1 kHz rig costs what a 120 Hz one does). Each final boundary closes a segment, which is
+//! standardised with the segmenter's calibration and inserted into the clustering tree; the
+//! primitive it lands in extends the motion graph. The segmenter is scaffolded with the tree's
+//! current leaves (one known state per primitive, rebuilt whenever the leaves change), memory is
+//! consolidated by rehearsal every `consolidate_every` segments, and while a segment is open a
+//! [`Predictor`] ranks the primitives it may be and predicts how it continues (`early_every`). [`GmmLibrary`] is seed 003's GMM library, the second model family and the
 //! baseline of the predictor ([`early_eval`] compares them).
 //!
 //! The whole learned state is a [`Memory`] (tree, graph, segment history, calibration, parameters,
