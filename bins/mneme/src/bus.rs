@@ -78,6 +78,10 @@ pub fn publish(args: PublishArgs) -> Result<()> {
     let started = Instant::now();
     // A termination request (SIGINT, SIGTERM) stops at the next frame: the node's wait reports it.
     let mut stopped = false;
+    // With --stamp-now the stamp is taken when the frame is ready to go (after IK's forward
+    // kinematics for markers), so that it measures publish-to-ingest latency only.
+    let wall =
+        || -> Result<u64> { Ok(std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH)?.as_nanos() as u64) };
     'passes: loop {
         for (t, pose) in rec.times.iter().zip(&rec.poses) {
             let at = pass as f64 * period + (t - t0);
@@ -89,11 +93,6 @@ pub fn publish(args: PublishArgs) -> Result<()> {
                 stopped = true;
                 break 'passes;
             }
-            // With --stamp-now the stamp is taken when the frame is ready to go (after IK's
-            // forward kinematics for markers), so that it measures publish-to-ingest latency only.
-            let wall = || -> Result<u64> {
-                Ok(std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH)?.as_nanos() as u64)
-            };
             let ns = mneme_mcap::nanos(at)?;
             if args.markers {
                 model.forward_kinematics(pose, &mut links)?;
