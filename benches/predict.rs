@@ -1,6 +1,7 @@
 //! One prediction update with 100 primitives (issue 10 target: under 1 ms, so that it runs at
 //! mocap rate in the daemon): push one frame into the incremental predictor (every primitive's
-//! forward filter advances) and predict 1 s ahead (rank all primitives, continue the best one).
+//! forward filter advances) and predict 1 s ahead (rank all primitives, continue the best one); and
+//! building the predictor.
 //! The memory holds 100+ real primitives (memory_fixture.rs); frames come from the fixture stream.
 
 use criterion::{Criterion, criterion_group, criterion_main};
@@ -20,8 +21,16 @@ fn prediction(c: &mut Criterion) {
     let s = build_stream(&model, &clips, &shuffled_order(clips.len(), 1, 9), &spec, &config).unwrap();
     let primitives = memory.tree.primitives().len();
     let mut group = c.benchmark_group(format!("predict/{primitives}_primitives"));
-    for (name, continuation) in [("state_sequence", Continuation::StateSequence), ("expected", Continuation::Expected)]
-    {
+    // Building a predictor aligns every primitive's representative sequences to its model (the
+    // learner does it once per segment, off the ingest path).
+    group.bench_function("build", |b| {
+        b.iter(|| std::hint::black_box(Predictor::new(&memory, None, PredictionPrior::Graph).unwrap()))
+    });
+    for (name, continuation) in [
+        ("aligned", Continuation::Aligned),
+        ("state_sequence", Continuation::StateSequence),
+        ("expected", Continuation::Expected),
+    ] {
         let mut predictor =
             Predictor::new(&memory, None, PredictionPrior::Graph).unwrap().with_continuation(continuation);
         // Twenty frames in, as in the middle of a motion.

@@ -5,7 +5,9 @@
 use mneme::eval::{StreamConfig, build_stream, shuffled_order};
 use mneme::kinematics::{FeatureSpec, bundled_humanoid};
 use mneme::learner::early_eval::{EarlyMethod, LabeledTrajectory, early_protocol};
-use mneme::learner::{Learner, LearnerConfig, LibraryConfig, LibraryPrior, PredictionPrior, Predictor};
+use mneme::learner::{
+    DEFAULT_ANCHOR_FADE, Learner, LearnerConfig, LibraryConfig, LibraryPrior, PredictionPrior, Predictor,
+};
 
 fn trajectories(types: &[&str], reps: usize, seed: u64) -> (Vec<LabeledTrajectory>, usize) {
     let model = bundled_humanoid().unwrap();
@@ -80,6 +82,32 @@ fn predictor_contract_on_a_learned_memory() {
                 + n.ln();
         assert!((r.score - q.score - expected).abs() < 1e-9);
     }
+    // The anchor offset fades: against a constant shift (infinite fade) and none after the first
+    // frame (fade 0), every continuation differs by the same offset, weighted exp(-t / 0.25 s).
+    let anchored = |fade: f64| {
+        let mut p = Predictor::new(&memory, None, PredictionPrior::Graph).unwrap().with_anchor_fade(fade).unwrap();
+        for row in prefix.chunks_exact(dim) {
+            p.push(row).unwrap();
+        }
+        p.predict(Some(1.0)).unwrap().predicted
+    };
+    let (constant, dropped, faded) = (anchored(f64::INFINITY), anchored(0.0), anchored(DEFAULT_ANCHOR_FADE));
+    assert_eq!(faded, p.predicted, "the default fade");
+    let offset: Vec<f64> = (0..dim).map(|c| constant[dim + c] - dropped[dim + c]).collect();
+    assert!(offset.iter().any(|v| v.abs() > 1e-6), "the model does not pass through the last frame");
+    for f in 1..30 {
+        let w = (-(f as f64) / 30.0 / DEFAULT_ANCHOR_FADE).exp();
+        for c in 0..dim {
+            assert!((constant[f * dim + c] - dropped[f * dim + c] - offset[c]).abs() < 1e-9);
+            assert!((faded[f * dim + c] - dropped[f * dim + c] - w * offset[c]).abs() < 1e-9);
+        }
+    }
+    for c in 0..dim {
+        assert!((dropped[c] - prefix[prefix.len() - dim + c]).abs() < 1e-9, "every variant starts at the last frame");
+    }
+    for bad in [-0.1, f64::NAN] {
+        assert!(Predictor::new(&memory, None, PredictionPrior::Graph).unwrap().with_anchor_fade(bad).is_err());
+    }
     // Bad frames are errors and change nothing.
     let mut predictor = Predictor::new(&memory, None, PredictionPrior::Graph).unwrap();
     predictor.push(&s.features[0]).unwrap();
@@ -106,8 +134,10 @@ fn early_protocol_on_fixture_motions() {
         assert!(f.precision >= 0.85, "{f:?}");
     }
     assert!(library.classes >= 4, "the GMM library founds a class per motion type");
-    for (t, c) in tree.fractions.iter().zip(&cv.fractions) {
+    for ((t, c), g) in tree.fractions.iter().zip(&cv.fractions).zip(&library.fractions) {
         assert!(t.dtw < c.dtw, "tree {t:?} vs constant velocity {c:?}");
+        // The aligned continuation (measured 2.14 / 1.71 against the library's 2.89 / 2.64).
+        assert!(t.dtw < g.dtw, "tree {t:?} vs GMM library {g:?}");
     }
 }
 

@@ -953,17 +953,17 @@ impl GaussianHmm {
         self.generate_chain(argmax(posterior), length)
     }
 
-    fn generate_chain(&self, start: usize, length: Option<usize>) -> Result<Vec<f64>> {
-        let (k, d) = (self.n_states, self.dim);
+    /// The chain of states deterministic generation follows from `start`: from each state, its most
+    /// probable successor other than itself (the lower index on ties), until an absorbing state or a
+    /// state already in the chain.
+    pub fn likely_chain(&self, start: usize) -> Vec<usize> {
+        let k = self.n_states;
         let mut order = Vec::new();
-        let mut durations: Vec<f64> = Vec::new();
         let mut visited = vec![false; k];
-        let mut s = start;
+        let mut s = start.min(k - 1);
         loop {
             visited[s] = true;
-            let stay = self.transmat[s * k + s];
             order.push(s);
-            durations.push(if stay < 1.0 { 1.0 / (1.0 - stay) } else { f64::NAN });
             let row = &self.transmat[s * k..(s + 1) * k];
             let next =
                 (0..k).filter(|&j| j != s && row[j] > 0.0).max_by(|&a, &b| row[a].total_cmp(&row[b]).then(b.cmp(&a)));
@@ -972,6 +972,19 @@ impl GaussianHmm {
                 _ => break,
             }
         }
+        order
+    }
+
+    fn generate_chain(&self, start: usize, length: Option<usize>) -> Result<Vec<f64>> {
+        let (k, d) = (self.n_states, self.dim);
+        let order = self.likely_chain(start);
+        let mut durations: Vec<f64> = order
+            .iter()
+            .map(|&s| {
+                let stay = self.transmat[s * k + s];
+                if stay < 1.0 { 1.0 / (1.0 - stay) } else { f64::NAN }
+            })
+            .collect();
         // Absorbing states last as long as the average transient state (one frame if none is).
         let finite: Vec<f64> = durations.iter().copied().filter(|v| v.is_finite()).collect();
         let typical = if finite.is_empty() { 1.0 } else { finite.iter().sum::<f64>() / finite.len() as f64 };

@@ -26,7 +26,7 @@ pub use library::{
 };
 pub use mneme_graph::{Trajectory, WalkMode, generate};
 pub use poses::{GeneratedMotion, PosePipeline};
-pub use predict::{Continuation, PredictedPrimitive, Prediction, PredictionPrior, Predictor};
+pub use predict::{Continuation, DEFAULT_ANCHOR_FADE, PredictedPrimitive, Prediction, PredictionPrior, Predictor};
 pub use summary::{GraphSummary, NodeSummary, PrimitiveSummary};
 
 pub mod early_eval;

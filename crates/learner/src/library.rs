@@ -55,6 +55,14 @@ pub struct LibraryConfig {
     pub rate: f64,
     /// Seed of k-means and of the random trajectories.
     pub seed: u64,
+    /// Time constant (s) with which a prediction's offset to the last observed frame fades (as
+    /// the tree's predictor does, [`crate::DEFAULT_ANCHOR_FADE`]); `f64::INFINITY`: a constant shift.
+    #[serde(default = "default_anchor_fade")]
+    pub anchor_fade: f64,
+}
+
+fn default_anchor_fade() -> f64 {
+    crate::DEFAULT_ANCHOR_FADE
 }
 
 impl Default for LibraryConfig {
@@ -70,6 +78,7 @@ impl Default for LibraryConfig {
             reg: 1e-3,
             rate: 30.0,
             seed: 0,
+            anchor_fade: crate::DEFAULT_ANCHOR_FADE,
         }
     }
 }
@@ -217,7 +226,8 @@ impl GmmLibrary {
     }
 
     /// Early prediction from the first frames of a trajectory: the MAP class predicts the rest up to
-    /// its mean length (or `horizon` frames) by GMR, shifted to start at the last observed frame.
+    /// its mean length (or `horizon` frames) by GMR, anchored at the last observed frame by an offset
+    /// that fades with `anchor_fade`.
     /// `None` while the library is empty.
     pub fn predict(&self, prefix: &[f64], horizon: Option<usize>) -> Result<Option<LibraryPrediction>> {
         if self.classes.is_empty() {
@@ -240,8 +250,13 @@ impl GmmLibrary {
         let mut row = vec![0.0; d];
         for f in 0..remaining {
             class.gmm.regress((n - 1 + f) as f64 / self.config.rate, &mut row);
+            let w = match (f, self.config.anchor_fade) {
+                (0, _) => 1.0,
+                (_, fade) if fade > 0.0 => (-(f as f64) / self.config.rate / fade).exp(),
+                _ => 0.0,
+            };
             for c in 0..d {
-                predicted.push(row[c] - start[c] + last[c]);
+                predicted.push(row[c] + (last[c] - start[c]) * w);
             }
         }
         Ok(Some(LibraryPrediction { ranking, predicted }))
