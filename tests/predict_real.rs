@@ -161,7 +161,13 @@ fn the_learner_reports_predictions_while_a_segment_is_open() {
     let early: Vec<_> = events
         .iter()
         .filter_map(|e| match e {
-            mneme::learner::LearnerEvent::EarlyRecognition { frames, ranking, remaining, next } => {
+            mneme::learner::LearnerEvent::EarlyRecognition { frames, ranking, remaining, next, predicted, novelty } => {
+                // The continuation starts where the motion is and covers the expected remainder.
+                assert!(!predicted.is_empty() && predicted.iter().all(|f| f.len() == spec.dim()));
+                assert!(predicted.iter().flatten().all(|v| v.is_finite()) && novelty.is_finite());
+                if let Some(r) = remaining {
+                    assert!((predicted.len() as f64 - r * 30.0).abs() <= 1.0, "{} frames, {r} s", predicted.len());
+                }
                 Some((*frames, ranking.clone(), *remaining, *next))
             }
             _ => None,

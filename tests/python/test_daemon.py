@@ -96,6 +96,45 @@ def test_daemon_learns_what_replay_learns(tmp_path, mneme_bin, recording):
     assert memory_of(snaps[0]) == memory_of(tmp_path / "replay.mcap")  # determinism across the two modes
 
 
+@pytest.fixture(scope="module")
+def long_recording(tmp_path_factory, mneme_bin, clips):
+    """Five passes over the four clips: long enough for primitives to form (three exemplars each)."""
+    d = tmp_path_factory.mktemp("daemon_long")
+    picked = [c for c in clips if c.stem.removeprefix("humanoid3d_") in ("walk", "punch", "jump", "kick")]
+    run(mneme_bin, "record", "--from", *picked, "--passes", "5", "--shuffle", "--seed", "7", "--rate", "30",
+        "--out", d / "rec.mcap")
+    return d / "rec.mcap"
+
+
+def test_daemon_publishes_early_predictions_at_the_configured_rate(tmp_path, mneme_bin, long_recording):
+    """`[learner] early_every = 6` in the TOML: while a segment is open the daemon publishes the
+    predictor's best primitive every 6 frames of it, and names only primitives it has learned."""
+    recording = long_recording
+    prefix = f"mneme-py-{os.getpid()}-p"
+    config = tmp_path / "mnemed.toml"
+    config.write_text("[learner]\nearly_every = 6\n")
+    d = Daemon(mneme_bin, prefix, tmp_path / "mem", "--snapshot-every", "0", "--config", config)
+    watcher = subprocess.Popen([str(mneme_bin), "watch", "--prefix", prefix, "--seconds", "60"],
+                               stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    assert watcher.stderr.readline().startswith(f"watching {prefix}/events"), watcher.poll()
+    run(mneme_bin, "publish", recording, "--prefix", prefix, "--speed", "max")
+    d.wait_learned(frames_of(recording))
+    time.sleep(0.3)  # the last events reach the watcher
+    watcher.send_signal(signal.SIGINT)
+    out, err = watcher.communicate(timeout=30)
+    code, log = d.stop()
+    assert code == 0, log
+    early = [l.split("after ", 1)[1] for l in out.splitlines() if "after " in l and " frames: primitive " in l]
+    assert len(early) >= 10, out[-2000:]
+    created = {int(l.rsplit("new primitive ", 1)[1].split()[0]) for l in out.splitlines() if "new primitive " in l}
+    for line in early:
+        frames, rest = line.split(" frames: primitive ")
+        assert int(frames) > 0 and int(frames) % 6 == 0, line
+        primitive, share = rest.split(" (", 1)
+        assert int(primitive) in created, (line, created)  # announced before it is predicted
+        assert 0.0 <= float(share.split(" %")[0]) <= 100.0, line
+
+
 def newest(mem):
     snaps = sorted(mem.glob("snapshot-*.mcap"))
     return snaps[-1] if snaps else None

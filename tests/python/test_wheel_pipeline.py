@@ -210,6 +210,26 @@ def test_learner_equals_cli(stream, learned):
     assert memory.counters == report["counters"]
 
 
+def test_learner_events_carry_predictions(stream):
+    """`early_every`: while a segment is open the learner reports the ranking and the predicted
+    continuation (rows of the learner's channels, starting at the last observed frame)."""
+    d, X = stream
+    learner = mneme.Learner({"early_every": 10}, rate=30.0)
+    events = []
+    for _ in range(2):
+        events += learner.push_many(X)
+        events += learner.flush()
+    early = [e for e in events if e["event"] == "EarlyRecognition"]
+    assert len(early) > 10
+    for e in early:
+        assert e["frames"] % 10 == 0 and 1 <= len(e["ranking"]) <= 3
+        predicted = np.asarray(e["predicted"])
+        assert predicted.ndim == 2 and predicted.shape[1] == X.shape[1] and np.isfinite(predicted).all()
+        assert np.isfinite(e["novelty"])
+    # The first predicted row is the frame the report was made at.
+    assert all(np.abs(np.asarray(e["predicted"])[0] - X).max(axis=1).min() < 1e-9 for e in early)
+
+
 def test_learner_bad_rows_are_skipped_and_counted(stream):
     d, X = stream
     Y = X[:400].copy()

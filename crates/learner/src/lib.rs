@@ -283,6 +283,14 @@ pub enum LearnerEvent {
         /// The most likely next primitive after the best one, from the graph.
         #[serde(default)]
         next: Option<NodeId>,
+        /// How the motion continues ([`Prediction::predicted`]): frames in the learner's units and
+        /// rate over the best primitive's expected remainder, the first being the last observed.
+        #[serde(default)]
+        predicted: Vec<Vec<f64>>,
+        /// [`Prediction::novelty`]: nats per tree frame the prefix fits worse than the best
+        /// primitive's own sequences (large: a motion the memory has not seen).
+        #[serde(default)]
+        novelty: f64,
     },
 }
 
@@ -745,6 +753,8 @@ impl Learner {
                     .iter()
                     .max_by(|a, b| a.1.total_cmp(&b.1).then(b.0.cmp(&a.0)))
                     .map(|x| x.0),
+                predicted: prediction.predicted.chunks_exact(dim).map(<[f64]>::to_vec).collect(),
+                novelty: prediction.novelty,
             });
         }
         Ok(())
