@@ -3,7 +3,8 @@
 //! the incremental tree, with and without consolidation; leaf purity, NMI, ARI, per-type false
 //! negatives, depth, and recognition of held-out exemplars.
 //!
-//! Usage: tree_eval [per_type] [seed] [key=value tree overrides...]
+//! Usage: tree_eval [per_type] [seed] [key=value tree overrides...]; with `DUMP=1` in the environment
+//! it also prints every node with the motion types of the exemplars it holds.
 
 use mneme::eval::{StreamConfig, build_stream, cluster_scores};
 use mneme::kinematics::{FeatureSpec, bundled_humanoid};
@@ -96,6 +97,25 @@ fn main() {
             let wrong =
                 mine.iter().filter(|(e, _)| tree.node_of(*e).and_then(|n| majority.get(&n)) != Some(&k)).count();
             fn_rate.push(wrong as f64 / mine.len() as f64);
+        }
+        if std::env::var("DUMP").is_ok() {
+            for (id, node) in tree.nodes() {
+                let mut counts = std::collections::BTreeMap::new();
+                for (e, t) in &ids {
+                    if tree.node_of(*e) == Some(*id) {
+                        *counts.entry(mneme::FIXTURE_CLIP_NAMES[*t]).or_insert(0) += 1;
+                    }
+                }
+                eprintln!(
+                    "node {id} parent {:?} depth {} leaf {} children {:?} thr {:.2}: {:?}",
+                    node.parent,
+                    node.depth,
+                    tree.is_primitive(*id),
+                    node.children,
+                    node.threshold,
+                    counts
+                );
+            }
         }
         let depth = tree.nodes().values().map(|n| n.depth).max().unwrap();
         let mut correct = 0;

@@ -64,6 +64,10 @@ pub struct TreeConfig {
     /// Consolidation merges sibling leaves whose group distance is below `merge_factor ·` the smaller
     /// of their thresholds.
     pub merge_factor: f64,
+    /// A leaf also divides, below its own acceptance radius, when the cut-off of its own distances
+    /// gives groups (of at least `min_cluster`) that lie farther apart, nearest members, than
+    /// `split_separation ×` the larger group diameter: two motions that entered one loose leaf.
+    pub split_separation: f64,
     /// Sequences that stand for a node in distances and in its group model.
     pub representatives: usize,
     /// Most exemplars held directly by one node.
@@ -89,6 +93,7 @@ impl Default for TreeConfig {
             cutoff_k: 1.0,
             threshold_factor: 2.0,
             merge_factor: 0.5,
+            split_separation: 2.0,
             representatives: 3,
             max_exemplars_per_node: 24,
             max_total_frames: 60 * 60 * 60,
@@ -247,6 +252,45 @@ pub struct PrimitiveTree {
     rehearsal_cursor: ExemplarId,
     /// Nodes that received exemplars since the last consolidation.
     touched: std::collections::BTreeSet<NodeId>,
+    /// Distances of stored exemplars to group models met in rehearsal descents (not part of the
+    /// state: a cache, so a restored tree behaves the same without it).
+    #[serde(skip)]
+    rehearsal: RehearsalCache,
+}
+
+/// Distances `(exemplar, node) → d` from rehearsal descents, valid while the node keeps the group
+/// model it had (each training gives the node a new generation). Exemplar models never change, so
+/// an exemplar that descends again past unchanged nodes costs no forward passes there.
+#[derive(Debug, Clone, Default)]
+struct RehearsalCache {
+    distances: std::collections::HashMap<(ExemplarId, NodeId), (u64, f64)>,
+    generations: std::collections::HashMap<NodeId, u64>,
+    next_generation: u64,
+}
+
+impl RehearsalCache {
+    /// Entries kept at most (about 3 MB); past that the cache starts over.
+    const MAX_ENTRIES: usize = 100_000;
+
+    fn generation(&self, node: NodeId) -> u64 {
+        self.generations.get(&node).copied().unwrap_or(0)
+    }
+
+    fn retrained(&mut self, node: NodeId) {
+        self.next_generation += 1;
+        self.generations.insert(node, self.next_generation);
+    }
+
+    fn get(&self, exemplar: ExemplarId, node: NodeId) -> Option<f64> {
+        self.distances.get(&(exemplar, node)).filter(|(g, _)| *g == self.generation(node)).map(|x| x.1)
+    }
+
+    fn put(&mut self, exemplar: ExemplarId, node: NodeId, d: f64) {
+        if self.distances.len() >= Self::MAX_ENTRIES {
+            self.distances.clear();
+        }
+        self.distances.insert((exemplar, node), (self.generation(node), d));
+    }
 }
 
 /// Serialises the pair map as a list (JSON keys must be strings).
@@ -320,6 +364,7 @@ impl PrimitiveTree {
             counters: TreeCounters::default(),
             rehearsal_cursor: 0,
             touched: std::collections::BTreeSet::new(),
+            rehearsal: RehearsalCache::default(),
         })
     }
 
@@ -485,6 +530,17 @@ impl PrimitiveTree {
 
     /// Descends from the root with a probe, without changing anything.
     fn descend(&self, probe: &ScoredModel, skip: Option<NodeId>) -> Result<Placement> {
+        self.descend_cached(probe, skip, None)
+    }
+
+    /// [`Self::descend`]; when the probe is stored exemplar `cached.0`, its distances to nodes are
+    /// looked up in and added to the rehearsal cache `cached.1`.
+    fn descend_cached(
+        &self,
+        probe: &ScoredModel,
+        skip: Option<NodeId>,
+        mut cached: Option<(ExemplarId, &mut RehearsalCache)>,
+    ) -> Result<Placement> {
         let mut at = ROOT;
         let mut path = Vec::new();
         let mut distances = Vec::new();
@@ -494,7 +550,17 @@ impl PrimitiveTree {
                 if Some(c) == skip {
                     continue;
                 }
-                let d = self.probe_node_distance(probe, &self.nodes[&c])?;
+                let d = match &mut cached {
+                    Some((e, cache)) => match cache.get(*e, c) {
+                        Some(d) => d,
+                        None => {
+                            let d = self.probe_node_distance(probe, &self.nodes[&c])?;
+                            cache.put(*e, c, d);
+                            d
+                        }
+                    },
+                    None => self.probe_node_distance(probe, &self.nodes[&c])?,
+                };
                 if best.is_none_or(|(_, bd)| d < bd) {
                     best = Some((c, d));
                 }
@@ -530,12 +596,15 @@ impl PrimitiveTree {
                 return Err(e);
             }
         };
+        // The exemplar's distances go into the rehearsal cache under the id it is about to get.
+        let id = self.next_exemplar;
+        let mut cache = std::mem::take(&mut self.rehearsal);
         let placement = {
             let probe =
                 ScoredModel { model: &model, sequences: Sequences::single(frames, self.dim)?, self_log_likelihood: ll };
-            self.descend(&probe, None)?
+            self.descend_cached(&probe, None, Some((id, &mut cache)))?
         };
-        let id = self.next_exemplar;
+        self.rehearsal = cache;
         self.next_exemplar += 1;
         let len = frames.len() / self.dim;
         self.exemplars.insert(
@@ -572,7 +641,8 @@ impl PrimitiveTree {
             (0..n).flat_map(|i| (i + 1..n).map(move |j| (i, j))).map(|(i, j)| dist[i * n + j]).collect();
         let mean = pairs.iter().sum::<f64>() / pairs.len() as f64;
         let sd = (pairs.iter().map(|d| (d - mean).powi(2)).sum::<f64>() / pairs.len() as f64).sqrt();
-        let mut cutoff = mean - self.config.cutoff_k * sd;
+        let own = mean - self.config.cutoff_k * sd;
+        let mut cutoff = own;
         // Inside a node that already is a tight group (a leaf of one motion), the spread of its own
         // distances would cut it apart: never cut below the node's own acceptance radius.
         if node != ROOT {
@@ -581,12 +651,53 @@ impl PrimitiveTree {
                 cutoff = cutoff.max(n_.threshold / self.config.threshold_factor);
             }
         }
-        let clusters = complete_linkage(&dist, n, cutoff);
         let min_cluster = self.config.min_cluster;
-        let groups: Vec<Vec<usize>> = clusters.into_iter().filter(|c| c.len() >= min_cluster).collect();
-        // Below the root a node only divides when it holds two distinct groups: one tight group inside
-        // an already tight node is the node itself (splitting it would grow a chain).
-        if node != ROOT && groups.len() < 2 {
+        let mut groups: Vec<Vec<usize>> =
+            complete_linkage(&dist, n, cutoff).into_iter().filter(|c| c.len() >= min_cluster).collect();
+        // Exemplars of one motion alone in an internal node (the root, say) spread about their own
+        // mean, and `μ - k·σ` of their distances cuts them all apart. Groups as tight as the
+        // tree's typical leaf (median leaf radius) are motions too.
+        if groups.is_empty() && !self.is_primitive(node) {
+            let mut radii: Vec<f64> = self
+                .nodes
+                .values()
+                .filter(|x| x.id != ROOT && x.children.is_empty() && x.threshold.is_finite())
+                .map(|x| x.threshold / self.config.threshold_factor)
+                .collect();
+            if !radii.is_empty() {
+                radii.sort_by(f64::total_cmp);
+                let typical = radii[radii.len() / 2];
+                if typical > cutoff {
+                    groups =
+                        complete_linkage(&dist, n, typical).into_iter().filter(|c| c.len() >= min_cluster).collect();
+                }
+            }
+        }
+        // That floor must not keep apart-lying motions together: a node formed as a loose group
+        // (its radius set by the spread of its parent) may hold two motions, each tight, far apart.
+        if node != ROOT && groups.len() < 2 && cutoff > own {
+            let sep = self.config.split_separation;
+            let split: Vec<Vec<usize>> =
+                complete_linkage(&dist, n, own).into_iter().filter(|c| c.len() >= min_cluster).collect();
+            let d = &dist;
+            let diameter =
+                |g: &[usize]| g.iter().flat_map(|&i| g.iter().map(move |&j| d[i * n + j])).fold(0.0f64, f64::max);
+            let gap = |a: &[usize], b: &[usize]| {
+                a.iter().flat_map(|&i| b.iter().map(move |&j| d[i * n + j])).fold(f64::INFINITY, f64::min)
+            };
+            let separated = split.len() >= 2
+                && (0..split.len()).all(|a| {
+                    (a + 1..split.len())
+                        .all(|b| gap(&split[a], &split[b]) >= sep * diameter(&split[a]).max(diameter(&split[b])))
+                });
+            if separated {
+                groups = split;
+            }
+        }
+        // Below the root a leaf only divides when it holds two distinct groups: one tight group inside
+        // an already tight leaf is the leaf itself (splitting it would grow a chain). An internal node's
+        // own exemplars fitted none of its children, so one tight group of them is a new motion.
+        if node != ROOT && groups.len() < 2 && self.is_primitive(node) {
             return Ok(());
         }
         for members in groups {
@@ -668,6 +779,7 @@ impl PrimitiveTree {
         n.model = Some(model);
         n.representatives = reps;
         n.self_log_likelihood = ll;
+        self.rehearsal.retrained(node);
         n.trained_on = ids.len();
         Ok(())
     }
@@ -772,6 +884,7 @@ impl PrimitiveTree {
             self.rehearsal_cursor = all[(start + self.config.consolidate_sample) % all.len()];
             picked
         };
+        let mut cache = std::mem::take(&mut self.rehearsal);
         for id in sample {
             let old = self.exemplars[&id].node;
             let placement = {
@@ -781,7 +894,8 @@ impl PrimitiveTree {
                     sequences: Sequences::single(&e.frames, self.dim)?,
                     self_log_likelihood: e.self_log_likelihood,
                 };
-                self.descend(&probe, None)?
+                // (On an error the cache is dropped: it only saves work.)
+                self.descend_cached(&probe, None, Some((id, &mut cache)))?
             };
             // A node only moves an exemplar out when the descent reaches a different node that is not
             // above it (going up would undo the clustering that formed the node).
@@ -795,6 +909,7 @@ impl PrimitiveTree {
                 self.mark_dirty(to, &mut dirty);
             }
         }
+        self.rehearsal = cache;
         // Nodes that changed since the last pass (insertions) are examined too.
         let touched = std::mem::take(&mut self.touched);
         for n in touched {

@@ -120,6 +120,63 @@ fn deterministic_and_serde_round_trip_is_exact() {
 }
 
 #[test]
+fn the_rehearsal_cache_changes_no_result() {
+    // One tree keeps its rehearsal cache across consolidations; the other is restored from serde
+    // (which drops the cache) before each one, so every distance is computed afresh.
+    let (items, dim) = exemplars(4, 3);
+    let config = TreeConfig { rate: 30.0, ..TreeConfig::default() };
+    let mut warm = PrimitiveTree::new(dim, config.clone()).unwrap();
+    let mut cold = PrimitiveTree::new(dim, config).unwrap();
+    for (n, (_, f)) in items.iter().enumerate() {
+        warm.insert(f).unwrap();
+        cold.insert(f).unwrap();
+        if (n + 1) % 4 == 0 {
+            warm.consolidate().unwrap();
+            cold = serde_json::from_str(&serde_json::to_string(&cold).unwrap()).unwrap();
+            cold.consolidate().unwrap();
+        }
+    }
+    assert!(warm.counters().consolidations >= 3);
+    assert_eq!(serde_json::to_string(&warm).unwrap(), serde_json::to_string(&cold).unwrap());
+}
+
+#[test]
+fn two_motions_in_one_loose_leaf_divide_and_lone_groups_in_inner_nodes_form_leaves() {
+    // Every exemplar of four types, in the type-interleaved order; after consolidation no leaf may
+    // mix types, and no exemplar may be left in an internal node when it has two peers of its type
+    // there (a tight group of the configured minimum).
+    let (items, dim) = exemplars(6, 4);
+    let mut tree = PrimitiveTree::new(dim, TreeConfig { rate: 30.0, ..TreeConfig::default() }).unwrap();
+    let mut ids = Vec::new();
+    for (n, (k, f)) in items.iter().enumerate() {
+        ids.push((tree.insert(f).unwrap().exemplar, *k));
+        if (n + 1) % 10 == 0 {
+            tree.consolidate().unwrap();
+        }
+    }
+    tree.consolidate().unwrap();
+    for leaf in tree.primitives() {
+        let types: std::collections::BTreeSet<usize> =
+            ids.iter().filter(|(e, _)| tree.node_of(*e) == Some(leaf)).map(|x| x.1).collect();
+        assert!(types.len() <= 1, "leaf {leaf} mixes types {types:?}");
+    }
+    for (id, node) in tree.nodes() {
+        if tree.is_primitive(*id) {
+            continue;
+        }
+        let mut per_type = [0usize; 4];
+        for (e, t) in &ids {
+            if tree.node_of(*e) == Some(*id) {
+                per_type[*t] += 1;
+            }
+        }
+        assert!(per_type.iter().all(|&c| c < 3), "internal node {id} (depth {}) holds {per_type:?}", node.depth);
+    }
+    let (purity, leaves) = leaf_purity(&tree, &ids);
+    assert!(purity >= 0.9, "purity {purity} with {leaves} leaves");
+}
+
+#[test]
 fn bad_segments_are_rejected_without_touching_the_tree() {
     let (items, dim) = exemplars(2, 3);
     let mut tree = PrimitiveTree::new(dim, TreeConfig { rate: 30.0, ..TreeConfig::default() }).unwrap();
