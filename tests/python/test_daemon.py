@@ -26,13 +26,18 @@ def memory_of(path):
     return cbor2.loads(last)
 
 
-@pytest.fixture(scope="module")
-def recording(tmp_path_factory, mneme_bin, clips):
+def record(tmp_path_factory, mneme_bin, clips, passes):
+    """A 30 Hz recording of shuffled passes over walk, punch, jump and kick."""
     d = tmp_path_factory.mktemp("daemon")
     picked = [c for c in clips if c.stem.removeprefix("humanoid3d_") in ("walk", "punch", "jump", "kick")]
-    run(mneme_bin, "record", "--from", *picked, "--passes", "2", "--shuffle", "--seed", "7", "--rate", "30",
+    run(mneme_bin, "record", "--from", *picked, "--passes", str(passes), "--shuffle", "--seed", "7", "--rate", "30",
         "--out", d / "rec.mcap")
     return d / "rec.mcap"
+
+
+@pytest.fixture(scope="module")
+def recording(tmp_path_factory, mneme_bin, clips):
+    return record(tmp_path_factory, mneme_bin, clips, 2)
 
 
 class Daemon:
@@ -98,12 +103,8 @@ def test_daemon_learns_what_replay_learns(tmp_path, mneme_bin, recording):
 
 @pytest.fixture(scope="module")
 def long_recording(tmp_path_factory, mneme_bin, clips):
-    """Five passes over the four clips: long enough for primitives to form (three exemplars each)."""
-    d = tmp_path_factory.mktemp("daemon_long")
-    picked = [c for c in clips if c.stem.removeprefix("humanoid3d_") in ("walk", "punch", "jump", "kick")]
-    run(mneme_bin, "record", "--from", *picked, "--passes", "5", "--shuffle", "--seed", "7", "--rate", "30",
-        "--out", d / "rec.mcap")
-    return d / "rec.mcap"
+    """Five passes: long enough for primitives to form (three exemplars each)."""
+    return record(tmp_path_factory, mneme_bin, clips, 5)
 
 
 def test_daemon_publishes_early_predictions_at_the_configured_rate(tmp_path, mneme_bin, long_recording):
