@@ -6,7 +6,7 @@ resident memory, publish-to-ingest latency (p50 / p99 / p99.9, from wall-clock s
 core; the ingest thread spins around each frame's due time).
 
     python3 benches/daemon_soak.py [--rate 1000] [--minutes 10] [--markers] [--sample 30] [--poll-us 200]
-        [--spin-us 1000]
+        [--spin-us 1000] [--config mnemed.toml]
 
 The recording is built from real clips (`mneme record`) at the requested rate and looped.
 """
@@ -53,6 +53,8 @@ def main() -> None:
     ap.add_argument("--sample", type=float, default=30.0, help="seconds between status samples")
     ap.add_argument("--poll-us", type=int, default=None, help="the daemon's --poll-us (default: its own)")
     ap.add_argument("--spin-us", type=int, default=None, help="the daemon's --spin-us (default: its own)")
+    ap.add_argument("--config", type=pathlib.Path, default=None,
+                    help="a mnemed TOML (e.g. [learner.tree] caps, to see resident memory once they bind)")
     args = ap.parse_args()
     subprocess.run(["cargo", "build", "--release", "--quiet", "-p", "mneme-cli", "-p", "mnemed"], cwd=ROOT, check=True)
     clips = [ROOT / f"fixtures/motions/humanoid3d_{n}.txt" for n in ("walk", "punch", "jump", "kick", "run", "spin")]
@@ -64,7 +66,8 @@ def main() -> None:
         daemon = subprocess.Popen([str(BIN / "mnemed"), "--prefix", prefix, "--memory-dir", str(pathlib.Path(tmp) / "mem"),
                                    "--rate", str(args.rate), "--status-every", "0",
                                    *(["--poll-us", str(args.poll_us)] if args.poll_us else []),
-                                   *(["--spin-us", str(args.spin_us)] if args.spin_us is not None else [])],
+                                   *(["--spin-us", str(args.spin_us)] if args.spin_us is not None else []),
+                                   *(["--config", str(args.config.resolve())] if args.config else [])],
                                   stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
         status(prefix)
         pub = [str(BIN / "mneme"), "publish", str(rec), "--prefix", prefix, "--speed", "1.0", "--loop", "--stamp-now"]
