@@ -7,7 +7,11 @@
 //! complete linkage); a group of at least `min_cluster` exemplars tighter than the node's cut-off
 //! (`μ - K·σ` of the node's pairwise distances) becomes a child node with its own group model trained
 //! on their sequences. Leaves are the specific primitives; every node keeps a group model usable for
-//! recognition ([`PrimitiveTree::recognize`]) and generation.
+//! recognition ([`PrimitiveTree::recognize`]) and generation. Below the root the cut-off is never
+//! tighter than the node's own radius, unless its own cut-off finds groups lying well apart
+//! (`split_separation`); a leaf divides only into two or more groups (one would be itself), an
+//! internal node also into one (those exemplars fitted none of its children), and an internal node
+//! whose cut-off finds nothing accepts groups as tight as the tree's median leaf.
 //!
 //! Identifiers are stable: a node keeps its id for life. Structural changes are reported as
 //! [`TreeEvent`]s (a leaf that gains a child stops being a primitive: `NodeSplit`; consolidation can
