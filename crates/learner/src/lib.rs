@@ -7,8 +7,9 @@
 //! primitive it lands in extends the motion graph. The segmenter is scaffolded with the tree's
 //! current leaves (one known state per primitive, rebuilt whenever the leaves change), memory is
 //! consolidated by rehearsal every `consolidate_every` segments, and while a segment is open a
-//! [`Predictor`] ranks the primitives it may be and predicts how it continues (`early_every`). [`GmmLibrary`] is seed 003's GMM library, the second model family and the
-//! baseline of the predictor ([`early_eval`] compares them).
+//! [`Predictor`] ranks the primitives it may be and predicts how it continues (`early_every`).
+//! [`GmmLibrary`] is seed 003's GMM library, the second model family and the baseline of the
+//! predictor ([`early_eval`] compares them).
 //!
 //! The whole learned state is a [`Memory`] (tree, graph, segment history, calibration, parameters,
 //! counters) that serialises with serde and round-trips exactly, so a learner can stop and resume

@@ -250,11 +250,7 @@ impl GmmLibrary {
         let mut row = vec![0.0; d];
         for f in 0..remaining {
             class.gmm.regress((n - 1 + f) as f64 / self.config.rate, &mut row);
-            let w = match (f, self.config.anchor_fade) {
-                (0, _) => 1.0,
-                (_, fade) if fade > 0.0 => (-(f as f64) / self.config.rate / fade).exp(),
-                _ => 0.0,
-            };
+            let w = crate::predict::anchor_weight(f, self.config.rate, self.config.anchor_fade);
             for c in 0..d {
                 predicted.push(row[c] + (last[c] - start[c]) * w);
             }

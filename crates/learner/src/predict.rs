@@ -41,6 +41,25 @@ pub const DEFAULT_ANCHOR_FADE: f64 = 0.25;
 /// Knots per state of an aligned continuation ([`Continuation::Aligned`]).
 const KNOTS: usize = 4;
 
+/// Weight of the anchor offset `frames` frames (at `rate` Hz) into a prediction that fades with
+/// time constant `fade` (s): 1 at the first frame, `exp(-t / fade)` after it (0 for `fade` = 0,
+/// 1 throughout for an infinite one).
+pub(crate) fn anchor_weight(frames: usize, rate: f64, fade: f64) -> f64 {
+    match frames {
+        0 => 1.0,
+        _ if fade > 0.0 => (-(frames as f64) / rate / fade).exp(),
+        _ => 0.0,
+    }
+}
+
+/// Linear interpolation at `phase` (0-1) of `n` evenly spaced samples whose centres sit at
+/// `(j + 0.5) / n`, held at the ends: the two samples and the weight of the second.
+fn at_phase(phase: f64, n: usize) -> (usize, usize, f64) {
+    let x = (phase * n as f64 - 0.5).clamp(0.0, (n - 1) as f64);
+    let a = x.floor() as usize;
+    (a, (a + 1).min(n - 1), x - x.floor())
+}
+
 /// How the best primitive continues the motion.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
 pub enum Continuation {
@@ -123,10 +142,7 @@ impl StateShapes {
                 let end = start + path[start..].iter().take_while(|&&p| p == state).count();
                 let len = end - start;
                 for i in 0..KNOTS {
-                    // Frame centres sit at (j + 0.5) / len of the visit: interpolate between them.
-                    let x = (((i as f64 + 0.5) / KNOTS as f64) * len as f64 - 0.5).clamp(0.0, (len - 1) as f64);
-                    let (a, u) = (x.floor() as usize, x - x.floor());
-                    let b = (a + 1).min(len - 1);
+                    let (a, b, u) = at_phase((i as f64 + 0.5) / KNOTS as f64, len);
                     let out = &mut sums[(state * KNOTS + i) * d..(state * KNOTS + i + 1) * d];
                     for (c, o) in out.iter_mut().enumerate() {
                         *o += seq[(start + a) * d + c] * (1.0 - u) + seq[(start + b) * d + c] * u;
@@ -433,11 +449,7 @@ impl Predictor {
             let i = (x.floor() as usize).min(n_keys - 1);
             let j = (i + 1).min(n_keys - 1);
             let u = (x - i as f64).min(1.0);
-            let w = match (f, self.anchor_fade) {
-                (0, _) => 1.0,
-                (_, fade) if fade > 0.0 => (-(f as f64) / self.rate / fade).exp(),
-                _ => 0.0,
-            };
+            let w = anchor_weight(f, self.rate, self.anchor_fade);
             for c in 0..dim {
                 predicted.push(keys[i * dim + c] * (1.0 - u) + keys[j * dim + c] * u + shift[c] * w);
             }
@@ -475,24 +487,23 @@ impl Predictor {
         let span = |s: usize| shapes.durations[s] * pace;
         // Phase of the current frame in its visit (frame centres at (j + 0.5) / duration), at most
         // the last frame's when the visit has lasted longer than usual.
-        let now = span(state);
-        let phase = if dwell == 0 { 0.0 } else { ((dwell as f64 - 0.5) / now).min(1.0 - 0.5 / now.max(1.0)).max(0.0) };
+        let current = span(state);
+        let phase =
+            if dwell == 0 { 0.0 } else { ((dwell as f64 - 0.5) / current).min(1.0 - 0.5 / current.max(1.0)).max(0.0) };
         let knot_phase = |i: usize| (i as f64 + 0.5) / KNOTS as f64;
         let mut times = Vec::with_capacity((model.n_states() + 1) * KNOTS);
         let mut values = Vec::with_capacity((model.n_states() + 1) * KNOTS * d);
         // Where the model is now: between the current state's knots around `phase`.
         times.push(0.0);
-        let x = (phase * KNOTS as f64 - 0.5).clamp(0.0, (KNOTS - 1) as f64);
-        let (a, u) = (x.floor() as usize, x - x.floor());
-        let b = (a + 1).min(KNOTS - 1);
+        let (a, b, u) = at_phase(phase, KNOTS);
         for c in 0..d {
             values.push(shapes.knot(state, a, d)[c] * (1.0 - u) + shapes.knot(state, b, d)[c] * u);
         }
         for i in (0..KNOTS).filter(|&i| knot_phase(i) > phase) {
-            times.push((knot_phase(i) - phase) * now);
+            times.push((knot_phase(i) - phase) * current);
             values.extend_from_slice(shapes.knot(state, i, d));
         }
-        let mut t = (1.0 - phase) * now;
+        let mut t = (1.0 - phase) * current;
         for &s in &model.likely_chain(state)[1..] {
             for i in 0..KNOTS {
                 times.push(t + knot_phase(i) * span(s));

@@ -68,9 +68,9 @@ pub struct TreeConfig {
     /// Consolidation merges sibling leaves whose group distance is below `merge_factor ·` the smaller
     /// of their thresholds.
     pub merge_factor: f64,
-    /// A leaf also divides, below its own acceptance radius, when the cut-off of its own distances
-    /// gives groups (of at least `min_cluster`) that lie farther apart, nearest members, than
-    /// `split_separation ×` the larger group diameter: two motions that entered one loose leaf.
+    /// A node below the root also divides below its own radius when the cut-off of its own
+    /// distances gives groups (of at least `min_cluster`) that lie farther apart, nearest members,
+    /// than `split_separation ×` the larger group diameter: two motions in one loose node.
     pub split_separation: f64,
     /// Sequences that stand for a node in distances and in its group model.
     pub representatives: usize,
