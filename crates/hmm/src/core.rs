@@ -1,17 +1,17 @@
 //! Inference kernels shared by every emission model. They work on a T x K matrix of log emission
 //! probabilities, so Gaussian and categorical models use the same code.
 //!
-//! All results are exact over the whole double range; three paths get there cheaply:
-//! * forward-backward first runs Rabiner's classic scaled recursion: the emission factors of the
-//!   whole sequence in one vectorised pass, then per frame one mixing product (whole padded rows,
-//!   summed in registers) and a normalisation, nothing transcendental; forward and backward
-//!   independent, interleaved or on two threads. Scaling drops what falls below 1e-290 of a
-//!   frame's mass; a bound on every value's relative error follows from the drops of each frame
-//!   over the smallest mixing sum any reachable state received at the next, and the result is kept
-//!   when it is below 1e-20. Ergodic chains refill every state each frame and pass; left-to-right
-//!   chains cannot refill a state that fell behind, where a state the data returns to would be
-//!   lost for good (the forward and backward passes can each drop the other's evidence for it).
-//!   They stop at the first such frame and go, like any failed check, to
+//! All results are exact over the whole double range; four paths get there cheaply:
+//! * forward-backward of dense chains first runs Rabiner's classic scaled recursion: the emission
+//!   factors of the whole sequence in one vectorised pass, then per frame one mixing product
+//!   (whole padded rows, summed in registers) and a normalisation, nothing transcendental; forward
+//!   and backward independent, interleaved or on two threads. Scaling drops what falls below
+//!   1e-290 of a frame's mass; a bound on every value's relative error follows from the drops of
+//!   each frame over the smallest mixing sum any reachable state received at the next, and the
+//!   result is kept when it is below 1e-20. Ergodic chains refill every state each frame and
+//!   pass; left-to-right chains cannot refill a state that fell behind, where a state the data
+//!   returns to would be lost for good (the forward and backward passes can each drop the other's
+//!   evidence for it). They stop at the first such frame and go, like any failed check, to
 //! * the exact pass (for sparse chains: a plain log-space recursion that combines each state's one
 //!   or two neighbours with log-add-exp, rarely needing an exponential), in which every state
 //!   carries its log forward (and backward) value and the mixing sums use probability space only
@@ -19,6 +19,9 @@
 //!   States far below the best one (e⁻¹⁰⁰⁰ is common with narrow Gaussians in many dimensions) are
 //!   therefore never lost; a plainly scaled recursion would then be wrong by hundreds of nats when
 //!   a later frame can only be explained through them;
+//! * banded chains (left-to-right, with or without skips) on CPUs with AVX2 skip the scaled
+//!   attempt, which they fail on nearly every real sequence, and run the exact log-space pass
+//!   vectorised across states ([`crate::banded`]);
 //! * forward-only scoring of sparse (left-to-right) chains runs in log space directly, adding each
 //!   state's one or two predecessors with log-add-exp, which needs no exponential when the terms are
 //!   more than 40 nats apart: the common case when one motion is scored against another's model.
@@ -27,6 +30,7 @@
 //! cost O(T·K) instead of O(T·K²). A frame no reachable state can emit makes the sequence
 //! impossible, reported as a log-likelihood of −∞, never NaN. Viterbi runs in log space.
 
+use crate::banded::{BandScratch, Diagonals, banded_transition_counts, log_banded_recursions};
 use faer::linalg::matmul::matmul;
 use faer::{Accum, MatMut, MatRef, Par};
 use rayon::prelude::*;
@@ -65,6 +69,10 @@ pub(crate) struct ChainLogs {
     pub log_trans: Vec<f64>,
     /// Transposed: `log_trans_t[j * k + i] = ln a_ij` (Viterbi reads columns).
     pub log_trans_t: Vec<f64>,
+    /// The chain as a few diagonals, when it is sparse and has at most
+    /// [`MAX_DIAGONALS`](crate::banded::MAX_DIAGONALS) of them (left-to-right chains have two,
+    /// with skips three), for the banded log-space recursions ([`crate::banded`]).
+    pub diagonals: Option<Diagonals>,
 }
 
 impl Chain {
@@ -78,8 +86,19 @@ impl Chain {
                 log_start: self.start_prob.iter().map(|p| p.ln()).collect(),
                 log_trans: trans.iter().map(|p| p.ln()).collect(),
                 log_trans_t: (0..k * k).map(|x| trans[(x % k) * k + x / k].ln()).collect(),
+                diagonals: if self.dense { None } else { Diagonals::new(k, trans) },
             }
         })
+    }
+
+    /// Whether forward-backward goes straight to the banded log-space recursions
+    /// ([`crate::banded`]) instead of trying the scaled pass first: sparse chains of a few
+    /// diagonals on CPUs with AVX2. Left-to-right chains fail the scaled pass's check on nearly
+    /// every real sequence (a state the data left cannot be refilled), and the vectorised
+    /// log-space pass costs about what the scaled attempt does.
+    #[inline]
+    pub fn log_banded(&self) -> bool {
+        !self.dense && self.logs().diagonals.is_some() && crate::banded::available()
     }
 
     /// Whether the scaled pass mixes with whole (padded) rows rather than predecessor lists: dense
@@ -478,6 +497,9 @@ pub(crate) struct Lattice {
     w_max: Vec<f64>,
     /// The scaled pass's own buffers.
     scaled: ScaledLattice,
+    /// The banded log-space pass's row buffers, and the transitions of [`log_posteriors`].
+    band: BandScratch,
+    edges: Vec<(usize, usize)>,
 }
 
 /// Full forward-backward: returns the log-likelihood, writes posteriors to `gamma` (T x K) and, if
@@ -527,6 +549,9 @@ fn forward_backward_any(
     split: bool,
 ) -> f64 {
     let k = chain.k;
+    if chain.log_banded() {
+        return forward_backward_log_sparse(chain, logb, lattice, gamma, xi_sum, true);
+    }
     let (st, t_len) = (scaled_stride(chain), logb.len() / k);
     let (mut emit, mut shift) = (std::mem::take(&mut lattice.scaled.emit), std::mem::take(&mut lattice.scaled.shift));
     emit.resize(t_len * st, 0.0);
@@ -587,6 +612,9 @@ fn forward_backward_factors_any(
     split: bool,
 ) -> f64 {
     let k = chain.k;
+    if chain.log_banded() {
+        return forward_backward_log_sparse(chain, logb, lattice, gamma, xi_sum, true);
+    }
     let mut xi_local = xi_sum.as_ref().map(|_| vec![0.0; k * k]);
     match forward_backward_scaled(chain, logb, emit, shift, &mut lattice.scaled, gamma, xi_local.as_deref_mut(), split)
     {
@@ -599,7 +627,7 @@ fn forward_backward_factors_any(
             ll
         }
         None if chain.dense => forward_backward_exact(chain, logb, lattice, gamma, xi_sum),
-        None => forward_backward_log_sparse(chain, logb, lattice, gamma, xi_sum),
+        None => forward_backward_log_sparse(chain, logb, lattice, gamma, xi_sum, true),
     }
 }
 
@@ -610,15 +638,18 @@ fn log_add(a: f64, b: f64) -> f64 {
     if hi - lo > 40.0 || lo == f64::NEG_INFINITY { hi } else { hi + (lo - hi).exp().ln_1p() }
 }
 
-/// Plain log-space forward-backward for sparse chains (the fallback of the scaled pass there): each
-/// state combines its one or two neighbours with [`log_add`], so the recursions rarely need an
-/// exponential; posteriors and transition counts take one each.
+/// Plain log-space forward-backward for sparse chains (the fallback of the scaled pass there).
+/// Chains of a few diagonals (left-to-right, with or without skips) run the recursions of
+/// [`crate::banded`], vectorised across states, where the CPU has AVX2; others combine each state's
+/// neighbours with [`log_add`]. Posteriors and transition counts take one exponential each, all in
+/// one vectorised pass. `banded: false` forces the per-state recursion (the reference in tests).
 fn forward_backward_log_sparse(
     chain: &Chain,
     logb: &[f64],
     lattice: &mut Lattice,
     gamma: &mut [f64],
     xi_sum: Option<&mut [f64]>,
+    banded: bool,
 ) -> f64 {
     #[cfg(target_arch = "x86_64")]
     if std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("fma") {
@@ -629,13 +660,14 @@ fn forward_backward_log_sparse(
             lattice: &mut Lattice,
             gamma: &mut [f64],
             xi_sum: Option<&mut [f64]>,
+            banded: bool,
         ) -> f64 {
-            forward_backward_log_sparse_any::<true>(chain, logb, lattice, gamma, xi_sum)
+            forward_backward_log_sparse_any::<true>(chain, logb, lattice, gamma, xi_sum, banded)
         }
         // SAFETY: AVX2 and FMA are present (checked just above).
-        return unsafe { avx2_fma(chain, logb, lattice, gamma, xi_sum) };
+        return unsafe { avx2_fma(chain, logb, lattice, gamma, xi_sum, banded) };
     }
-    forward_backward_log_sparse_any::<false>(chain, logb, lattice, gamma, xi_sum)
+    forward_backward_log_sparse_any::<false>(chain, logb, lattice, gamma, xi_sum, banded)
 }
 
 /// [`forward_backward_log_sparse`]; `FMA` as in [`emission_factors_any`].
@@ -646,28 +678,66 @@ fn forward_backward_log_sparse_any<const FMA: bool>(
     lattice: &mut Lattice,
     gamma: &mut [f64],
     xi_sum: Option<&mut [f64]>,
+    banded: bool,
 ) -> f64 {
     let k = chain.k;
     let logs = chain.logs();
     let t_len = logb.len() / k;
-    let ll = log_forward_sparse(chain, logb, &mut lattice.log_alpha);
+    let band = match &logs.diagonals {
+        Some(diag) if banded => {
+            let Lattice { log_alpha, log_beta, band, .. } = lattice;
+            log_banded_recursions(&logs.log_start, diag, logb, log_alpha, log_beta, band)
+        }
+        _ => None,
+    };
+    let ll = match band {
+        Some(ll) => ll,
+        None => {
+            let ll = log_forward_sparse(chain, logb, &mut lattice.log_alpha);
+            if ll > f64::NEG_INFINITY {
+                let (la, lb) = (&lattice.log_alpha, &mut lattice.log_beta);
+                debug_assert_eq!(la.len(), t_len * k);
+                lb.resize(t_len * k, 0.0);
+                lb[(t_len - 1) * k..].fill(0.0);
+                for t in (0..t_len - 1).rev() {
+                    for i in 0..k {
+                        let mut acc = f64::NEG_INFINITY;
+                        for &(j, _) in &chain.succs[i] {
+                            acc = log_add(acc, logs.log_trans[i * k + j] + logb[(t + 1) * k + j] + lb[(t + 1) * k + j]);
+                        }
+                        lb[t * k + i] = acc;
+                    }
+                }
+            }
+            ll
+        }
+    };
     if ll == f64::NEG_INFINITY {
         return ll;
     }
-    let (la, lb) = (&lattice.log_alpha, &mut lattice.log_beta);
-    lb.resize(t_len * k, 0.0);
-    lb[(t_len - 1) * k..].fill(0.0);
-    for t in (0..t_len - 1).rev() {
-        for i in 0..k {
-            let mut acc = f64::NEG_INFINITY;
-            for &(j, _) in &chain.succs[i] {
-                acc = log_add(acc, logs.log_trans[i * k + j] + logb[(t + 1) * k + j] + lb[(t + 1) * k + j]);
-            }
-            lb[t * k + i] = acc;
-        }
-    }
-    // Posteriors and transition terms as logarithms first, then all exponentials in one
-    // vectorised pass ([`exp_kernel`]).
+    let diag = if band.is_some() { logs.diagonals.as_ref() } else { None };
+    log_posteriors::<FMA>(chain, logb, lattice, ll, gamma, xi_sum, diag);
+    ll
+}
+
+/// Posteriors (and, if asked, expected transition counts) from the log forward and backward values
+/// in `lattice`: as logarithms first, then all exponentials in one vectorised pass
+/// ([`exp_kernel`]). Banded chains (`diag`) sum their transition counts diagonal by diagonal
+/// ([`banded_transition_counts`]).
+#[inline(always)]
+fn log_posteriors<const FMA: bool>(
+    chain: &Chain,
+    logb: &[f64],
+    lattice: &mut Lattice,
+    ll: f64,
+    gamma: &mut [f64],
+    xi_sum: Option<&mut [f64]>,
+    diag: Option<&Diagonals>,
+) {
+    let k = chain.k;
+    let logs = chain.logs();
+    let t_len = logb.len() / k;
+    let (la, lb) = (&lattice.log_alpha, &lattice.log_beta);
     for ((g, &a), &b) in gamma.iter_mut().zip(la.iter()).zip(lb.iter()) {
         *g = a + b - ll;
     }
@@ -685,14 +755,20 @@ fn forward_backward_log_sparse_any<const FMA: bool>(
     if let Some(xi) = xi_sum
         && t_len > 1
     {
-        let edges: Vec<(usize, usize)> =
-            (0..k).flat_map(|i| chain.succs[i].iter().map(move |&(j, _)| (i, j))).collect();
+        if let Some(diag) = diag
+            && banded_transition_counts(diag, logb, la, lb, ll, xi, &mut lattice.band)
+        {
+            return;
+        }
+        let edges = &mut lattice.edges;
+        edges.clear();
+        edges.extend((0..k).flat_map(|i| chain.succs[i].iter().map(move |&(j, _)| (i, j))));
         let n = edges.len();
         let terms = &mut lattice.w;
         terms.clear();
         terms.resize((t_len - 1) * n, 0.0);
         for (t, row) in terms.chunks_exact_mut(n).enumerate() {
-            for (x, &(i, j)) in row.iter_mut().zip(&edges) {
+            for (x, &(i, j)) in row.iter_mut().zip(edges.iter()) {
                 // No cut-off on the forward term alone: with densities (log b > 0) the backward
                 // term can make up for a forward term far below e^-700.
                 *x = la[t * k + i] - ll + logs.log_trans[i * k + j] + logb[(t + 1) * k + j] + lb[(t + 1) * k + j];
@@ -706,7 +782,6 @@ fn forward_backward_log_sparse_any<const FMA: bool>(
             xi[i * k + j] += terms.iter().skip(e).step_by(n).sum::<f64>();
         }
     }
-    ll
 }
 
 /// Forward-backward keeps the scaled result only if the bound on every value's relative error from
@@ -1712,7 +1787,7 @@ mod tests {
         let ll = if chain.dense {
             forward_backward_exact(chain, logb, &mut lattice, &mut gamma, Some(&mut xi))
         } else {
-            forward_backward_log_sparse(chain, logb, &mut lattice, &mut gamma, Some(&mut xi))
+            forward_backward_log_sparse(chain, logb, &mut lattice, &mut gamma, Some(&mut xi), false)
         };
         (ll, gamma, xi)
     }
@@ -1815,6 +1890,68 @@ mod tests {
             let ulp = (want.to_bits() as i64 - e[i].to_bits() as i64).abs();
             assert!(ulp <= 2 || want < 1e-300, "factor for {x}: {} vs {want} ({ulp} ulp)", e[i]);
         }
+    }
+
+    #[test]
+    fn banded_log_pass_equals_the_per_state_recursion() {
+        // Left-to-right chains with and without skips (and one with a backward link: three
+        // diagonals either side of the main one), peaked and impossible emissions, data that
+        // returns to states it left.
+        let mut rng = ChaCha8Rng::seed_from_u64(11);
+        let mut checked = 0;
+        for case in 0..240 {
+            let k = [1, 2, 3, 5, 8, 10, 13, 20][case % 8];
+            let shape = (case / 8) % 3;
+            let mut trans = vec![0.0; k * k];
+            for i in 0..k {
+                let allowed: Vec<usize> = match shape {
+                    0 => (i..(i + 2).min(k)).collect(),
+                    1 => (i..(i + 3).min(k)).collect(),
+                    _ => (i.saturating_sub(1)..(i + 2).min(k)).collect(),
+                };
+                let row: Vec<f64> =
+                    allowed.iter().map(|&j| if j == i { 5.0 } else { rng.random_range(0.1..1.0) }).collect();
+                let sum: f64 = row.iter().sum();
+                for (&j, &v) in allowed.iter().zip(&row) {
+                    trans[i * k + j] = v / sum;
+                }
+            }
+            let mut start = vec![0.0; k];
+            start[0] = 1.0;
+            let c = Chain::new(&start, &trans);
+            assert!(c.dense || c.logs().diagonals.is_some() || k <= 2, "k {k} shape {shape}");
+            let t_len = [1, 2, 7, 60, 300][case % 5];
+            let spread = [1.0, 30.0, 300.0, 3000.0][(case / 24) % 4];
+            let mut logb = walk(k, t_len, spread, &mut rng);
+            if case % 7 == 3 {
+                // Frames some states cannot emit.
+                for t in 0..t_len {
+                    logb[t * k + (t * 3) % k] = f64::NEG_INFINITY;
+                }
+            }
+            let run = |banded: bool| {
+                let mut lattice = Lattice::default();
+                let mut gamma = vec![0.0; logb.len()];
+                let mut xi = vec![0.0; k * k];
+                let ll = forward_backward_log_sparse(&c, &logb, &mut lattice, &mut gamma, Some(&mut xi), banded);
+                (ll, gamma, xi)
+            };
+            let (ll_ref, g_ref, xi_ref) = run(false);
+            let (ll, g, xi) = run(true);
+            if ll_ref == f64::NEG_INFINITY {
+                assert_eq!(ll, ll_ref, "case {case}");
+                continue;
+            }
+            assert!((ll - ll_ref).abs() <= 1e-12 * (1.0 + ll_ref.abs()), "case {case}: {ll} vs {ll_ref}");
+            assert!(close(&g, &g_ref, 1e-10), "case {case}: posteriors");
+            // Counts are not renormalised: they carry the rounding of log values as large as the
+            // log-likelihood (2e5 here, 3e-11 per ulp), summed differently by the two recursions.
+            let tol = 1e-10 + 2e-14 * ll_ref.abs();
+            assert!(close(&xi, &xi_ref, tol), "case {case}: transition counts");
+            assert!(g.iter().chain(&xi).all(|v| v.is_finite()));
+            checked += 1;
+        }
+        assert!(checked > 150, "{checked} cases compared");
     }
 
     #[test]

@@ -643,11 +643,15 @@ impl GaussianHmm {
         loop {
             let chain = self.chain();
             let terms = self.terms(&center)?;
-            // Log emissions, then the scaled pass's emission factors while the block is in cache.
+            // Log emissions, then (unless the chain goes straight to the banded log-space pass)
+            // the scaled pass's emission factors while the block is in cache.
             type Block<'a> = (((&'a mut [f64], &'a [f64]), &'a mut [f64]), &'a mut [f64]);
+            let factors = !chain.log_banded();
             let emissions = |(((out, z), e), m): Block| {
                 self.log_emissions_into(z, &terms, &center, out);
-                emission_factors(out, k, st, e, m);
+                if factors {
+                    emission_factors(out, k, st, e, m);
+                }
             };
             // (Threads only for more than one block: waking them costs more than a short sequence.)
             let parallel = config.parallel && n > ROW_BLOCK;

@@ -17,6 +17,7 @@
 // there than zipped iterators.
 #![allow(clippy::needless_range_loop)]
 
+mod banded;
 pub mod categorical;
 mod core;
 pub mod data;
