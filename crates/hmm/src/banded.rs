@@ -87,6 +87,13 @@ pub(crate) struct BandScratch {
     counts: Vec<f64>,
 }
 
+impl BandScratch {
+    /// Bytes held by the buffers.
+    pub(crate) fn heap_bytes(&self) -> usize {
+        (self.fwd_src.capacity() + self.bwd_src.capacity() + self.counts.capacity()) * 8
+    }
+}
+
 /// Whether this CPU runs the banded recursions (AVX2 and FMA).
 pub(crate) fn available() -> bool {
     #[cfg(target_arch = "x86_64")]

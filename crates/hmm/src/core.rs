@@ -195,32 +195,34 @@ fn mix_block<const W: usize>(x: &[f64], m: &[f64], stride: usize, jb: usize, out
 }
 
 /// `Σ_i x_i · m[i, jb..jb + W]` for a row-padded matrix of row stride `stride`: the columns are
-/// summed in fixed-size accumulators, even and odd rows apart (two independent chains of
-/// additions), so the whole sum stays in registers.
+/// summed in fixed-size accumulators, rows i mod 4 apart (four independent chains of additions,
+/// since the next frame waits on this sum), so the whole sum stays in registers.
 #[inline(always)]
 fn mix_columns<const W: usize>(x: &[f64], m: &[f64], stride: usize, jb: usize) -> [f64; W] {
     let k = x.len();
     let row = |i: usize| -> &[f64; W] { m[i * stride + jb..i * stride + jb + W].try_into().expect("padded row") };
-    let (mut even, mut odd) = ([0.0f64; W], [0.0f64; W]);
+    let mut acc = [[0.0f64; W]; 4];
     let mut i = 0;
-    while i + 1 < k {
-        let (x0, x1, r0, r1) = (x[i], x[i + 1], row(i), row(i + 1));
-        for c in 0..W {
-            even[c] += x0 * r0[c];
-            odd[c] += x1 * r1[c];
+    while i + 3 < k {
+        for (l, a) in acc.iter_mut().enumerate() {
+            let (x, r) = (x[i + l], row(i + l));
+            for c in 0..W {
+                a[c] += x * r[c];
+            }
         }
-        i += 2;
+        i += 4;
     }
-    if i < k {
-        let (x0, r0) = (x[i], row(i));
+    for (l, a) in acc.iter_mut().enumerate().take(k - i) {
+        let (x, r) = (x[i + l], row(i + l));
         for c in 0..W {
-            even[c] += x0 * r0[c];
+            a[c] += x * r[c];
         }
     }
+    let mut sum = [0.0f64; W];
     for c in 0..W {
-        even[c] += odd[c];
+        sum[c] = (acc[0][c] + acc[2][c]) + (acc[1][c] + acc[3][c]);
     }
-    even
+    sum
 }
 
 /// `Σ_i x_i · m[i, :]` over all S columns of a matrix padded to S = [`padded_width`] (K ≤ 32):
@@ -500,6 +502,25 @@ pub(crate) struct Lattice {
     /// The banded log-space pass's row buffers, and the transitions of [`log_posteriors`].
     band: BandScratch,
     edges: Vec<(usize, usize)>,
+}
+
+impl Lattice {
+    /// Bytes held by the buffers (their capacities), for the cap on scratch kept between fits.
+    pub(crate) fn heap_bytes(&self) -> usize {
+        let f = |v: &Vec<f64>| v.capacity() * 8;
+        let ScaledLattice { emit, shift, fwd, beta, beta_norm, w } = &self.scaled;
+        let ForwardBuffers { alpha, drop_bound, patches, patch_emit, pred, local, lost, reach } = fwd;
+        [&self.log_alpha, &self.log_beta, &self.log_norm, &self.log_w, &self.w, &self.w_max]
+            .into_iter()
+            .chain([emit, shift, beta, beta_norm, w, alpha, drop_bound, patch_emit, pred, local])
+            .map(f)
+            .sum::<usize>()
+            + patches.capacity() * 16
+            + lost.capacity()
+            + reach.capacity()
+            + self.band.heap_bytes()
+            + self.edges.capacity() * 16
+    }
 }
 
 /// Full forward-backward: returns the log-likelihood, writes posteriors to `gamma` (T x K) and, if

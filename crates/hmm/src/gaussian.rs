@@ -28,7 +28,7 @@ use crate::data::Sequences;
 use crate::error::{HmmError, Result};
 use crate::kmeans::kmeans;
 use crate::markov::{Topology, check_startprob, check_stochastic, check_transmat, draw, update_row};
-use crate::train::{FitReport, InitStrategy, LatticePool, TrainConfig, forward_backward_all};
+use crate::train::{FitReport, FitScratch, InitStrategy, LatticePool, TrainConfig, forward_backward_all};
 use rayon::prelude::*;
 
 /// Clears the upper halves of the vector registers after a faer product.
@@ -450,18 +450,26 @@ impl GaussianHmm {
 
     /// Prepared (centred) data of one sequence for `terms`: `[x̃², x̃]` (diagonal) or `x̃` (full).
     fn prepare(&self, x: &[f64], center: &[f64]) -> Vec<f64> {
+        let mut z = Vec::new();
+        self.prepare_into(x, center, &mut z);
+        z
+    }
+
+    /// [`Self::prepare`] into `z` (replacing its contents, reusing its capacity).
+    fn prepare_into(&self, x: &[f64], center: &[f64], z: &mut Vec<f64>) {
         let d = self.dim;
-        let t = x.len() / d;
+        z.clear();
         match self.covariance {
             Covariance::Diagonal => {
-                let mut z = Vec::with_capacity(t * 2 * d);
+                z.reserve(x.len() * 2);
                 for row in x.chunks_exact(d) {
                     z.extend(row.iter().zip(center).map(|(a, c)| (a - c) * (a - c)));
                     z.extend(row.iter().zip(center).map(|(a, c)| a - c));
                 }
-                z
             }
-            Covariance::Full => x.chunks_exact(d).flat_map(|row| row.iter().zip(center).map(|(a, c)| a - c)).collect(),
+            Covariance::Full => {
+                z.extend(x.chunks_exact(d).flat_map(|row| row.iter().zip(center).map(|(a, c)| a - c)));
+            }
         }
     }
 
@@ -632,81 +640,78 @@ impl GaussianHmm {
         // fixed blocks of frames (in parallel, summed in block order, so the result does not
         // depend on the number of threads), forward-backward in parallel over sequences.
         let full = self.covariance == Covariance::Full;
-        let z = self.prepare(seqs.all(), &center);
-        let width = z.len() / seqs.frames();
-        let n = seqs.frames();
-        let st = scaled_stride(&self.chain());
-        let (mut logb, mut gamma) = (vec![0.0; n * k], vec![0.0; n * k]);
-        let (mut emit, mut shift) = (vec![0.0; n * st], vec![0.0; n]);
-        let pool = LatticePool::new();
-        let mut report = FitReport::new();
-        loop {
-            let chain = self.chain();
-            let terms = self.terms(&center)?;
-            // Log emissions, then (unless the chain goes straight to the banded log-space pass)
-            // the scaled pass's emission factors while the block is in cache.
-            type Block<'a> = (((&'a mut [f64], &'a [f64]), &'a mut [f64]), &'a mut [f64]);
-            let factors = !chain.log_banded();
-            let emissions = |(((out, z), e), m): Block| {
-                self.log_emissions_into(z, &terms, &center, out);
-                if factors {
-                    emission_factors(out, k, st, e, m);
+        FitScratch::with(|scratch| {
+            let FitScratch { z, logb, gamma, emit, shift, pool } = scratch;
+            self.prepare_into(seqs.all(), &center, z);
+            let width = z.len() / seqs.frames();
+            let n = seqs.frames();
+            let st = scaled_stride(&self.chain());
+            for (v, len) in [(&mut *logb, n * k), (&mut *gamma, n * k), (&mut *emit, n * st), (&mut *shift, n)] {
+                v.clear();
+                v.resize(len, 0.0);
+            }
+            let pool = pool.get_or_insert_with(LatticePool::new);
+            let mut report = FitReport::new();
+            loop {
+                let chain = self.chain();
+                let terms = self.terms(&center)?;
+                // Log emissions, then (unless the chain goes straight to the banded log-space pass)
+                // the scaled pass's emission factors while the block is in cache.
+                type Block<'a> = (((&'a mut [f64], &'a [f64]), &'a mut [f64]), &'a mut [f64]);
+                let factors = !chain.log_banded();
+                let emissions = |(((out, z), e), m): Block| {
+                    self.log_emissions_into(z, &terms, &center, out);
+                    if factors {
+                        emission_factors(out, k, st, e, m);
+                    }
+                };
+                // (Threads only for more than one block: waking them costs more than a short sequence.)
+                let parallel = config.parallel && n > ROW_BLOCK;
+                if parallel {
+                    logb.par_chunks_mut(ROW_BLOCK * k)
+                        .zip(z.par_chunks(ROW_BLOCK * width))
+                        .zip(emit.par_chunks_mut(ROW_BLOCK * st))
+                        .zip(shift.par_chunks_mut(ROW_BLOCK))
+                        .for_each(emissions);
+                } else {
+                    logb.chunks_mut(ROW_BLOCK * k)
+                        .zip(z.chunks(ROW_BLOCK * width))
+                        .zip(emit.chunks_mut(ROW_BLOCK * st))
+                        .zip(shift.chunks_mut(ROW_BLOCK))
+                        .for_each(emissions);
                 }
-            };
-            // (Threads only for more than one block: waking them costs more than a short sequence.)
-            let parallel = config.parallel && n > ROW_BLOCK;
-            if parallel {
-                logb.par_chunks_mut(ROW_BLOCK * k)
-                    .zip(z.par_chunks(ROW_BLOCK * width))
-                    .zip(emit.par_chunks_mut(ROW_BLOCK * st))
-                    .zip(shift.par_chunks_mut(ROW_BLOCK))
-                    .for_each(emissions);
-            } else {
-                logb.chunks_mut(ROW_BLOCK * k)
-                    .zip(z.chunks(ROW_BLOCK * width))
-                    .zip(emit.chunks_mut(ROW_BLOCK * st))
-                    .zip(shift.chunks_mut(ROW_BLOCK))
-                    .for_each(emissions);
-            }
-            let stats = forward_backward_all(
-                &chain,
-                seqs.bounds(),
-                &logb,
-                &mut emit,
-                &mut shift,
-                &mut gamma,
-                config.parallel,
-                &pool,
-            )?;
-            let block_stats = |(z, g): (&[f64], &[f64])| gaussian_stats(z, g, k, d, full);
-            let parts: Vec<GaussianStats> = if parallel {
-                z.par_chunks(ROW_BLOCK * width).zip(gamma.par_chunks(ROW_BLOCK * k)).map(block_stats).collect()
-            } else {
-                z.chunks(ROW_BLOCK * width).zip(gamma.chunks(ROW_BLOCK * k)).map(block_stats).collect()
-            };
-            let mut acc = GaussianStats::zeros(k, d, full);
-            for s in &parts {
-                acc.add(s);
-            }
-            if config.update.start {
-                update_row(&mut self.startprob, &stats.start, config.start_prior);
-            }
-            if config.update.trans {
-                for i in 0..k {
-                    update_row(
-                        &mut self.transmat[i * k..(i + 1) * k],
-                        &stats.trans[i * k..(i + 1) * k],
-                        config.trans_prior,
-                    );
+                let stats =
+                    forward_backward_all(&chain, seqs.bounds(), logb, emit, shift, gamma, config.parallel, pool)?;
+                let block_stats = |(z, g): (&[f64], &[f64])| gaussian_stats(z, g, k, d, full);
+                let parts: Vec<GaussianStats> = if parallel {
+                    z.par_chunks(ROW_BLOCK * width).zip(gamma.par_chunks(ROW_BLOCK * k)).map(block_stats).collect()
+                } else {
+                    z.chunks(ROW_BLOCK * width).zip(gamma.chunks(ROW_BLOCK * k)).map(block_stats).collect()
+                };
+                let mut acc = GaussianStats::zeros(k, d, full);
+                for s in &parts {
+                    acc.add(s);
+                }
+                if config.update.start {
+                    update_row(&mut self.startprob, &stats.start, config.start_prior);
+                }
+                if config.update.trans {
+                    for i in 0..k {
+                        update_row(
+                            &mut self.transmat[i * k..(i + 1) * k],
+                            &stats.trans[i * k..(i + 1) * k],
+                            config.trans_prior,
+                        );
+                    }
+                }
+                self.m_step_emissions(&acc, &center, prior, &floor, config)?;
+                self.cache = std::sync::OnceLock::new();
+                if report.record(stats.log_likelihood, config) {
+                    break;
                 }
             }
-            self.m_step_emissions(&acc, &center, prior, &floor, config)?;
-            self.cache = std::sync::OnceLock::new();
-            if report.record(stats.log_likelihood, config) {
-                break;
-            }
-        }
-        Ok(report)
+            Ok(report)
+        })
     }
 
     fn m_step_emissions(

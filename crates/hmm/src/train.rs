@@ -257,6 +257,52 @@ impl LatticePool {
     }
 }
 
+impl LatticePool {
+    /// Bytes held by the lattices.
+    fn heap_bytes(&self) -> usize {
+        self.0.iter().map(|m| m.lock().unwrap_or_else(|e| e.into_inner()).heap_bytes()).sum()
+    }
+}
+
+/// Whole-data buffers of one Gaussian training run (prepared data, log emissions, posteriors,
+/// emission factors and the lattices), kept per thread between runs so that repeated fits reuse
+/// their pages instead of faulting in fresh ones: from Python, where the allocator returns large
+/// freed blocks to the system, that cost as much as two EM iterations of a 12 000-frame fit.
+/// At most [`KEEP_SCRATCH_BYTES`] is kept.
+#[derive(Default)]
+pub(crate) struct FitScratch {
+    pub z: Vec<f64>,
+    pub logb: Vec<f64>,
+    pub gamma: Vec<f64>,
+    pub emit: Vec<f64>,
+    pub shift: Vec<f64>,
+    pub pool: Option<LatticePool>,
+}
+
+/// Most bytes of [`FitScratch`] a thread keeps after a fit (a larger one is freed).
+pub(crate) const KEEP_SCRATCH_BYTES: usize = 64 << 20;
+
+impl FitScratch {
+    fn heap_bytes(&self) -> usize {
+        let v = self.z.capacity() + self.logb.capacity() + self.gamma.capacity() + self.emit.capacity();
+        (v + self.shift.capacity()) * 8 + self.pool.as_ref().map_or(0, LatticePool::heap_bytes)
+    }
+
+    /// Runs `f` with this thread's scratch (a fresh one if a fit is already running on it), then
+    /// keeps the scratch for the next fit unless it holds more than [`KEEP_SCRATCH_BYTES`].
+    pub fn with<R>(f: impl FnOnce(&mut FitScratch) -> R) -> R {
+        thread_local! {
+            static SCRATCH: std::cell::RefCell<FitScratch> = std::cell::RefCell::default();
+        }
+        let mut scratch = SCRATCH.with(|c| std::mem::take(&mut *c.borrow_mut()));
+        let out = f(&mut scratch);
+        if scratch.heap_bytes() <= KEEP_SCRATCH_BYTES {
+            SCRATCH.with(|c| *c.borrow_mut() = scratch);
+        }
+        out
+    }
+}
+
 /// What the transition half of the M-step needs, summed over sequences in order.
 pub(crate) struct ChainStats {
     pub log_likelihood: f64,
