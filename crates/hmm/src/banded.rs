@@ -151,10 +151,113 @@ pub(crate) fn log_banded_recursions(
     None
 }
 
+/// [`log_banded_recursions`] of two sequences at once (their recursions interleaved, which hides
+/// the latency of each; the results are those of two separate calls). `None` without AVX2 and FMA.
+pub(crate) fn log_banded_recursions_pair(
+    log_start: &[f64],
+    diag: &Diagonals,
+    logb: [&[f64]; 2],
+    lattices: [(&mut Vec<f64>, &mut Vec<f64>, &mut BandScratch); 2],
+) -> Option<[f64; 2]> {
+    #[cfg(target_arch = "x86_64")]
+    if available() {
+        // SAFETY: AVX2 and FMA are present (checked just above).
+        return Some(unsafe { avx2::recursions_pair(log_start, diag, logb, lattices) });
+    }
+    let _ = (log_start, diag, logb, lattices);
+    None
+}
+
 #[cfg(target_arch = "x86_64")]
 mod avx2 {
     use super::{BandScratch, Diagonals, SKIP};
     use std::arch::x86_64::*;
+
+    /// One sequence's recursions in progress (see [`recursions`]).
+    struct Run<'a> {
+        diag: &'a Diagonals,
+        k: usize,
+        t_len: usize,
+        logb: &'a [f64],
+        la: &'a mut Vec<f64>,
+        lb: &'a mut Vec<f64>,
+        fwd_src: &'a mut Vec<f64>,
+        bwd_src: &'a mut Vec<f64>,
+    }
+
+    impl<'a> Run<'a> {
+        fn new(
+            log_start: &[f64],
+            diag: &'a Diagonals,
+            logb: &'a [f64],
+            la: &'a mut Vec<f64>,
+            lb: &'a mut Vec<f64>,
+            scratch: &'a mut BandScratch,
+        ) -> Self {
+            let k = log_start.len();
+            let t_len = logb.len() / k;
+            let BandScratch { fwd_src, bwd_src, .. } = scratch;
+            for src in [&mut *fwd_src, &mut *bwd_src] {
+                src.clear();
+                src.resize(diag.width + 2 * diag.margin, f64::NEG_INFINITY);
+            }
+            la.resize(t_len * k, 0.0);
+            lb.resize(t_len * k, 0.0);
+            for j in 0..k {
+                la[j] = log_start[j] + logb[j];
+            }
+            lb[(t_len - 1) * k..].fill(0.0);
+            Self { diag, k, t_len, logb, la, lb, fwd_src, bwd_src }
+        }
+
+        /// Forward frame t and backward frame T − 1 − t (1 ≤ t < T): the two recursions are
+        /// independent, and each alone would wait on its own exponential and logarithm every
+        /// frame.
+        ///
+        /// # Safety
+        /// The CPU must have AVX2 and FMA (inlined into a function compiled for them).
+        #[inline(always)]
+        unsafe fn step(&mut self, t: usize) {
+            let (k, diag) = (self.k, self.diag);
+            let (w, margin) = (diag.width, diag.margin);
+            let tb = self.t_len - 1 - t;
+            let (la, lb, logb) = (&mut *self.la, &mut *self.lb, self.logb);
+            self.fwd_src[margin..margin + k].copy_from_slice(&la[(t - 1) * k..t * k]);
+            for ((x, &b), &e) in self.bwd_src[margin..margin + k]
+                .iter_mut()
+                .zip(&lb[(tb + 1) * k..(tb + 2) * k])
+                .zip(&logb[(tb + 1) * k..(tb + 2) * k])
+            {
+                *x = b + e;
+            }
+            let mut out = [[0.0f64; 4]; 2];
+            for b in (0..w).step_by(4) {
+                // SAFETY: the caller runs with AVX2 and FMA; `out` holds two rows of four doubles
+                // (the stores are unaligned).
+                unsafe {
+                    let f = log_sum_block(&diag.into_start, &diag.into, self.fwd_src, b, w);
+                    let g = log_sum_block(&diag.from_start, &diag.from, self.bwd_src, b, w);
+                    _mm256_storeu_pd(out[0].as_mut_ptr(), f);
+                    _mm256_storeu_pd(out[1].as_mut_ptr(), g);
+                }
+                let n = 4.min(k - b);
+                for s in 0..n {
+                    la[t * k + b + s] = out[0][s] + logb[t * k + b + s];
+                    lb[tb * k + b + s] = out[1][s];
+                }
+            }
+        }
+
+        /// The log-likelihood from the last forward row.
+        fn log_likelihood(&self) -> f64 {
+            let last = &self.la[(self.t_len - 1) * self.k..];
+            let m = last.iter().fold(f64::NEG_INFINITY, |a, &b| a.max(b));
+            if m == f64::NEG_INFINITY || m.is_nan() {
+                return f64::NEG_INFINITY;
+            }
+            m + last.iter().map(|v| (v - m).exp()).sum::<f64>().ln()
+        }
+    }
 
     /// See [`super::log_banded_recursions`].
     #[target_feature(enable = "avx2,fma")]
@@ -166,55 +269,41 @@ mod avx2 {
         lb: &mut Vec<f64>,
         scratch: &mut BandScratch,
     ) -> f64 {
-        let k = log_start.len();
-        let t_len = logb.len() / k;
-        let (w, margin) = (diag.width, diag.margin);
-        let BandScratch { fwd_src, bwd_src, .. } = scratch;
-        for src in [&mut *fwd_src, &mut *bwd_src] {
-            src.clear();
-            src.resize(w + 2 * margin, f64::NEG_INFINITY);
+        let mut run = Run::new(log_start, diag, logb, la, lb, scratch);
+        for t in 1..run.t_len {
+            // SAFETY: this function runs with AVX2 and FMA.
+            unsafe { run.step(t) };
         }
-        la.resize(t_len * k, 0.0);
-        lb.resize(t_len * k, 0.0);
-        for j in 0..k {
-            la[j] = log_start[j] + logb[j];
-        }
-        lb[(t_len - 1) * k..].fill(0.0);
-        // Forward frame t and backward frame T − 1 − t in the same step: the two recursions are
-        // independent, and each alone would wait on its own exponential and logarithm every frame.
-        let mut out = [[0.0f64; 4]; 2];
-        for t in 1..t_len {
-            let tb = t_len - 1 - t;
-            fwd_src[margin..margin + k].copy_from_slice(&la[(t - 1) * k..t * k]);
-            for ((x, &b), &e) in bwd_src[margin..margin + k]
-                .iter_mut()
-                .zip(&lb[(tb + 1) * k..(tb + 2) * k])
-                .zip(&logb[(tb + 1) * k..(tb + 2) * k])
-            {
-                *x = b + e;
-            }
-            for b in (0..w).step_by(4) {
-                // SAFETY: this function runs with AVX2 and FMA; `out` holds two rows of four
-                // doubles (the stores are unaligned).
-                unsafe {
-                    let f = log_sum_block(&diag.into_start, &diag.into, fwd_src, b, w);
-                    let g = log_sum_block(&diag.from_start, &diag.from, bwd_src, b, w);
-                    _mm256_storeu_pd(out[0].as_mut_ptr(), f);
-                    _mm256_storeu_pd(out[1].as_mut_ptr(), g);
-                }
-                let n = 4.min(k - b);
-                for s in 0..n {
-                    la[t * k + b + s] = out[0][s] + logb[t * k + b + s];
-                    lb[tb * k + b + s] = out[1][s];
-                }
+        run.log_likelihood()
+    }
+
+    /// [`recursions`] of two sequences at once, frame by frame in one loop: four independent
+    /// chains of exponentials and logarithms in flight instead of two.
+    #[target_feature(enable = "avx2,fma")]
+    pub(super) fn recursions_pair(
+        log_start: &[f64],
+        diag: &Diagonals,
+        logb: [&[f64]; 2],
+        lattices: [(&mut Vec<f64>, &mut Vec<f64>, &mut BandScratch); 2],
+    ) -> [f64; 2] {
+        let [(la0, lb0, s0), (la1, lb1, s1)] = lattices;
+        let mut a = Run::new(log_start, diag, logb[0], la0, lb0, s0);
+        let mut b = Run::new(log_start, diag, logb[1], la1, lb1, s1);
+        let common = a.t_len.min(b.t_len);
+        for t in 1..common {
+            // SAFETY (here and below): this function runs with AVX2 and FMA.
+            unsafe {
+                a.step(t);
+                b.step(t);
             }
         }
-        let last = &la[(t_len - 1) * k..];
-        let m = last.iter().fold(f64::NEG_INFINITY, |a, &b| a.max(b));
-        if m == f64::NEG_INFINITY || m.is_nan() {
-            return f64::NEG_INFINITY;
+        for t in common.max(1)..a.t_len {
+            unsafe { a.step(t) };
         }
-        m + last.iter().map(|v| (v - m).exp()).sum::<f64>().ln()
+        for t in common.max(1)..b.t_len {
+            unsafe { b.step(t) };
+        }
+        [a.log_likelihood(), b.log_likelihood()]
     }
 
     /// The four values of `v` from `i`.

@@ -30,7 +30,9 @@
 //! cost O(T·K) instead of O(T·K²). A frame no reachable state can emit makes the sequence
 //! impossible, reported as a log-likelihood of −∞, never NaN. Viterbi runs in log space.
 
-use crate::banded::{BandScratch, Diagonals, banded_transition_counts, log_banded_recursions};
+use crate::banded::{
+    BandScratch, Diagonals, banded_transition_counts, log_banded_recursions, log_banded_recursions_pair,
+};
 use faer::linalg::matmul::matmul;
 use faer::{Accum, MatMut, MatRef, Par};
 use rayon::prelude::*;
@@ -543,6 +545,54 @@ pub(crate) fn forward_backward(
         return unsafe { forward_backward_avx2(chain, logb, lattice, gamma, xi_sum, split) };
     }
     forward_backward_any(chain, logb, lattice, gamma, xi_sum, split)
+}
+
+/// [`forward_backward`] (with transition counts) of two sequences of a banded chain at once, their
+/// recursions interleaved ([`log_banded_recursions_pair`]); the results are those of two separate
+/// calls. `None` when the chain does not go to the banded pass ([`Chain::log_banded`]): the caller
+/// then runs the sequences one by one.
+pub(crate) fn forward_backward_pair(
+    chain: &Chain,
+    logb: [&[f64]; 2],
+    lattices: [&mut Lattice; 2],
+    gamma: [&mut [f64]; 2],
+    xi_sum: [&mut [f64]; 2],
+) -> Option<[f64; 2]> {
+    #[cfg(target_arch = "x86_64")]
+    if chain.log_banded() {
+        #[target_feature(enable = "avx2,fma")]
+        fn pair_avx2(
+            chain: &Chain,
+            logb: [&[f64]; 2],
+            lattices: [&mut Lattice; 2],
+            gamma: [&mut [f64]; 2],
+            xi_sum: [&mut [f64]; 2],
+        ) -> Option<[f64; 2]> {
+            let logs = chain.logs();
+            let diag = logs.diagonals.as_ref()?;
+            let [l0, l1] = lattices;
+            let lls = log_banded_recursions_pair(
+                &logs.log_start,
+                diag,
+                logb,
+                [
+                    (&mut l0.log_alpha, &mut l0.log_beta, &mut l0.band),
+                    (&mut l1.log_alpha, &mut l1.log_beta, &mut l1.band),
+                ],
+            )?;
+            for (((lattice, g), xi), (&ll, b)) in [l0, l1].into_iter().zip(gamma).zip(xi_sum).zip(lls.iter().zip(logb))
+            {
+                if ll > f64::NEG_INFINITY {
+                    log_posteriors::<true>(chain, b, lattice, ll, g, Some(xi), Some(diag));
+                }
+            }
+            Some(lls)
+        }
+        // SAFETY: `log_banded` holds only where AVX2 and FMA are present.
+        return unsafe { pair_avx2(chain, logb, lattices, gamma, xi_sum) };
+    }
+    let _ = (chain, logb, lattices, gamma, xi_sum);
+    None
 }
 
 /// [`forward_backward_any`] compiled for AVX2: the scaled pass's loops (mixing sums, exponentials,

@@ -6,7 +6,7 @@ use serde::{Deserialize, Serialize};
 
 use std::sync::Mutex;
 
-use crate::core::{Chain, Lattice, forward_backward, forward_backward_factors, scaled_stride};
+use crate::core::{Chain, Lattice, forward_backward, forward_backward_factors, forward_backward_pair, scaled_stride};
 use crate::error::{HmmError, Result};
 
 /// Which parameter groups an operation touches (hmmlearn's `params` / `init_params` letters
@@ -239,15 +239,16 @@ where
 
 /// Forward-backward scratch buffers, one per worker thread, kept across EM iterations so that
 /// training does not reallocate (and page-fault) its lattices every iteration.
-pub(crate) struct LatticePool(Vec<Mutex<Lattice>>);
+/// Each thread has two, for sequences run in pairs ([`forward_backward_pair`]).
+pub(crate) struct LatticePool(Vec<Mutex<[Lattice; 2]>>);
 
 impl LatticePool {
     pub fn new() -> Self {
-        Self((0..rayon::current_num_threads() + 1).map(|_| Mutex::new(Lattice::default())).collect())
+        Self((0..rayon::current_num_threads() + 1).map(|_| Mutex::default()).collect())
     }
 
-    /// Runs `f` with this thread's lattice (the calling thread, outside the pool, uses the last).
-    fn with<R>(&self, f: impl FnOnce(&mut Lattice) -> R) -> R {
+    /// Runs `f` with this thread's lattices (the calling thread, outside the pool, uses the last).
+    fn with_both<R>(&self, f: impl FnOnce(&mut [Lattice; 2]) -> R) -> R {
         let last = self.0.len() - 1;
         let i = rayon::current_thread_index().map_or(last, |i| i.min(last));
         // Uncontended unless the pool grew since `new`; a poisoned lock only means another
@@ -255,12 +256,20 @@ impl LatticePool {
         let mut guard = self.0[i].lock().unwrap_or_else(|e| e.into_inner());
         f(&mut guard)
     }
+
+    /// Runs `f` with this thread's first lattice.
+    fn with<R>(&self, f: impl FnOnce(&mut Lattice) -> R) -> R {
+        self.with_both(|[l, _]| f(l))
+    }
 }
 
 impl LatticePool {
     /// Bytes held by the lattices.
     fn heap_bytes(&self) -> usize {
-        self.0.iter().map(|m| m.lock().unwrap_or_else(|e| e.into_inner()).heap_bytes()).sum()
+        let bytes = |m: &Mutex<[Lattice; 2]>| {
+            m.lock().unwrap_or_else(|e| e.into_inner()).iter().map(Lattice::heap_bytes).sum::<usize>()
+        };
+        self.0.iter().map(bytes).sum()
     }
 }
 
@@ -352,7 +361,46 @@ pub(crate) fn forward_backward_all(
         start.copy_from_slice(&g[..k]);
         Ok((ll, counts))
     };
-    let results: Vec<Result<(f64, Vec<f64>)>> = if parallel && bounds.len() > 1 {
+    // Banded chains run their sequences in pairs: two recursions interleaved hide each other's
+    // latency (the results are those of one-by-one runs).
+    let two = |(p0, p1): (Part, Option<Part>)| -> Vec<Result<(f64, Vec<f64>)>> {
+        let Some(p1) = p1 else { return vec![one(p0)] };
+        let ((i0, g0, _, _), (i1, g1, _, _)) = (p0, p1);
+        let (mut c0, mut c1) = (vec![0.0; k + k * k], vec![0.0; k + k * k]);
+        let lls = pool.with_both(|[l0, l1]| {
+            let seq = |i: usize| &logb[bounds[i].0 * k..bounds[i].1 * k];
+            forward_backward_pair(
+                chain,
+                [seq(i0), seq(i1)],
+                [l0, l1],
+                [&mut *g0, &mut *g1],
+                [&mut c0[k..], &mut c1[k..]],
+            )
+        });
+        let Some(lls) = lls else { unreachable!("pairs are formed only for banded chains") };
+        [(i0, &*g0, c0, lls[0]), (i1, &*g1, c1, lls[1])]
+            .into_iter()
+            .map(|(i, g, mut counts, ll)| {
+                if !ll.is_finite() {
+                    return Err(HmmError::ZeroProbability { sequence: i });
+                }
+                counts[..k].copy_from_slice(&g[..k]);
+                Ok((ll, counts))
+            })
+            .collect()
+    };
+    let results: Vec<Result<(f64, Vec<f64>)>> = if chain.log_banded() && bounds.len() > 1 {
+        let mut pairs = Vec::with_capacity(parts.len().div_ceil(2));
+        let mut it = parts.into_iter();
+        while let Some(p0) = it.next() {
+            pairs.push((p0, it.next()));
+        }
+        if parallel {
+            pairs.into_par_iter().flat_map_iter(two).collect()
+        } else {
+            pairs.into_iter().flat_map(two).collect()
+        }
+    } else if parallel && bounds.len() > 1 {
         parts.into_par_iter().map(one).collect()
     } else {
         parts.into_iter().map(one).collect()
