@@ -20,8 +20,9 @@
 //!   therefore never lost; a plainly scaled recursion would then be wrong by hundreds of nats when
 //!   a later frame can only be explained through them;
 //! * banded chains (left-to-right, with or without skips) on CPUs with AVX2 skip the scaled
-//!   attempt, which they fail on nearly every real sequence, and run the exact log-space pass
-//!   vectorised across states ([`crate::banded`]);
+//!   attempt, which they fail on nearly every real sequence, and run an exact pass in
+//!   extended-range arithmetic (mantissa and exponent), vectorised across states and free of
+//!   transcendental functions per frame ([`crate::banded`]);
 //! * forward-only scoring of sparse (left-to-right) chains runs in log space directly, adding each
 //!   state's one or two predecessors with log-add-exp, which needs no exponential when the terms are
 //!   more than 40 nats apart: the common case when one motion is scored against another's model.
@@ -30,9 +31,7 @@
 //! cost O(T·K) instead of O(T·K²). A frame no reachable state can emit makes the sequence
 //! impossible, reported as a log-likelihood of −∞, never NaN. Viterbi runs in log space.
 
-use crate::banded::{
-    BandScratch, Diagonals, banded_transition_counts, log_banded_recursions, log_banded_recursions_pair,
-};
+use crate::banded::{BandScratch, BandedSequence, Diagonals};
 use faer::linalg::matmul::matmul;
 use faer::{Accum, MatMut, MatRef, Par};
 use rayon::prelude::*;
@@ -548,8 +547,8 @@ pub(crate) fn forward_backward(
 }
 
 /// [`forward_backward`] (with transition counts) of two sequences of a banded chain at once, their
-/// recursions interleaved ([`log_banded_recursions_pair`]); the results are those of two separate
-/// calls. `None` when the chain does not go to the banded pass ([`Chain::log_banded`]): the caller
+/// recursions interleaved ([`crate::banded::forward_backward`]); the results are those of two
+/// separate calls. `None` when the chain does not go to the banded pass ([`Chain::log_banded`]): the caller
 /// then runs the sequences one by one.
 pub(crate) fn forward_backward_pair(
     chain: &Chain,
@@ -560,36 +559,19 @@ pub(crate) fn forward_backward_pair(
 ) -> Option<[f64; 2]> {
     #[cfg(target_arch = "x86_64")]
     if chain.log_banded() {
-        #[target_feature(enable = "avx2,fma")]
-        fn pair_avx2(
-            chain: &Chain,
-            logb: [&[f64]; 2],
-            lattices: [&mut Lattice; 2],
-            gamma: [&mut [f64]; 2],
-            xi_sum: [&mut [f64]; 2],
-        ) -> Option<[f64; 2]> {
-            let logs = chain.logs();
-            let diag = logs.diagonals.as_ref()?;
-            let [l0, l1] = lattices;
-            let lls = log_banded_recursions_pair(
-                &logs.log_start,
-                diag,
-                logb,
-                [
-                    (&mut l0.log_alpha, &mut l0.log_beta, &mut l0.band),
-                    (&mut l1.log_alpha, &mut l1.log_beta, &mut l1.band),
-                ],
-            )?;
-            for (((lattice, g), xi), (&ll, b)) in [l0, l1].into_iter().zip(gamma).zip(xi_sum).zip(lls.iter().zip(logb))
-            {
-                if ll > f64::NEG_INFINITY {
-                    log_posteriors::<true>(chain, b, lattice, ll, g, Some(xi), Some(diag));
-                }
-            }
-            Some(lls)
-        }
-        // SAFETY: `log_banded` holds only where AVX2 and FMA are present.
-        return unsafe { pair_avx2(chain, logb, lattices, gamma, xi_sum) };
+        let logs = chain.logs();
+        let diag = logs.diagonals.as_ref()?;
+        let [l0, l1] = lattices;
+        let [g0, g1] = gamma;
+        let [x0, x1] = xi_sum;
+        return crate::banded::forward_backward(
+            &chain.start_prob,
+            diag,
+            [
+                BandedSequence { logb: logb[0], gamma: g0, xi_sum: Some(x0), scratch: &mut l0.band },
+                BandedSequence { logb: logb[1], gamma: g1, xi_sum: Some(x1), scratch: &mut l1.band },
+            ],
+        );
     }
     let _ = (chain, logb, lattices, gamma, xi_sum);
     None
@@ -709,10 +691,10 @@ fn log_add(a: f64, b: f64) -> f64 {
     if hi - lo > 40.0 || lo == f64::NEG_INFINITY { hi } else { hi + (lo - hi).exp().ln_1p() }
 }
 
-/// Plain log-space forward-backward for sparse chains (the fallback of the scaled pass there).
-/// Chains of a few diagonals (left-to-right, with or without skips) run the recursions of
-/// [`crate::banded`], vectorised across states, where the CPU has AVX2; others combine each state's
-/// neighbours with [`log_add`]. Posteriors and transition counts take one exponential each, all in
+/// Exact forward-backward for sparse chains (the fallback of the scaled pass there). Chains of a
+/// few diagonals (left-to-right, with or without skips) run [`crate::banded`] where the CPU has
+/// AVX2; others run a plain log-space recursion that combines each state's neighbours with
+/// [`log_add`]. Posteriors and transition counts take one exponential each, all in
 /// one vectorised pass. `banded: false` forces the per-state recursion (the reference in tests).
 fn forward_backward_log_sparse(
     chain: &Chain,
@@ -754,47 +736,38 @@ fn forward_backward_log_sparse_any<const FMA: bool>(
     let k = chain.k;
     let logs = chain.logs();
     let t_len = logb.len() / k;
-    let band = match &logs.diagonals {
-        Some(diag) if banded => {
-            let Lattice { log_alpha, log_beta, band, .. } = lattice;
-            log_banded_recursions(&logs.log_start, diag, logb, log_alpha, log_beta, band)
-        }
-        _ => None,
-    };
-    let ll = match band {
-        Some(ll) => ll,
-        None => {
-            let ll = log_forward_sparse(chain, logb, &mut lattice.log_alpha);
-            if ll > f64::NEG_INFINITY {
-                let (la, lb) = (&lattice.log_alpha, &mut lattice.log_beta);
-                debug_assert_eq!(la.len(), t_len * k);
-                lb.resize(t_len * k, 0.0);
-                lb[(t_len - 1) * k..].fill(0.0);
-                for t in (0..t_len - 1).rev() {
-                    for i in 0..k {
-                        let mut acc = f64::NEG_INFINITY;
-                        for &(j, _) in &chain.succs[i] {
-                            acc = log_add(acc, logs.log_trans[i * k + j] + logb[(t + 1) * k + j] + lb[(t + 1) * k + j]);
-                        }
-                        lb[t * k + i] = acc;
-                    }
-                }
-            }
-            ll
-        }
-    };
+    if let Some(diag) = &logs.diagonals
+        && banded
+        && crate::banded::available()
+    {
+        let seq = BandedSequence { logb, gamma, xi_sum, scratch: &mut lattice.band };
+        let [ll] = crate::banded::forward_backward(&chain.start_prob, diag, [seq]).expect("AVX2 and FMA are present");
+        return ll;
+    }
+    let ll = log_forward_sparse(chain, logb, &mut lattice.log_alpha);
     if ll == f64::NEG_INFINITY {
         return ll;
     }
-    let diag = if band.is_some() { logs.diagonals.as_ref() } else { None };
-    log_posteriors::<FMA>(chain, logb, lattice, ll, gamma, xi_sum, diag);
+    let (la, lb) = (&lattice.log_alpha, &mut lattice.log_beta);
+    debug_assert_eq!(la.len(), t_len * k);
+    lb.resize(t_len * k, 0.0);
+    lb[(t_len - 1) * k..].fill(0.0);
+    for t in (0..t_len - 1).rev() {
+        for i in 0..k {
+            let mut acc = f64::NEG_INFINITY;
+            for &(j, _) in &chain.succs[i] {
+                acc = log_add(acc, logs.log_trans[i * k + j] + logb[(t + 1) * k + j] + lb[(t + 1) * k + j]);
+            }
+            lb[t * k + i] = acc;
+        }
+    }
+    log_posteriors::<FMA>(chain, logb, lattice, ll, gamma, xi_sum);
     ll
 }
 
 /// Posteriors (and, if asked, expected transition counts) from the log forward and backward values
 /// in `lattice`: as logarithms first, then all exponentials in one vectorised pass
-/// ([`exp_kernel`]). Banded chains (`diag`) sum their transition counts diagonal by diagonal
-/// ([`banded_transition_counts`]).
+/// ([`exp_kernel`]).
 #[inline(always)]
 fn log_posteriors<const FMA: bool>(
     chain: &Chain,
@@ -803,7 +776,6 @@ fn log_posteriors<const FMA: bool>(
     ll: f64,
     gamma: &mut [f64],
     xi_sum: Option<&mut [f64]>,
-    diag: Option<&Diagonals>,
 ) {
     let k = chain.k;
     let logs = chain.logs();
@@ -826,11 +798,6 @@ fn log_posteriors<const FMA: bool>(
     if let Some(xi) = xi_sum
         && t_len > 1
     {
-        if let Some(diag) = diag
-            && banded_transition_counts(diag, logb, la, lb, ll, xi, &mut lattice.band)
-        {
-            return;
-        }
         let edges = &mut lattice.edges;
         edges.clear();
         edges.extend((0..k).flat_map(|i| chain.succs[i].iter().map(move |&(j, _)| (i, j))));
