@@ -189,9 +189,10 @@ impl CategoricalHmm {
         let chain = Chain::new(&self.startprob, &self.transmat);
         let log_b = self.log_b();
         let (mut logb, mut path, mut all, mut total) = (Vec::new(), Vec::new(), Vec::new(), 0.0);
+        let mut lattice = Lattice::default();
         for i in 0..seqs.len() {
             self.log_emissions_into(seqs.get(i), &log_b, &mut logb);
-            total += viterbi(&chain, &logb, &mut path);
+            total += viterbi(&chain, &logb, &mut path, &mut lattice);
             all.extend_from_slice(&path);
         }
         Ok((total, all))

@@ -1742,8 +1742,16 @@ fn next_weights(logb: &[f64], lb: &[f64], ln: &[f64], t: usize, k: usize, lw: &m
 }
 
 /// Viterbi path and its joint log-probability (log space, ties broken towards the lower state index
-/// as hmmlearn does). Returns −∞ and an arbitrary path when the sequence is impossible.
-pub(crate) fn viterbi(chain: &Chain, logb: &[f64], path: &mut Vec<usize>) -> f64 {
+/// as hmmlearn does). Returns −∞ and an arbitrary path when the sequence is impossible. Dense
+/// chains run [`viterbi_dense`].
+/// `lattice` lends its buffers to the dense kernel.
+pub(crate) fn viterbi(chain: &Chain, logb: &[f64], path: &mut Vec<usize>, lattice: &mut Lattice) -> f64 {
+    if chain.dense { viterbi_dense(chain, logb, path, lattice) } else { viterbi_scalar(chain, logb, path) }
+}
+
+/// [`viterbi`] state by state, backtracking by recomputing each frame's best predecessor (sparse
+/// chains; the reference of [`viterbi_dense`] in tests).
+fn viterbi_scalar(chain: &Chain, logb: &[f64], path: &mut Vec<usize>) -> f64 {
     let k = chain.k;
     let logs = chain.logs();
     let t_len = logb.len() / k;
@@ -1793,6 +1801,80 @@ pub(crate) fn viterbi(chain: &Chain, logb: &[f64], path: &mut Vec<usize>) -> f64
         }
         state = arg;
         path[t] = state;
+    }
+    score
+}
+
+/// Viterbi for dense chains, four states at a time: each frame takes, for every state j at
+/// once, the best of δ_{t−1}(i) + ln a_ij over i in increasing order (a strictly larger value
+/// replaces the best, so ties go to the lower i, as the backtracking of hmmlearn chooses) and
+/// records the winning i; the path then follows these back-pointers. The comparisons are the
+/// ones a backtracking pass would make, so the path is the same.
+fn viterbi_dense(chain: &Chain, logb: &[f64], path: &mut Vec<usize>, lattice: &mut Lattice) -> f64 {
+    #[cfg(target_arch = "x86_64")]
+    if std::arch::is_x86_feature_detected!("avx2") {
+        #[target_feature(enable = "avx2")]
+        fn avx2(chain: &Chain, logb: &[f64], path: &mut Vec<usize>, lattice: &mut Lattice) -> f64 {
+            viterbi_dense_any(chain, logb, path, lattice)
+        }
+        // SAFETY: AVX2 is present (checked just above).
+        return unsafe { avx2(chain, logb, path, lattice) };
+    }
+    viterbi_dense_any(chain, logb, path, lattice)
+}
+
+#[inline(always)]
+fn viterbi_dense_any(chain: &Chain, logb: &[f64], path: &mut Vec<usize>, lattice: &mut Lattice) -> f64 {
+    let k = chain.k;
+    let logs = chain.logs();
+    let t_len = logb.len() / k;
+    let w = k.div_ceil(4) * 4;
+    let Lattice { log_alpha: delta, log_beta: back, w: lt, .. } = lattice;
+    // ln a_ij in rows padded with −∞ (padding states are never chosen).
+    lt.clear();
+    lt.resize(k * w, f64::NEG_INFINITY);
+    for i in 0..k {
+        lt[i * w..i * w + k].copy_from_slice(&logs.log_trans[i * k..(i + 1) * k]);
+    }
+    delta.clear();
+    delta.resize(t_len * w, f64::NEG_INFINITY);
+    back.clear();
+    back.resize(t_len * w, 0.0);
+    for j in 0..k {
+        delta[j] = logs.log_start[j] + logb[j];
+    }
+    for t in 1..t_len {
+        let (done, next) = delta.split_at_mut(t * w);
+        let prev = &done[(t - 1) * w..(t - 1) * w + k];
+        let (next, bp) = (&mut next[..w], &mut back[t * w..(t + 1) * w]);
+        for (b, (out, arg)) in next.chunks_exact_mut(4).zip(bp.chunks_exact_mut(4)).enumerate() {
+            let mut best = [f64::NEG_INFINITY; 4];
+            let mut from = [0.0f64; 4];
+            for (i, &p) in prev.iter().enumerate() {
+                let row: &[f64; 4] = lt[i * w + 4 * b..i * w + 4 * b + 4].try_into().expect("padded row");
+                for l in 0..4 {
+                    let v = p + row[l];
+                    let better = v > best[l];
+                    best[l] = if better { v } else { best[l] };
+                    from[l] = if better { i as f64 } else { from[l] };
+                }
+            }
+            out.copy_from_slice(&best);
+            arg.copy_from_slice(&from);
+        }
+        for (d, &e) in next[..k].iter_mut().zip(&logb[t * k..(t + 1) * k]) {
+            *d += e;
+        }
+    }
+    let last = &delta[(t_len - 1) * w..(t_len - 1) * w + k];
+    let mut state = argmax(last);
+    let score = last[state];
+    path.clear();
+    path.resize(t_len, 0);
+    path[t_len - 1] = state;
+    for t in (1..t_len).rev() {
+        state = back[t * w + state] as usize;
+        path[t - 1] = state;
     }
     score
 }
@@ -1990,6 +2072,34 @@ mod tests {
             checked += 1;
         }
         assert!(checked > 150, "{checked} cases compared");
+    }
+
+    #[test]
+    fn vectorised_viterbi_follows_the_same_path() {
+        // Dense chains of several sizes; emissions rounded to whole nats in some cases so that
+        // ties are common (the lower state must win, as in the reference), impossible frames in
+        // others.
+        let mut rng = ChaCha8Rng::seed_from_u64(13);
+        for case in 0..120 {
+            let k = [2, 3, 4, 5, 8, 10, 13][case % 7];
+            let c = chain(k, false, &mut rng);
+            assert!(c.dense);
+            let t_len = [1, 2, 50, 400][case % 4];
+            let mut logb = walk(k, t_len, [0.5, 30.0, 3000.0][case % 3], &mut rng);
+            if case % 5 == 1 {
+                logb.iter_mut().for_each(|v| *v = v.round());
+            }
+            if case % 7 == 2 {
+                for t in 0..t_len {
+                    logb[t * k + (t * 5) % k] = f64::NEG_INFINITY;
+                }
+            }
+            let (mut p_ref, mut p) = (Vec::new(), Vec::new());
+            let s_ref = viterbi_scalar(&c, &logb, &mut p_ref);
+            let s = viterbi_dense(&c, &logb, &mut p, &mut Lattice::default());
+            assert_eq!(p, p_ref, "case {case}");
+            assert!(s == s_ref || (s - s_ref).abs() <= 1e-12 * s_ref.abs(), "case {case}: {s} vs {s_ref}");
+        }
     }
 
     #[test]

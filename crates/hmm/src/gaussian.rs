@@ -21,8 +21,8 @@ use rand_distr::{Distribution, StandardNormal};
 use serde::{Deserialize, Serialize};
 
 use crate::core::{
-    Chain, ForwardState, Lattice, LogProduct, argmax, emission_factors, forward_backward, forward_log_likelihood,
-    forward_step, scaled_stride, viterbi,
+    Chain, ForwardState, LogProduct, argmax, emission_factors, forward_backward, forward_log_likelihood, forward_step,
+    scaled_stride, viterbi,
 };
 use crate::data::Sequences;
 use crate::error::{HmmError, Result};
@@ -542,15 +542,15 @@ impl GaussianHmm {
         self.check_dim(seqs)?;
         let Derived { center, terms, chain } = self.derived()?;
         let mut state = ForwardState::new(self.n_states);
-        let mut lattice = Lattice::default();
-        let mut logb = Vec::new();
-        let mut total = 0.0;
-        for i in 0..seqs.len() {
-            let z = self.prepare(seqs.get(i), center);
-            self.log_emissions_prepared(&z, terms, center, &mut logb);
-            total += forward_log_likelihood(chain, &logb, &mut state, &mut lattice);
-        }
-        Ok(total)
+        Ok(FitScratch::with(|FitScratch { z, logb, lattice, .. }| {
+            let mut total = 0.0;
+            for i in 0..seqs.len() {
+                self.prepare_into(seqs.get(i), center, z);
+                self.log_emissions_prepared(z, terms, center, logb);
+                total += forward_log_likelihood(chain, logb, &mut state, lattice);
+            }
+            total
+        }))
     }
 
     /// Log-likelihood per frame: [`GaussianHmm::score`] divided by the number of frames.
@@ -563,17 +563,19 @@ impl GaussianHmm {
     pub fn score_samples(&self, seqs: &Sequences) -> Result<(f64, Vec<f64>)> {
         self.check_dim(seqs)?;
         let Derived { center, terms, chain } = self.derived()?;
-        let mut lattice = Lattice::default();
-        let mut logb = Vec::new();
-        let mut total = 0.0;
-        let mut post = Vec::with_capacity(seqs.frames() * self.n_states);
-        for i in 0..seqs.len() {
-            let z = self.prepare(seqs.get(i), center);
-            self.log_emissions_prepared(&z, terms, center, &mut logb);
-            let mut gamma = vec![0.0; logb.len()];
-            total += forward_backward(chain, &logb, &mut lattice, &mut gamma, None, false);
-            post.extend_from_slice(&gamma);
-        }
+        let mut post = vec![0.0; seqs.frames() * self.n_states];
+        let total = FitScratch::with(|FitScratch { z, logb, lattice, .. }| {
+            let mut total = 0.0;
+            let mut at = 0;
+            for i in 0..seqs.len() {
+                self.prepare_into(seqs.get(i), center, z);
+                self.log_emissions_prepared(z, terms, center, logb);
+                let gamma = &mut post[at..at + logb.len()];
+                total += forward_backward(chain, logb, lattice, gamma, None, false);
+                at += logb.len();
+            }
+            total
+        });
         Ok((total, post))
     }
 
@@ -582,16 +584,18 @@ impl GaussianHmm {
     pub fn decode(&self, seqs: &Sequences) -> Result<(f64, Vec<usize>)> {
         self.check_dim(seqs)?;
         let Derived { center, terms, chain } = self.derived()?;
-        let mut logb = Vec::new();
         let mut path = Vec::new();
         let mut all = Vec::with_capacity(seqs.frames());
-        let mut total = 0.0;
-        for i in 0..seqs.len() {
-            let z = self.prepare(seqs.get(i), center);
-            self.log_emissions_prepared(&z, terms, center, &mut logb);
-            total += viterbi(chain, &logb, &mut path);
-            all.extend_from_slice(&path);
-        }
+        let total = FitScratch::with(|FitScratch { z, logb, lattice, .. }| {
+            let mut total = 0.0;
+            for i in 0..seqs.len() {
+                self.prepare_into(seqs.get(i), center, z);
+                self.log_emissions_prepared(z, terms, center, logb);
+                total += viterbi(chain, logb, &mut path, lattice);
+                all.extend_from_slice(&path);
+            }
+            total
+        });
         Ok((total, all))
     }
 
@@ -641,7 +645,7 @@ impl GaussianHmm {
         // depend on the number of threads), forward-backward in parallel over sequences.
         let full = self.covariance == Covariance::Full;
         FitScratch::with(|scratch| {
-            let FitScratch { z, logb, gamma, emit, shift, pool } = scratch;
+            let FitScratch { z, logb, gamma, emit, shift, pool, .. } = scratch;
             self.prepare_into(seqs.all(), &center, z);
             let width = z.len() / seqs.frames();
             let n = seqs.frames();

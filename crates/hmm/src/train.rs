@@ -274,7 +274,8 @@ impl LatticePool {
 }
 
 /// Whole-data buffers of one Gaussian training run (prepared data, log emissions, posteriors,
-/// emission factors and the lattices), kept per thread between runs so that repeated fits reuse
+/// emission factors and the lattices; scoring and decoding use some of them too), kept per thread
+/// between runs so that repeated fits reuse
 /// their pages instead of faulting in fresh ones: from Python, where the allocator returns large
 /// freed blocks to the system, that cost as much as two EM iterations of a 12 000-frame fit.
 /// At most [`KEEP_SCRATCH_BYTES`] is kept.
@@ -286,6 +287,8 @@ pub(crate) struct FitScratch {
     pub emit: Vec<f64>,
     pub shift: Vec<f64>,
     pub pool: Option<LatticePool>,
+    /// One lattice for scoring and decoding on this thread.
+    pub lattice: Lattice,
 }
 
 /// Most bytes of [`FitScratch`] a thread keeps after a fit (a larger one is freed).
@@ -294,7 +297,9 @@ pub(crate) const KEEP_SCRATCH_BYTES: usize = 64 << 20;
 impl FitScratch {
     fn heap_bytes(&self) -> usize {
         let v = self.z.capacity() + self.logb.capacity() + self.gamma.capacity() + self.emit.capacity();
-        (v + self.shift.capacity()) * 8 + self.pool.as_ref().map_or(0, LatticePool::heap_bytes)
+        (v + self.shift.capacity()) * 8
+            + self.pool.as_ref().map_or(0, LatticePool::heap_bytes)
+            + self.lattice.heap_bytes()
     }
 
     /// Runs `f` with this thread's scratch (a fresh one if a fit is already running on it), then
