@@ -43,7 +43,7 @@ impl<'a> Sequences<'a> {
                 got: data.len(),
             });
         }
-        if let Some(i) = data.iter().position(|v| !v.is_finite()) {
+        if let Some(i) = first_non_finite(data) {
             return Err(HmmError::NonFinite { what: "observations", index: i });
         }
         Ok(Self { data, dim, bounds: bounds(lengths)? })
@@ -152,5 +152,36 @@ impl<'a> SymbolSequences<'a> {
     /// All symbols.
     pub fn all(&self) -> &'a [usize] {
         self.data
+    }
+}
+
+/// Index of the first NaN or infinity in `values`: blocks of 64 are tested without branches
+/// (the test vectorises), and only a block that fails is searched.
+pub fn first_non_finite(values: &[f64]) -> Option<usize> {
+    let mut at = 0;
+    for block in values.chunks(64) {
+        if !block.iter().fold(true, |ok, v| ok & v.is_finite()) {
+            return block.iter().position(|v| !v.is_finite()).map(|i| at + i);
+        }
+        at += block.len();
+    }
+    None
+}
+
+#[cfg(test)]
+mod tests {
+    use super::first_non_finite;
+
+    #[test]
+    fn first_non_finite_finds_the_first_bad_value_across_blocks() {
+        assert_eq!(first_non_finite(&[]), None);
+        assert_eq!(first_non_finite(&vec![1.0; 200]), None);
+        for (at, bad) in [(0, f64::NAN), (63, f64::INFINITY), (64, f64::NEG_INFINITY), (130, f64::NAN), (199, f64::NAN)]
+        {
+            let mut v = vec![0.5; 200];
+            v[at] = bad;
+            v[199.min(at + 5)] = f64::NAN;
+            assert_eq!(first_non_finite(&v), Some(at), "bad value at {at}");
+        }
     }
 }

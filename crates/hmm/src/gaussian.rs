@@ -481,6 +481,20 @@ impl GaussianHmm {
         self.log_emissions_into(z, terms, center, out);
     }
 
+    /// T x K log emission densities of one raw sequence into `out`, prepared [`ROW_BLOCK`] frames
+    /// at a time in `z`: scoring and decoding read the data once, so the whole prepared copy
+    /// (twice the data for diagonal models) would only cost memory and, in a fresh process, its
+    /// page faults.
+    fn log_emissions_blocked(&self, x: &[f64], terms: &Terms, center: &[f64], z: &mut Vec<f64>, out: &mut Vec<f64>) {
+        let (d, k) = (self.dim, self.n_states);
+        out.clear();
+        out.resize(x.len() / d * k, 0.0);
+        for (rows, dst) in x.chunks(ROW_BLOCK * d).zip(out.chunks_mut(ROW_BLOCK * k)) {
+            self.prepare_into(rows, center, z);
+            self.log_emissions_into(z, terms, center, dst);
+        }
+    }
+
     /// [`Self::log_emissions_prepared`] into a slice of exactly T x K values.
     fn log_emissions_into(&self, z: &[f64], terms: &Terms, center: &[f64], out: &mut [f64]) {
         let (k, d) = (self.n_states, self.dim);
@@ -545,8 +559,7 @@ impl GaussianHmm {
         Ok(FitScratch::with(|FitScratch { z, logb, lattice, .. }| {
             let mut total = 0.0;
             for i in 0..seqs.len() {
-                self.prepare_into(seqs.get(i), center, z);
-                self.log_emissions_prepared(z, terms, center, logb);
+                self.log_emissions_blocked(seqs.get(i), terms, center, z, logb);
                 total += forward_log_likelihood(chain, logb, &mut state, lattice);
             }
             total
@@ -568,8 +581,7 @@ impl GaussianHmm {
             let mut total = 0.0;
             let mut at = 0;
             for i in 0..seqs.len() {
-                self.prepare_into(seqs.get(i), center, z);
-                self.log_emissions_prepared(z, terms, center, logb);
+                self.log_emissions_blocked(seqs.get(i), terms, center, z, logb);
                 let gamma = &mut post[at..at + logb.len()];
                 total += forward_backward(chain, logb, lattice, gamma, None, false);
                 at += logb.len();
@@ -589,8 +601,7 @@ impl GaussianHmm {
         let total = FitScratch::with(|FitScratch { z, logb, lattice, .. }| {
             let mut total = 0.0;
             for i in 0..seqs.len() {
-                self.prepare_into(seqs.get(i), center, z);
-                self.log_emissions_prepared(z, terms, center, logb);
+                self.log_emissions_blocked(seqs.get(i), terms, center, z, logb);
                 total += viterbi(chain, logb, &mut path, lattice);
                 all.extend_from_slice(&path);
             }

@@ -107,7 +107,7 @@ pub fn shaped(x: &Bound<'_, PyAny>, what: &str, shape: &[usize]) -> PyResult<Vec
 
 /// Fails with a `ValueError` naming the first non-finite value of `m`.
 pub fn finite(m: &Matrix, what: &str) -> PyResult<()> {
-    if let Some(i) = m.data.iter().position(|v| !v.is_finite()) {
+    if let Some(i) = mneme_hmm::data::first_non_finite(&m.data) {
         return Err(PyValueError::new_err(format!(
             "{what} has a non-finite value ({}) at row {}, column {}",
             m.data[i],
