@@ -1,7 +1,8 @@
 //! Hidden Markov models for mneme: one per motion segment, one per primitive of the tree.
 //!
 //! [`GaussianHmm`] (diagonal or full covariance) and [`CategoricalHmm`] share one inference core
-//! (scaled forward-backward over sparse transitions, log-space Viterbi) and one Baum-Welch driver
+//! (scaled forward-backward for dense chains, an extended-range pass for banded ones, exact over
+//! the whole double range; log-space Viterbi) and one Baum-Welch driver
 //! that trains on many sequences of different lengths at once, in parallel across sequences and
 //! deterministically. Topologies ([`Topology`]) are masks that training preserves. The API follows
 //! hmmlearn's vocabulary (`fit`, `score`, `score_samples`, `decode`, `sample`) and its M-step, so
