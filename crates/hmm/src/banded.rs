@@ -242,22 +242,7 @@ mod avx2 {
     pub(super) unsafe fn exp_split(x: __m256d) -> (__m256d, __m256d) {
         const LN2: f64 = std::f64::consts::LN_2;
         const LN2_LO: f64 = 2.319_046_813_846_299_6e-17; // ln 2 − LN2
-        const C: [f64; 14] = [
-            1.0,
-            1.0,
-            1.0 / 2.0,
-            1.0 / 6.0,
-            1.0 / 24.0,
-            1.0 / 120.0,
-            1.0 / 720.0,
-            1.0 / 5040.0,
-            1.0 / 40320.0,
-            1.0 / 362_880.0,
-            1.0 / 3_628_800.0,
-            1.0 / 39_916_800.0,
-            1.0 / 479_001_600.0,
-            1.0 / 6_227_020_800.0,
-        ];
+        const C: [f64; 14] = crate::core::EXP_TAYLOR;
         // SAFETY: the caller runs with AVX2 and FMA.
         unsafe {
             let set = _mm256_set1_pd;

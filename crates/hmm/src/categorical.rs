@@ -8,7 +8,7 @@ use serde::{Deserialize, Serialize};
 use crate::core::{Chain, ForwardState, Lattice, forward_backward, forward_log_likelihood, viterbi};
 use crate::data::SymbolSequences;
 use crate::error::{HmmError, Result};
-use crate::markov::{Topology, check_startprob, check_stochastic, check_transmat, draw, update_row};
+use crate::markov::{Topology, check_startprob, check_stochastic, check_transmat, draw, update_chain};
 use crate::train::{FitReport, InitStrategy, TrainConfig, e_step};
 
 /// Version of the serialised form written by this build.
@@ -224,18 +224,7 @@ impl CategoricalHmm {
                     counts
                 },
             )?;
-            if config.update.start {
-                update_row(&mut self.startprob, &stats.start, config.start_prior);
-            }
-            if config.update.trans {
-                for i in 0..k {
-                    update_row(
-                        &mut self.transmat[i * k..(i + 1) * k],
-                        &stats.trans[i * k..(i + 1) * k],
-                        config.trans_prior,
-                    );
-                }
-            }
+            update_chain(&mut self.startprob, &mut self.transmat, &stats.start, &stats.trans, config);
             if config.update.means {
                 let mut counts = vec![0.0; k * m];
                 for c in &stats.emission {

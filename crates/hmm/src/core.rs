@@ -1572,6 +1572,25 @@ fn exp_in_place(v: &mut [f64]) {
     }
 }
 
+/// Taylor coefficients 1/n! of e^r up to r^13: on |r| ≤ ln 2 / 2 the truncation is below half an ulp
+/// (the exponential kernels here and in [`crate::banded`]).
+pub(crate) const EXP_TAYLOR: [f64; 14] = [
+    1.0,
+    1.0,
+    1.0 / 2.0,
+    1.0 / 6.0,
+    1.0 / 24.0,
+    1.0 / 120.0,
+    1.0 / 720.0,
+    1.0 / 5040.0,
+    1.0 / 40320.0,
+    1.0 / 362_880.0,
+    1.0 / 3_628_800.0,
+    1.0 / 39_916_800.0,
+    1.0 / 479_001_600.0,
+    1.0 / 6_227_020_800.0,
+];
+
 /// e^x, or 0 below [`EXP_CUTOFF`], written so that the compiler vectorises a loop of it
 /// (branch-free: Cody-Waite reduction by ln 2, degree-13 Taylor polynomial on |r| ≤ ln 2 / 2,
 /// exponent assembled from the rounding constant's bits). Within 2 ulp of `f64::exp`. `FMA`
@@ -1583,22 +1602,7 @@ fn exp_kernel<const FMA: bool>(x: f64) -> f64 {
     const LN2_HI: f64 = f64::from_bits(0x3fe6_2e42_fee0_0000);
     const LN2_LO: f64 = f64::from_bits(0x3dea_39ef_3579_3c76);
     const SHIFTER: f64 = 6_755_399_441_055_744.0; // 1.5 · 2^52: adding it rounds to an integer
-    const C: [f64; 14] = [
-        1.0,
-        1.0,
-        1.0 / 2.0,
-        1.0 / 6.0,
-        1.0 / 24.0,
-        1.0 / 120.0,
-        1.0 / 720.0,
-        1.0 / 5040.0,
-        1.0 / 40320.0,
-        1.0 / 362_880.0,
-        1.0 / 3_628_800.0,
-        1.0 / 39_916_800.0,
-        1.0 / 479_001_600.0,
-        1.0 / 6_227_020_800.0,
-    ];
+    const C: [f64; 14] = EXP_TAYLOR;
     let madd = |a: f64, b: f64, c: f64| if FMA { a.mul_add(b, c) } else { a * b + c };
     let xc = x.clamp(-708.0, 709.0);
     let kf = madd(xc, std::f64::consts::LOG2_E, SHIFTER);

@@ -27,7 +27,7 @@ use crate::core::{
 use crate::data::Sequences;
 use crate::error::{HmmError, Result};
 use crate::kmeans::kmeans;
-use crate::markov::{Topology, check_startprob, check_stochastic, check_transmat, draw, update_row};
+use crate::markov::{Topology, check_startprob, check_stochastic, check_transmat, draw, update_chain};
 use crate::train::{FitReport, FitScratch, InitStrategy, LatticePool, TrainConfig, forward_backward_all};
 use rayon::prelude::*;
 
@@ -707,18 +707,7 @@ impl GaussianHmm {
                 for s in &parts {
                     acc.add(s);
                 }
-                if config.update.start {
-                    update_row(&mut self.startprob, &stats.start, config.start_prior);
-                }
-                if config.update.trans {
-                    for i in 0..k {
-                        update_row(
-                            &mut self.transmat[i * k..(i + 1) * k],
-                            &stats.trans[i * k..(i + 1) * k],
-                            config.trans_prior,
-                        );
-                    }
-                }
+                update_chain(&mut self.startprob, &mut self.transmat, &stats.start, &stats.trans, config);
                 self.m_step_emissions(&acc, &center, prior, &floor, config)?;
                 self.cache = std::sync::OnceLock::new();
                 if report.record(stats.log_likelihood, config) {

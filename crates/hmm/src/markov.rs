@@ -91,6 +91,26 @@ pub fn check_stochastic(values: &[f64], width: usize, what: &'static str) -> Res
     Ok(())
 }
 
+/// The chain half of the M-step: the start row and every transition row from their expected
+/// counts ([`update_row`]), each only if `config.update` names it.
+pub(crate) fn update_chain(
+    startprob: &mut [f64],
+    transmat: &mut [f64],
+    start_counts: &[f64],
+    trans_counts: &[f64],
+    config: &crate::train::TrainConfig,
+) {
+    let k = startprob.len();
+    if config.update.start {
+        update_row(startprob, start_counts, config.start_prior);
+    }
+    if config.update.trans {
+        for i in 0..k {
+            update_row(&mut transmat[i * k..(i + 1) * k], &trans_counts[i * k..(i + 1) * k], config.trans_prior);
+        }
+    }
+}
+
 /// Dirichlet-MAP update of a row from expected counts, as hmmlearn does: `max(prior - 1 + counts, 0)`,
 /// entries that are zero in `current` stay zero (the topology), normalised. A row that receives no
 /// mass keeps its current values instead of becoming zero.
