@@ -370,7 +370,7 @@ pub(crate) fn forward_backward_all(
     // latency (the results are those of one-by-one runs).
     let two = |(p0, p1): (Part, Option<Part>)| -> Vec<Result<(f64, Vec<f64>)>> {
         let Some(p1) = p1 else { return vec![one(p0)] };
-        let ((i0, g0, _, _), (i1, g1, _, _)) = (p0, p1);
+        let ((i0, g0, e0, s0), (i1, g1, e1, s1)) = (p0, p1);
         let (mut c0, mut c1) = (vec![0.0; k + k * k], vec![0.0; k + k * k]);
         let lls = pool.with_both(|[l0, l1]| {
             let seq = |i: usize| &logb[bounds[i].0 * k..bounds[i].1 * k];
@@ -382,7 +382,8 @@ pub(crate) fn forward_backward_all(
                 [&mut c0[k..], &mut c1[k..]],
             )
         });
-        let Some(lls) = lls else { unreachable!("pairs are formed only for banded chains") };
+        // (Pairs are formed only for banded chains, which the pair pass always takes.)
+        let Some(lls) = lls else { return vec![one((i0, g0, e0, s0)), one((i1, g1, e1, s1))] };
         [(i0, &*g0, c0, lls[0]), (i1, &*g1, c1, lls[1])]
             .into_iter()
             .map(|(i, g, mut counts, ll)| {
