@@ -72,7 +72,7 @@ pub(crate) struct ChainLogs {
     pub log_trans_t: Vec<f64>,
     /// The chain as a few diagonals, when it is sparse and has at most
     /// [`MAX_DIAGONALS`](crate::banded::MAX_DIAGONALS) of them (left-to-right chains have two,
-    /// with skips three), for the banded log-space recursions ([`crate::banded`]).
+    /// with skips three), for the banded pass ([`crate::banded`]).
     pub diagonals: Option<Diagonals>,
 }
 
@@ -92,13 +92,13 @@ impl Chain {
         })
     }
 
-    /// Whether forward-backward goes straight to the banded log-space recursions
-    /// ([`crate::banded`]) instead of trying the scaled pass first: sparse chains of a few
-    /// diagonals on CPUs with AVX2. Left-to-right chains fail the scaled pass's check on nearly
-    /// every real sequence (a state the data left cannot be refilled), and the vectorised
-    /// log-space pass costs about what the scaled attempt does.
+    /// Whether forward-backward goes straight to the banded pass ([`crate::banded`]) instead of
+    /// trying the scaled pass first: sparse chains of a few diagonals on CPUs with AVX2.
+    /// Left-to-right chains fail the scaled pass's check on nearly every real sequence (a state
+    /// the data left cannot be refilled), and the banded pass costs about what the scaled attempt
+    /// does.
     #[inline]
-    pub fn log_banded(&self) -> bool {
+    pub fn banded_pass(&self) -> bool {
         !self.dense && self.logs().diagonals.is_some() && crate::banded::available()
     }
 
@@ -500,7 +500,7 @@ pub(crate) struct Lattice {
     w_max: Vec<f64>,
     /// The scaled pass's own buffers.
     scaled: ScaledLattice,
-    /// The banded log-space pass's row buffers, and the transitions of [`log_posteriors`].
+    /// The banded pass's lattices, and the transitions of [`log_posteriors`].
     band: BandScratch,
     edges: Vec<(usize, usize)>,
 }
@@ -548,7 +548,7 @@ pub(crate) fn forward_backward(
 
 /// [`forward_backward`] (with transition counts) of two sequences of a banded chain at once, their
 /// recursions interleaved ([`crate::banded::forward_backward`]); the results are those of two
-/// separate calls. `None` when the chain does not go to the banded pass ([`Chain::log_banded`]): the caller
+/// separate calls. `None` when the chain does not go to the banded pass ([`Chain::banded_pass`]): the caller
 /// then runs the sequences one by one.
 pub(crate) fn forward_backward_pair(
     chain: &Chain,
@@ -558,7 +558,7 @@ pub(crate) fn forward_backward_pair(
     xi_sum: [&mut [f64]; 2],
 ) -> Option<[f64; 2]> {
     #[cfg(target_arch = "x86_64")]
-    if chain.log_banded() {
+    if chain.banded_pass() {
         let logs = chain.logs();
         let diag = logs.diagonals.as_ref()?;
         let [l0, l1] = lattices;
@@ -602,7 +602,7 @@ fn forward_backward_any(
     split: bool,
 ) -> f64 {
     let k = chain.k;
-    if chain.log_banded() {
+    if chain.banded_pass() {
         return forward_backward_log_sparse(chain, logb, lattice, gamma, xi_sum, true);
     }
     let (st, t_len) = (scaled_stride(chain), logb.len() / k);
@@ -665,7 +665,7 @@ fn forward_backward_factors_any(
     split: bool,
 ) -> f64 {
     let k = chain.k;
-    if chain.log_banded() {
+    if chain.banded_pass() {
         return forward_backward_log_sparse(chain, logb, lattice, gamma, xi_sum, true);
     }
     let mut xi_local = xi_sum.as_ref().map(|_| vec![0.0; k * k]);

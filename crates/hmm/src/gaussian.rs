@@ -670,10 +670,10 @@ impl GaussianHmm {
             loop {
                 let chain = self.chain();
                 let terms = self.terms(&center)?;
-                // Log emissions, then (unless the chain goes straight to the banded log-space pass)
+                // Log emissions, then (unless the chain goes straight to the banded pass)
                 // the scaled pass's emission factors while the block is in cache.
                 type Block<'a> = (((&'a mut [f64], &'a [f64]), &'a mut [f64]), &'a mut [f64]);
-                let factors = !chain.log_banded();
+                let factors = !chain.banded_pass();
                 let emissions = |(((out, z), e), m): Block| {
                     self.log_emissions_into(z, &terms, &center, out);
                     if factors {

@@ -395,7 +395,7 @@ pub(crate) fn forward_backward_all(
             })
             .collect()
     };
-    let results: Vec<Result<(f64, Vec<f64>)>> = if chain.log_banded() && bounds.len() > 1 {
+    let results: Vec<Result<(f64, Vec<f64>)>> = if chain.banded_pass() && bounds.len() > 1 {
         let mut pairs = Vec::with_capacity(parts.len().div_ceil(2));
         let mut it = parts.into_iter();
         while let Some(p0) = it.next() {
