@@ -3,11 +3,13 @@
 //! cannot serve (a state the data left underflows and cannot be refilled; see the `core` module
 //! docs).
 //!
-//! Values are kept in extended range: a mantissa in [1, 2) and an integer exponent held as a
-//! double, so nothing under- or overflows however far a state falls behind (e⁻¹⁰⁰⁰⁰ is as exact
-//! as 0.5), and a frame needs no transcendental function: each state gathers its few neighbours
-//! along the chain's diagonals, aligns their exponents with a power of two built from bits,
-//! multiplies and renormalises by bit operations. Only the emission densities are split once into
+//! Values are kept in extended range: a mantissa and an integer exponent held as a double, so
+//! nothing under- or overflows however far a state falls behind (e⁻¹⁰⁰⁰⁰ is as exact as 0.5),
+//! and a frame needs no transcendental function: each state gathers its few neighbours along the
+//! chain's diagonals, aligns their exponents with a power of two built from bits, and multiplies.
+//! Mantissas are renormalised (by bit operations) only every [`RENORMALISE`] frames, which keeps
+//! that step off most frames' critical path; rescaling by a power of two is exact, so the results
+//! are those of renormalising every frame. Only the emission densities are split once into
 //! mantissa and exponent (one vectorised exponential per value, off the recursions' critical
 //! path). Every operation rounds once, relative to the value itself, so the results are at least
 //! as accurate as a log-space recursion's, whose error grows with the size of the logarithms.
@@ -35,23 +37,17 @@ pub(crate) struct Diagonals {
     from_e: Vec<f64>,
 }
 
-/// `x = m · 2^e` with m in [1, 2), or (0, −∞) for x = 0 (x finite, non-negative).
+/// `x = m · 2^e` with m in [1, 2), or (0, −∞) for x = 0 (x finite, non-negative), read from the
+/// bits (exact; subnormals are scaled by 2^64 first).
 fn split_scalar(x: f64) -> (f64, f64) {
     if x == 0.0 {
         return (0.0, f64::NEG_INFINITY);
     }
-    let e = x.log2().floor();
-    let mut m = x / 2f64.powf(e);
-    let mut e = e;
-    // Correct a rounding of log2 at a power of two.
-    if m >= 2.0 {
-        m /= 2.0;
-        e += 1.0;
-    } else if m < 1.0 {
-        m *= 2.0;
-        e -= 1.0;
-    }
-    (m, e)
+    let (x, bias) = if x < f64::MIN_POSITIVE { (x * 2f64.powi(64), 64.0) } else { (x, 0.0) };
+    let bits = x.to_bits();
+    let e = ((bits >> 52) & 0x7ff) as f64 - 1023.0;
+    let m = f64::from_bits((bits & ((1u64 << 52) - 1)) | (1023u64 << 52));
+    (m, e - bias)
 }
 
 impl Diagonals {
@@ -100,6 +96,9 @@ impl Diagonals {
 /// the transition counts being summed.
 #[derive(Debug, Default)]
 pub(crate) struct BandScratch {
+    /// Row stride, margin and padded width the lattices were laid out for: no pass writes the
+    /// margins, so they keep their fill between passes of the same layout.
+    layout: (usize, usize, usize),
     am: Vec<f64>,
     ae: Vec<f64>,
     bm: Vec<f64>,
@@ -167,6 +166,14 @@ mod avx2 {
     /// integer in the low mantissa bits.
     const SHIFTER: f64 = 6_755_399_441_055_744.0;
 
+    /// Frames between renormalisations of the recursions' mantissas. A frame multiplies a
+    /// mantissa by a transition mantissa in [1, 2) and an emission mantissa in [0.7, 1.42] and sums
+    /// at most [`MAX_DIAGONALS`](super::MAX_DIAGONALS) terms, so from [1, 2) it stays within
+    /// [0.7⁸, 2^29] until the next renormalisation: products of forward, backward, transition and
+    /// emission values stay far inside the double range, and a term dropped by the alignment
+    /// (more than 2^1022 below the largest exponent) is still negligible.
+    const RENORMALISE: usize = 8;
+
     /// Four doubles of `v` from `i`, unchecked: every index of this module is within its row by
     /// construction (rows of `stride` values, a block of four at margin + b + o with b + 4 ≤
     /// width and |o| ≤ margin; diagonal and count arrays of width values per diagonal), which the
@@ -194,7 +201,9 @@ mod avx2 {
     }
 
     /// 2^d per lane for integer-valued d ≤ 1023 (−∞ allowed); 0 below −1022, where a term is
-    /// far below half an ulp of the largest one it is added to.
+    /// far below half an ulp of the largest one it is added to, and 0 for NaN (−∞ − (−∞), a
+    /// zero term aligned to a sum of zeros): `maxpd` returns its second operand when the first is
+    /// NaN.
     ///
     /// # Safety
     /// AVX2 and FMA (inlined into a function compiled for them).
@@ -269,8 +278,9 @@ mod avx2 {
         }
     }
 
-    /// Σ_d (m_d · 2^{e_d}) over terms given as mantissas and exponents, as (S, E) with S ≥ 1 the
-    /// sum relative to the largest exponent E (S = 0, E = 0 when every term is zero).
+    /// Σ_d (m_d · 2^{e_d}) over terms given as mantissas and exponents, as (S, E) with S > 0 the
+    /// sum relative to the largest exponent E (S = 0, E = −∞ when every term is zero: a zero is
+    /// always mantissa 0 with exponent −∞).
     ///
     /// # Safety
     /// AVX2 and FMA (inlined into a function compiled for them).
@@ -282,7 +292,6 @@ mod avx2 {
             for x in &e[1..] {
                 top = _mm256_max_pd(top, *x);
             }
-            let top = _mm256_and_pd(top, _mm256_cmp_pd::<_CMP_GT_OQ>(top, _mm256_set1_pd(f64::NEG_INFINITY)));
             let mut s = _mm256_mul_pd(m[0], pow2(_mm256_sub_pd(e[0], top)));
             for d in 1..N {
                 s = _mm256_fmadd_pd(m[d], pow2(_mm256_sub_pd(e[d], top)), s);
@@ -293,14 +302,16 @@ mod avx2 {
 
     /// The sum over a block of four states of their diagonal neighbours' terms, as (S, E) of
     /// [`sum_terms`]: forward (`BACK` false), state j gathers α(j − o) a_{j−o,j} from the row at
-    /// `row`; backward, state i gathers a_{i,i+o} b(i + o) β(i + o), `emit` holding b. No closures
-    /// here: they would not be compiled with the caller's target features.
+    /// `row`; backward, state i gathers a_{i,i+o} b(i + o) β(i + o), `emit` holding b. The
+    /// number of diagonals is a constant, so the terms stay in registers. No closures here: they
+    /// would not be compiled with the caller's target features.
     ///
     /// # Safety
     /// AVX2 and FMA (inlined into a function compiled for them).
     #[inline(always)]
-    unsafe fn gather<const BACK: bool>(
+    unsafe fn gather<const BACK: bool, const ND: usize>(
         diag: &Diagonals,
+        offsets: &[isize; ND],
         vm: &[f64],
         ve: &[f64],
         emit: Option<(&[f64], &[f64])>,
@@ -309,11 +320,12 @@ mod avx2 {
     ) -> (__m256d, __m256d) {
         let w = diag.width;
         // SAFETY: the caller runs with AVX2.
-        let mut m = [unsafe { _mm256_setzero_pd() }; super::MAX_DIAGONALS];
+        let mut m = [unsafe { _mm256_setzero_pd() }; ND];
         let mut e = m;
         // SAFETY: the caller runs with AVX2 and FMA.
         unsafe {
-            for (d, &o) in diag.offsets.iter().enumerate() {
+            for d in 0..ND {
+                let o = offsets[d];
                 let at = (row as isize + b as isize + if BACK { o } else { -o }) as usize;
                 let (lm, le) = if BACK { (&diag.from_m, &diag.from_e) } else { (&diag.into_m, &diag.into_e) };
                 let (mut tm, mut te) = (
@@ -327,12 +339,7 @@ mod avx2 {
                 m[d] = tm;
                 e[d] = te;
             }
-            match diag.offsets.len() {
-                1 => sum_terms([m[0]], [e[0]]),
-                2 => sum_terms([m[0], m[1]], [e[0], e[1]]),
-                3 => sum_terms([m[0], m[1], m[2]], [e[0], e[1], e[2]]),
-                _ => sum_terms([m[0], m[1], m[2], m[3]], [e[0], e[1], e[2], e[3]]),
-            }
+            sum_terms(m, e)
         }
     }
 
@@ -344,19 +351,6 @@ mod avx2 {
     unsafe fn add4(a: &[f64], b: &[f64], i: usize) -> __m256d {
         // SAFETY: the caller runs with AVX2.
         unsafe { _mm256_add_pd(load(a, i), load(b, i)) }
-    }
-
-    /// The largest of four lanes.
-    ///
-    /// # Safety
-    /// AVX2 (inlined into a function compiled for it).
-    #[inline(always)]
-    unsafe fn horizontal_max(v: __m256d) -> f64 {
-        // SAFETY: the caller runs with AVX2.
-        unsafe {
-            let m = _mm_max_pd(_mm256_castpd256_pd128(v), _mm256_extractf128_pd::<1>(v));
-            _mm_cvtsd_f64(_mm_max_sd(m, _mm_unpackhi_pd(m, m)))
-        }
     }
 
     /// The sum of four lanes, (0 + 2) + (1 + 3).
@@ -372,20 +366,15 @@ mod avx2 {
         }
     }
 
-    /// x, or 0 for −∞ (a reference exponent for rows of zeros).
-    #[inline(always)]
-    fn finite_or_zero(x: f64) -> f64 {
-        if x > f64::NEG_INFINITY { x } else { 0.0 }
-    }
-
     /// One sequence's pass in progress.
-    struct Run<'a, 'b> {
+    struct Run<'a, 'b, const ND: usize> {
         diag: &'a Diagonals,
+        offsets: [isize; ND],
         t_len: usize,
         seq: BandedSequence<'b>,
     }
 
-    impl Run<'_, '_> {
+    impl<const ND: usize> Run<'_, '_, ND> {
         /// Sizes the lattices, splits the emission densities and the start probabilities and sets
         /// the first forward row and the last backward row.
         ///
@@ -396,13 +385,31 @@ mod avx2 {
             let diag = self.diag;
             let (k, w, st, margin) = (diag.k, diag.width, diag.stride(), diag.margin);
             let t_len = self.t_len;
-            let BandScratch { am, ae, bm, be, em, ee, counts } = &mut *self.seq.scratch;
-            for (v, fill) in [(am, 0.0), (bm, 0.0), (em, 0.0), (ae, f64::NEG_INFINITY), (be, f64::NEG_INFINITY)] {
-                v.clear();
-                v.resize(t_len * st, fill);
+            let BandScratch { layout, am, ae, bm, be, em, ee, counts } = &mut *self.seq.scratch;
+            // Only what no step writes is set here: the margins (the neighbours beyond the first
+            // and last state), which keep their fill from earlier passes of the same layout, and
+            // the padding states of the first forward and the last backward row. The passes write
+            // every other value before reading it.
+            let fresh = *layout != (st, margin, w);
+            *layout = (st, margin, w);
+            let last = (t_len - 1) * st;
+            for (v, fill) in [
+                (am, 0.0),
+                (bm, 0.0),
+                (em, 0.0),
+                (ae, f64::NEG_INFINITY),
+                (be, f64::NEG_INFINITY),
+                (ee, f64::NEG_INFINITY),
+            ] {
+                if fresh {
+                    v.clear();
+                }
+                if v.len() < t_len * st {
+                    v.resize(t_len * st, fill);
+                }
+                v[margin + k..margin + w].fill(fill);
+                v[last + margin + k..last + margin + w].fill(fill);
             }
-            ee.clear();
-            ee.resize(t_len * st, f64::NEG_INFINITY);
             counts.clear();
             counts.resize(diag.offsets.len() * w, 0.0);
             let logb = self.seq.logb;
@@ -410,12 +417,18 @@ mod avx2 {
             let mut row = [f64::NEG_INFINITY; 4];
             for t in 0..t_len {
                 for b in (0..w / 4).map(|i| 4 * i) {
-                    let n = 4.min(k.saturating_sub(b));
-                    row[..n].copy_from_slice(&logb[t * k + b..t * k + b + n]);
-                    row[n..].fill(f64::NEG_INFINITY);
-                    // SAFETY: the caller runs with AVX2 and FMA.
+                    // SAFETY: the caller runs with AVX2 and FMA; whole blocks are read in place
+                    // (b + 4 ≤ k), the last partial one through a copy padded with −∞.
                     unsafe {
-                        let (p, e) = exp_split(load(&row, 0));
+                        let x = if b + 4 <= k {
+                            load(logb, t * k + b)
+                        } else {
+                            let n = k - b;
+                            row[..n].copy_from_slice(&logb[t * k + b..t * k + b + n]);
+                            row[n..].fill(f64::NEG_INFINITY);
+                            load(&row, 0)
+                        };
+                        let (p, e) = exp_split(x);
                         store(&mut scratch.em, t * st + margin + b, p);
                         store(&mut scratch.ee, t * st + margin + b, e);
                     }
@@ -446,10 +459,11 @@ mod avx2 {
             for b in (0..w / 4).map(|i| 4 * i) {
                 // SAFETY: the caller runs with AVX2 and FMA.
                 unsafe {
-                    let (sum, top) = gather::<false>(diag, &s.am, &s.ae, None, prev, b);
+                    let (sum, top) = gather::<false, ND>(diag, &self.offsets, &s.am, &s.ae, None, prev, b);
                     let at = t * st + margin + b;
                     let v = _mm256_mul_pd(sum, load(&s.em, at));
-                    let (m, e) = normalise(v, _mm256_add_pd(top, load(&s.ee, at)));
+                    let e = _mm256_add_pd(top, load(&s.ee, at));
+                    let (m, e) = if t.is_multiple_of(RENORMALISE) { normalise(v, e) } else { (v, e) };
                     store(&mut s.am, at, m);
                     store(&mut s.ae, at, e);
                 }
@@ -469,8 +483,9 @@ mod avx2 {
             for b in (0..w / 4).map(|i| 4 * i) {
                 // SAFETY: the caller runs with AVX2 and FMA.
                 unsafe {
-                    let (sum, top) = gather::<true>(diag, &s.bm, &s.be, Some((&s.em, &s.ee)), next, b);
-                    let (m, e) = normalise(sum, top);
+                    let (sum, top) =
+                        gather::<true, ND>(diag, &self.offsets, &s.bm, &s.be, Some((&s.em, &s.ee)), next, b);
+                    let (m, e) = if t.is_multiple_of(RENORMALISE) { normalise(sum, top) } else { (sum, top) };
                     let at = t * st + margin + b;
                     store(&mut s.bm, at, m);
                     store(&mut s.be, at, e);
@@ -496,18 +511,16 @@ mod avx2 {
             }
             let p_m: f64 = (0..k).map(|j| s.am[last + j] * (s.ae[last + j] - p_e).exp2()).sum();
             let ll = p_m.ln() + p_e * std::f64::consts::LN_2;
-            // Posteriors: α β per frame relative to the frame's largest exponent, normalised.
+            // Posteriors: α β per frame relative to P(O) (Σ_j α_t(j) β_t(j) = P(O) in every
+            // frame, so no term of weight can underflow), normalised.
             let mut g = [0.0f64; 4];
+            // SAFETY: the caller runs with AVX2.
+            let top = unsafe { _mm256_set1_pd(p_e) };
             for t in 0..t_len {
                 let at = t * st + margin;
                 let out = &mut gamma[t * k..(t + 1) * k];
                 // SAFETY: the caller runs with AVX2 and FMA.
                 let total = unsafe {
-                    let mut top = add4(&s.ae, &s.be, at);
-                    for b in (1..w / 4).map(|i| 4 * i) {
-                        top = _mm256_max_pd(top, add4(&s.ae, &s.be, at + b));
-                    }
-                    let top = _mm256_set1_pd(finite_or_zero(horizontal_max(top)));
                     let mut total = _mm256_setzero_pd();
                     for b in (0..w / 4).map(|i| 4 * i) {
                         let m = _mm256_mul_pd(load(&s.am, at + b), load(&s.bm, at + b));
@@ -532,30 +545,32 @@ mod avx2 {
             // Transition counts: α_t(i) a_{i,i+o} b_{t+1}(i+o) β_{t+1}(i+o) / P(O), summed over t in
             // frame order per transition.
             if let Some(xi) = xi_sum {
-                let n = diag.offsets.len();
                 // SAFETY: the caller runs with AVX2.
                 let inv_p = unsafe { _mm256_set1_pd(1.0 / p_m) };
-                for t in 0..t_len.saturating_sub(1) {
-                    let (at, next) = (t * st + margin, (t + 1) * st + margin);
-                    for d in 0..n {
-                        let o = diag.offsets[d];
-                        for b in (0..w / 4).map(|i| 4 * i) {
-                            let nb = (next as isize + b as isize + o) as usize;
-                            // SAFETY: the caller runs with AVX2 and FMA.
-                            unsafe {
+                // Each (diagonal, block) sums over the frames in a register (in frame order).
+                for d in 0..ND {
+                    let o = self.offsets[d];
+                    for b in (0..w / 4).map(|i| 4 * i) {
+                        // SAFETY: the caller runs with AVX2 and FMA.
+                        unsafe {
+                            let (am_d, ae_d) = (load(&diag.from_m, d * w + b), load(&diag.from_e, d * w + b));
+                            let mut acc = load(&s.counts, d * w + b);
+                            for t in 0..t_len.saturating_sub(1) {
+                                let at = t * st + margin + b;
+                                let nb = ((t + 1) * st + margin + b) as isize + o;
+                                let nb = nb as usize;
                                 let m = _mm256_mul_pd(
-                                    _mm256_mul_pd(load(&s.am, at + b), load(&diag.from_m, d * w + b)),
+                                    _mm256_mul_pd(load(&s.am, at), am_d),
                                     _mm256_mul_pd(load(&s.em, nb), load(&s.bm, nb)),
                                 );
                                 let e = _mm256_add_pd(
-                                    _mm256_add_pd(load(&s.ae, at + b), load(&diag.from_e, d * w + b)),
+                                    _mm256_add_pd(load(&s.ae, at), ae_d),
                                     _mm256_add_pd(load(&s.ee, nb), load(&s.be, nb)),
                                 );
-                                let x =
-                                    _mm256_mul_pd(_mm256_mul_pd(m, inv_p), pow2(_mm256_sub_pd(e, _mm256_set1_pd(p_e))));
-                                let acc = _mm256_add_pd(load(&s.counts, d * w + b), x);
-                                store(&mut s.counts, d * w + b, acc);
+                                let x = _mm256_mul_pd(_mm256_mul_pd(m, inv_p), pow2(_mm256_sub_pd(e, top)));
+                                acc = _mm256_add_pd(acc, x);
                             }
+                            store(&mut s.counts, d * w + b, acc);
                         }
                     }
                 }
@@ -579,8 +594,25 @@ mod avx2 {
         diag: &Diagonals,
         seqs: [BandedSequence<'_>; N],
     ) -> [f64; N] {
+        match diag.offsets.len() {
+            1 => forward_backward_with::<N, 1>(start, diag, seqs),
+            2 => forward_backward_with::<N, 2>(start, diag, seqs),
+            3 => forward_backward_with::<N, 3>(start, diag, seqs),
+            _ => forward_backward_with::<N, 4>(start, diag, seqs),
+        }
+    }
+
+    /// [`forward_backward`] for chains of `ND` diagonals.
+    #[target_feature(enable = "avx2,fma")]
+    fn forward_backward_with<const N: usize, const ND: usize>(
+        start: &[f64],
+        diag: &Diagonals,
+        seqs: [BandedSequence<'_>; N],
+    ) -> [f64; N] {
         let k = diag.k;
-        let mut runs = seqs.map(|seq| Run { diag, t_len: seq.logb.len() / k, seq });
+        let mut offsets = [0; ND];
+        offsets.copy_from_slice(&diag.offsets[..ND]);
+        let mut runs = seqs.map(|seq| Run { diag, offsets, t_len: seq.logb.len() / k, seq });
         let longest = runs.iter().map(|r| r.t_len).max().unwrap_or(0);
         for run in runs.iter_mut() {
             // SAFETY (here and below): this function runs with AVX2 and FMA.
@@ -661,6 +693,20 @@ mod avx2 {
             }
             let none = splits(&[f64::NEG_INFINITY]);
             assert_eq!(none[0], (0.0, f64::NEG_INFINITY));
+        }
+
+        #[test]
+        fn scalar_split_is_exact_down_to_subnormals() {
+            let mut rng = ChaCha8Rng::seed_from_u64(5);
+            let mut xs: Vec<f64> = (0..5000).map(|_| rng.random_range(-1074.0..1023.0f64).exp2()).collect();
+            xs.extend([1.0, 2.0, 0.5, 1.0 - f64::EPSILON, f64::MAX, f64::MIN_POSITIVE, 5e-324, 3e-310]);
+            for &x in &xs {
+                let (m, e) = split_scalar(x);
+                assert!((1.0..2.0).contains(&m) && e.fract() == 0.0, "{x}: {m} 2^{e}");
+                // m · 2^e rebuilt in two steps so that no intermediate leaves the double range.
+                assert_eq!(m * (e / 2.0).floor().exp2() * (e - (e / 2.0).floor()).exp2(), x, "{x}: {m} 2^{e}");
+            }
+            assert_eq!(split_scalar(0.0), (0.0, f64::NEG_INFINITY));
         }
     }
 }

@@ -42,21 +42,33 @@ const SAFE_SUM: f64 = 1e-280;
 /// underflow path).
 const EXP_CUTOFF: f64 = -700.0;
 
-/// Transition matrix with its nonzero pattern, prepared for the recursions.
+/// Transition matrix with its nonzero pattern, prepared for the recursions. Everything derived
+/// from the matrix is computed on first use: training rebuilds the chain every iteration, and
+/// each kind of pass needs only its own part (the banded pass only the diagonals).
 #[derive(Debug, Clone)]
 pub(crate) struct Chain {
     pub k: usize,
     /// Row-major transition matrix, and whether it is dense enough for row-wise vector loops.
     pub trans: Vec<f64>,
     pub dense: bool,
-    /// Logarithms of the start and transition probabilities, computed on first use (the scaled
-    /// pass, which training mostly runs, needs none).
+    pub start_prob: Vec<f64>,
+    /// Logarithms of the start and transition probabilities (the scaled pass needs none).
     logs: std::sync::OnceLock<ChainLogs>,
+    /// Neighbour lists and padded matrices.
+    adj: std::sync::OnceLock<ChainAdjacency>,
+    /// The chain as a few diagonals, when it is sparse and has at most
+    /// [`MAX_DIAGONALS`](crate::banded::MAX_DIAGONALS) of them (left-to-right chains have two,
+    /// with skips three), for the banded pass ([`crate::banded`]).
+    diagonals: std::sync::OnceLock<Option<Diagonals>>,
+}
+
+/// A chain's nonzero pattern as neighbour lists, and its matrix padded for the vector kernels.
+#[derive(Debug, Clone)]
+pub(crate) struct ChainAdjacency {
     /// Transition matrix and its transpose with rows padded to a multiple of [`BLOCK`] (zeros), for
     /// [`mix_rows`]: the scaled forward pass mixes rows, the backward pass columns.
     pub trans_pad: Vec<f64>,
     pub trans_t_pad: Vec<f64>,
-    pub start_prob: Vec<f64>,
     /// For each state j: (i, a_ij) for every nonzero a_ij.
     pub preds: Vec<Vec<(usize, f64)>>,
     /// For each state i: (j, a_ij) for every nonzero a_ij.
@@ -70,10 +82,6 @@ pub(crate) struct ChainLogs {
     pub log_trans: Vec<f64>,
     /// Transposed: `log_trans_t[j * k + i] = ln a_ij` (Viterbi reads columns).
     pub log_trans_t: Vec<f64>,
-    /// The chain as a few diagonals, when it is sparse and has at most
-    /// [`MAX_DIAGONALS`](crate::banded::MAX_DIAGONALS) of them (left-to-right chains have two,
-    /// with skips three), for the banded pass ([`crate::banded`]).
-    pub diagonals: Option<Diagonals>,
 }
 
 impl Chain {
@@ -87,9 +95,40 @@ impl Chain {
                 log_start: self.start_prob.iter().map(|p| p.ln()).collect(),
                 log_trans: trans.iter().map(|p| p.ln()).collect(),
                 log_trans_t: (0..k * k).map(|x| trans[(x % k) * k + x / k].ln()).collect(),
-                diagonals: if self.dense { None } else { Diagonals::new(k, trans) },
             }
         })
+    }
+
+    /// Neighbour lists and padded matrices (computed once, on first use).
+    #[inline]
+    pub fn adj(&self) -> &ChainAdjacency {
+        self.adj.get_or_init(|| {
+            let (k, trans) = (self.k, &self.trans);
+            let mut preds = vec![Vec::new(); k];
+            let mut succs = vec![Vec::new(); k];
+            for i in 0..k {
+                for j in 0..k {
+                    let a = trans[i * k + j];
+                    if a > 0.0 {
+                        preds[j].push((i, a));
+                        succs[i].push((j, a));
+                    }
+                }
+            }
+            ChainAdjacency {
+                trans_pad: pad_rows(k, |i, j| trans[i * k + j]),
+                trans_t_pad: pad_rows(k, |i, j| trans[j * k + i]),
+                preds,
+                succs,
+            }
+        })
+    }
+
+    /// The chain as diagonals, for sparse chains of at most
+    /// [`MAX_DIAGONALS`](crate::banded::MAX_DIAGONALS) of them (computed once, on first use).
+    #[inline]
+    pub fn diagonals(&self) -> Option<&Diagonals> {
+        self.diagonals.get_or_init(|| if self.dense { None } else { Diagonals::new(self.k, &self.trans) }).as_ref()
     }
 
     /// Whether forward-backward goes straight to the banded pass ([`crate::banded`]) instead of
@@ -99,7 +138,7 @@ impl Chain {
     /// does.
     #[inline]
     pub fn banded_pass(&self) -> bool {
-        !self.dense && self.logs().diagonals.is_some() && crate::banded::available()
+        !self.dense && self.diagonals().is_some() && crate::banded::available()
     }
 
     /// Whether the scaled pass mixes with whole (padded) rows rather than predecessor lists: dense
@@ -110,29 +149,15 @@ impl Chain {
     }
 
     pub fn new(start: &[f64], trans: &[f64]) -> Self {
-        let k = start.len();
-        let mut preds = vec![Vec::new(); k];
-        let mut succs = vec![Vec::new(); k];
-        for i in 0..k {
-            for j in 0..k {
-                let a = trans[i * k + j];
-                if a > 0.0 {
-                    preds[j].push((i, a));
-                    succs[i].push((j, a));
-                }
-            }
-        }
         let nonzero = trans.iter().filter(|&&a| a > 0.0).count();
         Self {
-            k,
+            k: start.len(),
             trans: trans.to_vec(),
-            dense: 4 * nonzero > k * k,
-            logs: std::sync::OnceLock::new(),
-            trans_pad: pad_rows(k, |i, j| trans[i * k + j]),
-            trans_t_pad: pad_rows(k, |i, j| trans[j * k + i]),
+            dense: 4 * nonzero > start.len() * start.len(),
             start_prob: start.to_vec(),
-            preds,
-            succs,
+            logs: std::sync::OnceLock::new(),
+            adj: std::sync::OnceLock::new(),
+            diagonals: std::sync::OnceLock::new(),
         }
     }
 }
@@ -267,6 +292,28 @@ impl LogProduct {
         self.mantissa = f64::from_bits((bits & 0x000f_ffff_ffff_ffff) | (1023 << 52));
     }
 
+    /// Σ ln x over `xs` with one logarithm: the exponents are summed as integers and the
+    /// mantissas (in [1, 2)) multiplied eight at a time, which cannot overflow. `None` when a value
+    /// is not normal (zero, subnormal, infinite or NaN).
+    pub fn ln_of_product(xs: &[f64]) -> Option<f64> {
+        let mut total = Self::new();
+        let mut exponents = 0i64;
+        let mut abnormal = false;
+        for chunk in xs.chunks(8) {
+            let mut m = 1.0;
+            for &x in chunk {
+                let bits = x.to_bits();
+                let field = (bits >> 52) & 0x7ff;
+                abnormal |= field == 0 || field == 0x7ff;
+                exponents += field as i64 - 1023;
+                m *= f64::from_bits((bits & 0x000f_ffff_ffff_ffff) | (1023 << 52));
+            }
+            total.mul(m);
+        }
+        total.exponent += exponents;
+        (!abnormal).then(|| total.ln())
+    }
+
     pub fn ln(self) -> f64 {
         self.exponent as f64 * std::f64::consts::LN_2 + self.mantissa.ln()
     }
@@ -356,7 +403,11 @@ pub(crate) fn forward_step(chain: &Chain, state: &mut ForwardState, logb: &[f64]
             shift = shift.max(state.slow[j]);
             continue;
         }
-        let s = if chain.dense { state.sums[j] } else { chain.preds[j].iter().map(|&(i, a)| state.alpha[i] * a).sum() };
+        let s = if chain.dense {
+            state.sums[j]
+        } else {
+            chain.adj().preds[j].iter().map(|&(i, a)| state.alpha[i] * a).sum()
+        };
         state.sums[j] = s;
         state.fast[j] = s > SAFE_SUM;
         if state.fast[j] {
@@ -375,14 +426,14 @@ pub(crate) fn forward_step(chain: &Chain, state: &mut ForwardState, logb: &[f64]
                 continue;
             }
             let mut m = f64::NEG_INFINITY;
-            for &(i, _) in &chain.preds[j] {
+            for &(i, _) in &chain.adj().preds[j] {
                 m = m.max(state.prev_log[i] + logs.log_trans[i * k + j]);
             }
             let lp = if m == f64::NEG_INFINITY {
                 m
             } else {
                 let mut t = 0.0;
-                for &(i, _) in &chain.preds[j] {
+                for &(i, _) in &chain.adj().preds[j] {
                     t += (state.prev_log[i] + logs.log_trans[i * k + j] - m).exp();
                 }
                 m + t.ln()
@@ -461,7 +512,7 @@ fn log_forward_sparse(chain: &Chain, logb: &[f64], la: &mut Vec<f64>) -> f64 {
     for t in 1..t_len {
         for j in 0..k {
             let mut acc = f64::NEG_INFINITY;
-            for &(i, _) in &chain.preds[j] {
+            for &(i, _) in &chain.adj().preds[j] {
                 acc = log_add(acc, la[(t - 1) * k + i] + logs.log_trans[i * k + j]);
             }
             la[t * k + j] = acc + logb[t * k + j];
@@ -559,8 +610,7 @@ pub(crate) fn forward_backward_pair(
 ) -> Option<[f64; 2]> {
     #[cfg(target_arch = "x86_64")]
     if chain.banded_pass() {
-        let logs = chain.logs();
-        let diag = logs.diagonals.as_ref()?;
+        let diag = chain.diagonals()?;
         let [l0, l1] = lattices;
         let [g0, g1] = gamma;
         let [x0, x1] = xi_sum;
@@ -734,9 +784,8 @@ fn forward_backward_log_sparse_any<const FMA: bool>(
     banded: bool,
 ) -> f64 {
     let k = chain.k;
-    let logs = chain.logs();
     let t_len = logb.len() / k;
-    if let Some(diag) = &logs.diagonals
+    if let Some(diag) = chain.diagonals()
         && banded
         && crate::banded::available()
     {
@@ -748,6 +797,7 @@ fn forward_backward_log_sparse_any<const FMA: bool>(
     if ll == f64::NEG_INFINITY {
         return ll;
     }
+    let logs = chain.logs();
     let (la, lb) = (&lattice.log_alpha, &mut lattice.log_beta);
     debug_assert_eq!(la.len(), t_len * k);
     lb.resize(t_len * k, 0.0);
@@ -755,7 +805,7 @@ fn forward_backward_log_sparse_any<const FMA: bool>(
     for t in (0..t_len - 1).rev() {
         for i in 0..k {
             let mut acc = f64::NEG_INFINITY;
-            for &(j, _) in &chain.succs[i] {
+            for &(j, _) in &chain.adj().succs[i] {
                 acc = log_add(acc, logs.log_trans[i * k + j] + logb[(t + 1) * k + j] + lb[(t + 1) * k + j]);
             }
             lb[t * k + i] = acc;
@@ -800,7 +850,7 @@ fn log_posteriors<const FMA: bool>(
     {
         let edges = &mut lattice.edges;
         edges.clear();
-        edges.extend((0..k).flat_map(|i| chain.succs[i].iter().map(move |&(j, _)| (i, j))));
+        edges.extend((0..k).flat_map(|i| chain.adj().succs[i].iter().map(move |&(j, _)| (i, j))));
         let n = edges.len();
         let terms = &mut lattice.w;
         terms.clear();
@@ -890,7 +940,7 @@ impl Reach {
         self.saturated = true;
         for i in 0..chain.k {
             if self.states[i] {
-                for &(j, _) in &chain.succs[i] {
+                for &(j, _) in &chain.adj().succs[i] {
                     if !self.states[j] {
                         self.states[j] = true;
                         self.saturated = false;
@@ -1047,10 +1097,10 @@ impl<'a> ScaledForward<'a> {
             self.reach.step(chain);
             let prev = &self.alpha[(t - 1) * st..(t - 1) * st + k];
             if chain.mix_dense() {
-                mix_rows(prev, &chain.trans_pad, self.pred);
+                mix_rows(prev, &chain.adj().trans_pad, self.pred);
             } else {
                 for j in 0..k {
-                    self.pred[j] = chain.preds[j].iter().map(|&(i, a)| prev[i] * a).sum();
+                    self.pred[j] = chain.adj().preds[j].iter().map(|&(i, a)| prev[i] * a).sum();
                 }
             }
             if self.strict {
@@ -1060,8 +1110,8 @@ impl<'a> ScaledForward<'a> {
                         continue;
                     }
                     // Small or zero: was mass lost on the way in (dropped, or products underflowed)?
-                    let lost_in = chain.preds[j].iter().any(|&(i, _)| self.lost[i]);
-                    let fed = chain.preds[j].iter().any(|&(i, _)| prev[i] > 0.0);
+                    let lost_in = chain.adj().preds[j].iter().any(|&(i, _)| self.lost[i]);
+                    let fed = chain.adj().preds[j].iter().any(|&(i, _)| prev[i] > 0.0);
                     if lost_in || (self.pred[j] == 0.0 && fed) {
                         return false;
                     }
@@ -1122,7 +1172,7 @@ impl<'a> ScaledForward<'a> {
             }
             p
         } else {
-            mix_fixed::<S>(&self.alpha[(t - 1) * S..(t - 1) * S + k], &chain.trans_pad)
+            mix_fixed::<S>(&self.alpha[(t - 1) * S..(t - 1) * S + k], &chain.adj().trans_pad)
         };
         let e: &[f64; S] = self.emit[t * S..(t + 1) * S].try_into().expect("padded row");
         let mut prod = [0.0f64; S];
@@ -1214,10 +1264,10 @@ impl ScaledBackward<'_> {
         let b_t = &mut head[t * st..t * st + k];
         if chain.mix_dense() {
             // β_t = Σ_j w_j A[:, j].
-            mix_rows(w, &chain.trans_t_pad, b_t);
+            mix_rows(w, &chain.adj().trans_t_pad, b_t);
         } else {
             for i in 0..k {
-                b_t[i] = chain.succs[i].iter().map(|&(j, a)| a * w[j]).sum::<f64>();
+                b_t[i] = chain.adj().succs[i].iter().map(|&(j, a)| a * w[j]).sum::<f64>();
             }
         }
         let u_min = b_t.iter().fold(f64::INFINITY, |m, &v| if v < m { v } else { m });
@@ -1248,7 +1298,7 @@ impl ScaledBackward<'_> {
         let w_row: &mut [f64; S] = (&mut self.w[t * S..(t + 1) * S]).try_into().expect("padded row");
         *w_row = w;
         let e_max = e.iter().fold(0.0f64, |m, &v| m.max(v));
-        let u = mix_fixed::<S>(&w[..k], &self.chain.trans_t_pad);
+        let u = mix_fixed::<S>(&w[..k], &self.chain.adj().trans_t_pad);
         let u_min = u[..k].iter().fold(f64::INFINITY, |m, &v| if v < m { v } else { m });
         self.error += k as f64 * LOST * e_max / u_min;
         let norm = tree_sum(&u);
@@ -1541,7 +1591,7 @@ fn combine_block(
                     if ai == 0.0 {
                         continue;
                     }
-                    for &(j, a) in &chain.succs[s] {
+                    for &(j, a) in &chain.adj().succs[s] {
                         xi[s * k + j] += ai * a * w_t[j];
                     }
                 }
@@ -1658,21 +1708,21 @@ fn forward_backward_exact(
         w_max[t] = mw;
         for i in 0..k {
             let mut s = 0.0;
-            for &(j, a) in &chain.succs[i] {
+            for &(j, a) in &chain.adj().succs[i] {
                 s += a * w[j];
             }
             lb[t * k + i] = if s > SAFE_SUM {
                 mw + s.ln()
             } else {
                 let mut m = f64::NEG_INFINITY;
-                for &(j, _) in &chain.succs[i] {
+                for &(j, _) in &chain.adj().succs[i] {
                     m = m.max(logs.log_trans[i * k + j] + lw[j]);
                 }
                 if m == f64::NEG_INFINITY {
                     m
                 } else {
                     let mut acc = 0.0;
-                    for &(j, _) in &chain.succs[i] {
+                    for &(j, _) in &chain.adj().succs[i] {
                         acc += (logs.log_trans[i * k + j] + lw[j] - m).exp();
                     }
                     m + acc.ln()
@@ -1714,13 +1764,13 @@ fn forward_backward_exact(
                     if a_exp[i] == 0.0 {
                         continue;
                     }
-                    for &(j, a) in &chain.succs[i] {
+                    for &(j, a) in &chain.adj().succs[i] {
                         xi[i * k + j] += a_exp[i] * a * w[j] * scale;
                     }
                 }
             } else {
                 for i in 0..k {
-                    for &(j, _) in &chain.succs[i] {
+                    for &(j, _) in &chain.adj().succs[i] {
                         xi[i * k + j] += exp_or_zero(la[t * k + i] + logs.log_trans[i * k + j] + lw[j]);
                     }
                 }
@@ -1776,7 +1826,7 @@ fn viterbi_scalar(chain: &Chain, logb: &[f64], path: &mut Vec<usize>) -> f64 {
                     }
                 }
             } else {
-                for &(i, _) in &chain.preds[j] {
+                for &(i, _) in &chain.adj().preds[j] {
                     let v = prev[i] + logs.log_trans[i * k + j];
                     if v > best {
                         best = v;
@@ -1903,6 +1953,25 @@ mod tests {
     use rand::{Rng, SeedableRng};
     use rand_chacha::ChaCha8Rng;
 
+    #[test]
+    fn log_of_product_is_the_sum_of_logarithms_over_the_double_range() {
+        let mut rng = ChaCha8Rng::seed_from_u64(9);
+        for n in [1, 7, 8, 9, 36, 43, 100] {
+            for _ in 0..200 {
+                let xs: Vec<f64> = (0..n).map(|_| rng.random_range(-1000.0..1000.0f64).exp2()).collect();
+                let want: f64 = xs.iter().map(|x| x.ln()).sum();
+                let got = LogProduct::ln_of_product(&xs).unwrap();
+                let scale: f64 = xs.iter().map(|x| x.ln().abs()).sum::<f64>().max(1.0);
+                assert!((got - want).abs() <= 1e-14 * scale, "n {n}: {got} vs {want}");
+            }
+        }
+        assert_eq!(LogProduct::ln_of_product(&[]), Some(0.0));
+        assert_eq!(LogProduct::ln_of_product(&[1.0, 2.0, 0.5]), Some(0.0));
+        for bad in [0.0, 1e-310, f64::INFINITY, f64::NAN] {
+            assert_eq!(LogProduct::ln_of_product(&[1.0, bad, 3.0]), None);
+        }
+    }
+
     fn exact(chain: &Chain, logb: &[f64]) -> (f64, Vec<f64>, Vec<f64>) {
         let k = chain.k;
         let mut lattice = Lattice::default();
@@ -2023,6 +2092,7 @@ mod tests {
         // returns to states it left.
         let mut rng = ChaCha8Rng::seed_from_u64(11);
         let mut checked = 0;
+        let mut shared = Lattice::default();
         for case in 0..240 {
             let k = [1, 2, 3, 5, 8, 10, 13, 20][case % 8];
             let shape = (case / 8) % 3;
@@ -2043,7 +2113,7 @@ mod tests {
             let mut start = vec![0.0; k];
             start[0] = 1.0;
             let c = Chain::new(&start, &trans);
-            assert!(c.dense || c.logs().diagonals.is_some() || k <= 2, "k {k} shape {shape}");
+            assert!(c.dense || c.diagonals().is_some() || k <= 2, "k {k} shape {shape}");
             let t_len = [1, 2, 7, 60, 300][case % 5];
             let spread = [1.0, 30.0, 300.0, 3000.0][(case / 24) % 4];
             let mut logb = walk(k, t_len, spread, &mut rng);
@@ -2053,15 +2123,21 @@ mod tests {
                     logb[t * k + (t * 3) % k] = f64::NEG_INFINITY;
                 }
             }
-            let run = |banded: bool| {
-                let mut lattice = Lattice::default();
+            let run = |banded: bool, lattice: &mut Lattice| {
                 let mut gamma = vec![0.0; logb.len()];
                 let mut xi = vec![0.0; k * k];
-                let ll = forward_backward_log_sparse(&c, &logb, &mut lattice, &mut gamma, Some(&mut xi), banded);
+                let ll = forward_backward_log_sparse(&c, &logb, lattice, &mut gamma, Some(&mut xi), banded);
                 (ll, gamma, xi)
             };
-            let (ll_ref, g_ref, xi_ref) = run(false);
-            let (ll, g, xi) = run(true);
+            let (ll_ref, g_ref, xi_ref) = run(false, &mut Lattice::default());
+            let (ll, g, xi) = run(true, &mut Lattice::default());
+            // A lattice that served every earlier case (other sizes, margins and lengths) gives
+            // the same bits as a fresh one.
+            let reused = run(true, &mut shared);
+            assert!(
+                reused.0.to_bits() == ll.to_bits() && reused.1 == g && reused.2 == xi,
+                "case {case}: reused lattice"
+            );
             if ll_ref == f64::NEG_INFINITY {
                 assert_eq!(ll, ll_ref, "case {case}");
                 continue;

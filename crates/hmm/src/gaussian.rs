@@ -214,7 +214,7 @@ impl std::fmt::Display for GaussianHmm {
 #[derive(Debug, Clone)]
 enum Terms {
     Diagonal {
-        /// Row-major 2D x K: rows 0..D are −½/σ², rows D..2D are μ̃/σ².
+        /// Row-major K x 2D: per state −½/σ² (D values), then μ̃/σ² (D values).
         w: Vec<f64>,
         konst: Vec<f64>,
     },
@@ -400,32 +400,41 @@ impl GaussianHmm {
     }
 
     fn terms(&self, center: &[f64]) -> Result<Terms> {
+        self.terms_reusing(center, None)
+    }
+
+    /// [`Self::terms`], reusing the buffers of `previous` (training rebuilds the terms every
+    /// iteration).
+    fn terms_reusing(&self, center: &[f64], previous: Option<Terms>) -> Result<Terms> {
         let (k, d) = (self.n_states, self.dim);
         match self.covariance {
             Covariance::Diagonal => {
-                let mut w = vec![0.0; 2 * d * k];
-                let mut konst = vec![0.0; k];
+                let (mut w, mut konst) = match previous {
+                    Some(Terms::Diagonal { w, konst }) => (w, konst),
+                    _ => (Vec::new(), Vec::new()),
+                };
+                w.resize(2 * d * k, 0.0);
+                konst.resize(k, 0.0);
                 for s in 0..k {
-                    let mut c = -0.5 * d as f64 * LN_2PI;
                     let vars = &self.covars[s * d..(s + 1) * d];
-                    for j in 0..d {
-                        let var = vars[j];
-                        let mu = self.means[s * d + j] - center[j];
+                    let means = &self.means[s * d..(s + 1) * d];
+                    let (neg_half_p, mu_p) = w[2 * d * s..2 * d * (s + 1)].split_at_mut(d);
+                    // (The divisions in a loop of their own, which vectorises; the sum after it.)
+                    for ((((&var, &mean), &center), a), b) in
+                        vars.iter().zip(means).zip(center).zip(&mut *neg_half_p).zip(&mut *mu_p)
+                    {
                         let p = 1.0 / var;
-                        w[j * k + s] = -0.5 * p;
-                        w[(d + j) * k + s] = mu * p;
-                        c -= 0.5 * mu * mu * p;
+                        *a = -0.5 * p;
+                        *b = (mean - center) * p;
+                    }
+                    let mut c = -0.5 * d as f64 * LN_2PI;
+                    for ((&mean, &center), &b) in means.iter().zip(center).zip(&*mu_p) {
+                        c -= 0.5 * (mean - center) * b;
                     }
                     // ln Π var with one logarithm (training rebuilds these terms every iteration).
-                    let log_det = if vars.iter().all(|v| v.is_normal()) {
-                        vars.iter()
-                            .fold(LogProduct::new(), |mut acc, &v| {
-                                acc.mul(v);
-                                acc
-                            })
-                            .ln()
-                    } else {
-                        vars.iter().map(|v| v.ln()).sum()
+                    let log_det = match LogProduct::ln_of_product(vars) {
+                        Some(v) => v,
+                        None => vars.iter().map(|v| v.ln()).sum(),
                     };
                     konst[s] = c - 0.5 * log_det;
                 }
@@ -502,7 +511,7 @@ impl GaussianHmm {
             Terms::Diagonal { w, konst, .. } => {
                 let t = z.len() / (2 * d);
                 let zr = MatRef::from_row_major_slice(z, t, 2 * d);
-                let wr = MatRef::from_row_major_slice(w, 2 * d, k);
+                let wr = MatRef::from_row_major_slice(w, k, 2 * d).transpose();
                 let o = MatMut::from_row_major_slice_mut(out, t, k);
                 matmul(o, Accum::Replace, zr, wr, 1.0, Par::Seq);
                 clear_upper_simd_state();
@@ -667,15 +676,21 @@ impl GaussianHmm {
             }
             let pool = pool.get_or_insert_with(LatticePool::new);
             let mut report = FitReport::new();
+            // Per-iteration buffers, kept across iterations: the emission terms, the statistics
+            // of each block of frames and their sum.
+            let mut terms = None;
+            let mut parts = vec![GaussianStats::default(); n.div_ceil(ROW_BLOCK)];
+            let mut acc = GaussianStats::default();
             loop {
                 let chain = self.chain();
-                let terms = self.terms(&center)?;
+                let previous = terms.take();
+                let terms = terms.insert(self.terms_reusing(&center, previous)?);
                 // Log emissions, then (unless the chain goes straight to the banded pass)
                 // the scaled pass's emission factors while the block is in cache.
                 type Block<'a> = (((&'a mut [f64], &'a [f64]), &'a mut [f64]), &'a mut [f64]);
                 let factors = !chain.banded_pass();
                 let emissions = |(((out, z), e), m): Block| {
-                    self.log_emissions_into(z, &terms, &center, out);
+                    self.log_emissions_into(z, terms, &center, out);
                     if factors {
                         emission_factors(out, k, st, e, m);
                     }
@@ -697,18 +712,31 @@ impl GaussianHmm {
                 }
                 let stats =
                     forward_backward_all(&chain, seqs.bounds(), logb, emit, shift, gamma, config.parallel, pool)?;
-                let block_stats = |(z, g): (&[f64], &[f64])| gaussian_stats(z, g, k, d, full);
-                let parts: Vec<GaussianStats> = if parallel {
-                    z.par_chunks(ROW_BLOCK * width).zip(gamma.par_chunks(ROW_BLOCK * k)).map(block_stats).collect()
+                let block_stats =
+                    |((z, g), out): ((&[f64], &[f64]), &mut GaussianStats)| gaussian_stats(z, g, k, d, full, out);
+                if parallel {
+                    z.par_chunks(ROW_BLOCK * width)
+                        .zip(gamma.par_chunks(ROW_BLOCK * k))
+                        .zip(parts.par_iter_mut())
+                        .for_each(block_stats);
                 } else {
-                    z.chunks(ROW_BLOCK * width).zip(gamma.chunks(ROW_BLOCK * k)).map(block_stats).collect()
-                };
-                let mut acc = GaussianStats::zeros(k, d, full);
-                for s in &parts {
-                    acc.add(s);
+                    z.chunks(ROW_BLOCK * width)
+                        .zip(gamma.chunks(ROW_BLOCK * k))
+                        .zip(parts.iter_mut())
+                        .for_each(block_stats);
                 }
+                // Summed in block order (one block: its statistics as they are).
+                let total = if parts.len() == 1 {
+                    &parts[0]
+                } else {
+                    acc.reset(k, d, full);
+                    for s in &parts {
+                        acc.add(s);
+                    }
+                    &acc
+                };
                 update_chain(&mut self.startprob, &mut self.transmat, &stats.start, &stats.trans, config);
-                self.m_step_emissions(&acc, &center, prior, &floor, config)?;
+                self.m_step_emissions(total, &center, prior, &floor, config)?;
                 self.cache = std::sync::OnceLock::new();
                 if report.record(stats.log_likelihood, config) {
                     break;
@@ -727,29 +755,35 @@ impl GaussianHmm {
         config: &TrainConfig,
     ) -> Result<()> {
         let (k, d) = (self.n_states, self.dim);
-        let (w, cw, cp) = (prior.means_weight, prior.covars_weight, prior.covars_prior);
+        let (w, cw, cp, mp) = (prior.means_weight, prior.covars_weight, prior.covars_prior, prior.means_prior);
+        let mut mu_c = vec![0.0; d];
         for s in 0..k {
             let post = acc.post[s];
             if post < 1e-10 {
                 continue; // no mass: keep this state's parameters
             }
-            let obs = &acc.obs[s * d..(s + 1) * d];
-            let mut mu_c: Vec<f64> = (0..d).map(|j| self.means[s * d + j] - center[j]).collect();
+            let obs = acc.obs(s, d);
+            let means = &self.means[s * d..(s + 1) * d];
             if config.update.means {
-                for j in 0..d {
-                    mu_c[j] = (w * (prior.means_prior - center[j]) + obs[j]) / (w + post);
+                for ((m, &o), &c) in mu_c.iter_mut().zip(obs).zip(center) {
+                    *m = (w * (mp - c) + o) / (w + post);
+                }
+            } else {
+                for ((m, &mean), &c) in mu_c.iter_mut().zip(means).zip(center) {
+                    *m = mean - c;
                 }
             }
             if config.update.covars {
                 match self.covariance {
                     Covariance::Diagonal => {
-                        let obs2 = &acc.obs2[s * d..(s + 1) * d];
-                        let c_d = (cw - 1.0).max(0.0) + post;
-                        for j in 0..d {
-                            let md = mu_c[j] - (prior.means_prior - center[j]);
-                            let c_n = w * md * md + obs2[j] - 2.0 * mu_c[j] * obs[j] + mu_c[j] * mu_c[j] * post;
-                            let var = (cp + c_n) / c_d.max(1e-5);
-                            self.covars[s * d + j] = var.max(floor[j]);
+                        let obs2 = acc.obs2(s, d);
+                        let c_d = ((cw - 1.0).max(0.0) + post).max(1e-5);
+                        let vars = &mut self.covars[s * d..(s + 1) * d];
+                        let terms = mu_c.iter().zip(obs).zip(obs2).zip(center).zip(floor);
+                        for (var, ((((&m, &o), &o2), &c), &f)) in vars.iter_mut().zip(terms) {
+                            let md = m - (mp - c);
+                            let c_n = w * md * md + o2 - 2.0 * m * o + m * m * post;
+                            *var = ((cp + c_n) / c_d).max(f);
                         }
                     }
                     Covariance::Full => {
@@ -769,8 +803,8 @@ impl GaussianHmm {
                     }
                 }
             }
-            for j in 0..d {
-                self.means[s * d + j] = mu_c[j] + center[j];
+            for ((mean, &m), &c) in self.means[s * d..(s + 1) * d].iter_mut().zip(&mu_c).zip(center) {
+                *mean = m + c;
             }
         }
         Ok(())
@@ -1241,32 +1275,46 @@ impl ForwardFilter {
     }
 }
 
-/// Per-sequence sufficient statistics (centred).
+/// Sufficient statistics of the emissions: per state the posterior mass and the weighted sums of
+/// the prepared data (diagonal: per state Σγx̃² then Σγx̃, 2D values, as one product writes them;
+/// full: Σγx̃ and Σγx̃x̃ᵀ). Kept between iterations (training refills them in place).
+#[derive(Debug, Clone, Default)]
 pub(crate) struct GaussianStats {
+    full: bool,
     post: Vec<f64>,
-    obs: Vec<f64>,
-    obs2: Vec<f64>,
+    moments: Vec<f64>,
     obs_outer: Vec<f64>,
 }
 
 impl GaussianStats {
-    fn zeros(k: usize, d: usize, full: bool) -> Self {
-        Self {
-            post: vec![0.0; k],
-            obs: vec![0.0; k * d],
-            obs2: if full { Vec::new() } else { vec![0.0; k * d] },
-            obs_outer: if full { vec![0.0; k * d * d] } else { Vec::new() },
+    /// Sized for K states of D dimensions, all zero.
+    fn reset(&mut self, k: usize, d: usize, full: bool) {
+        self.full = full;
+        for (v, n) in [(&mut self.post, k), (&mut self.moments, if full { k * d } else { 2 * k * d })] {
+            v.clear();
+            v.resize(n, 0.0);
         }
+        self.obs_outer.clear();
+        if full {
+            self.obs_outer.resize(k * d * d, 0.0);
+        }
+    }
+
+    /// Σγx̃ of state s.
+    fn obs(&self, s: usize, d: usize) -> &[f64] {
+        if self.full { &self.moments[s * d..(s + 1) * d] } else { &self.moments[(2 * s + 1) * d..(2 * s + 2) * d] }
+    }
+
+    /// Σγx̃² of state s (diagonal statistics).
+    fn obs2(&self, s: usize, d: usize) -> &[f64] {
+        &self.moments[2 * s * d..(2 * s + 1) * d]
     }
 
     fn add(&mut self, o: &GaussianStats) {
         for (a, b) in self.post.iter_mut().zip(&o.post) {
             *a += b;
         }
-        for (a, b) in self.obs.iter_mut().zip(&o.obs) {
-            *a += b;
-        }
-        for (a, b) in self.obs2.iter_mut().zip(&o.obs2) {
+        for (a, b) in self.moments.iter_mut().zip(&o.moments) {
             *a += b;
         }
         for (a, b) in self.obs_outer.iter_mut().zip(&o.obs_outer) {
@@ -1275,9 +1323,10 @@ impl GaussianStats {
     }
 }
 
-fn gaussian_stats(z: &[f64], gamma: &[f64], k: usize, d: usize, full: bool) -> GaussianStats {
+/// The statistics of one block of frames (prepared data `z`, posteriors `gamma`) into `s`.
+fn gaussian_stats(z: &[f64], gamma: &[f64], k: usize, d: usize, full: bool, s: &mut GaussianStats) {
     let t = gamma.len() / k;
-    let mut s = GaussianStats::zeros(k, d, full);
+    s.reset(k, d, full);
     for row in gamma.chunks_exact(k) {
         for (p, g) in s.post.iter_mut().zip(row) {
             *p += g;
@@ -1286,7 +1335,7 @@ fn gaussian_stats(z: &[f64], gamma: &[f64], k: usize, d: usize, full: bool) -> G
     let g = MatRef::from_row_major_slice(gamma, t, k);
     if full {
         let x = MatRef::from_row_major_slice(z, t, d);
-        matmul(MatMut::from_row_major_slice_mut(&mut s.obs, k, d), Accum::Replace, g.transpose(), x, 1.0, Par::Seq);
+        matmul(MatMut::from_row_major_slice_mut(&mut s.moments, k, d), Accum::Replace, g.transpose(), x, 1.0, Par::Seq);
         clear_upper_simd_state();
         let mut weighted = vec![0.0; t * d];
         for st in 0..k {
@@ -1303,15 +1352,10 @@ fn gaussian_stats(z: &[f64], gamma: &[f64], k: usize, d: usize, full: bool) -> G
         }
     } else {
         let zm = MatRef::from_row_major_slice(z, t, 2 * d);
-        let mut both = vec![0.0; k * 2 * d];
-        matmul(MatMut::from_row_major_slice_mut(&mut both, k, 2 * d), Accum::Replace, g.transpose(), zm, 1.0, Par::Seq);
+        let out = MatMut::from_row_major_slice_mut(&mut s.moments, k, 2 * d);
+        matmul(out, Accum::Replace, g.transpose(), zm, 1.0, Par::Seq);
         clear_upper_simd_state();
-        for st in 0..k {
-            s.obs2[st * d..(st + 1) * d].copy_from_slice(&both[st * 2 * d..st * 2 * d + d]);
-            s.obs[st * d..(st + 1) * d].copy_from_slice(&both[st * 2 * d + d..(st + 1) * 2 * d]);
-        }
     }
-    s
 }
 
 /// Lower Cholesky factor of a row-major symmetric matrix, `None` if it is not positive definite.
