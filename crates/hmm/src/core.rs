@@ -38,6 +38,15 @@ use rayon::prelude::*;
 
 /// Below this a probability-space sum may have lost mass to underflowed terms; redo it in log space.
 const SAFE_SUM: f64 = 1e-280;
+/// 2^600, the factor of the scaled passes' mixing matrices, and its inverse. A forward value (at
+/// least `LOST`, about 2^-963) times a transition probability underflows below 2^-1022 whenever
+/// the probability is below 2^-59, which trained models often have; every such product costs a
+/// microcode assist of the order of a hundred cycles (half the time of an ergodic pass, measured).
+/// Scaled, a product underflows only for probabilities below 2^-659. Scaling by a power of two is
+/// exact, so the mixing sums are the unscaled ones times 2^600, bit for bit, and the passes
+/// unscale them (exactly) wherever their size matters.
+const MIX_SCALE: f64 = f64::from_bits((1023 + 600) << 52);
+const MIX_UNSCALE: f64 = f64::from_bits((1023 - 600) << 52);
 /// exp(x) for x below this is treated as 0 in fast paths (e^-700 ≈ 1e-304; also avoids libm's slow
 /// underflow path).
 const EXP_CUTOFF: f64 = -700.0;
@@ -66,7 +75,8 @@ pub(crate) struct Chain {
 #[derive(Debug, Clone)]
 pub(crate) struct ChainAdjacency {
     /// Transition matrix and its transpose with rows padded to a multiple of [`BLOCK`] (zeros), for
-    /// [`mix_rows`]: the scaled forward pass mixes rows, the backward pass columns.
+    /// [`mix_rows`]: the scaled forward pass mixes rows, the backward pass columns. Both are
+    /// multiplied by [`MIX_SCALE`].
     pub trans_pad: Vec<f64>,
     pub trans_t_pad: Vec<f64>,
     /// For each state j: (i, a_ij) for every nonzero a_ij.
@@ -116,8 +126,8 @@ impl Chain {
                 }
             }
             ChainAdjacency {
-                trans_pad: pad_rows(k, |i, j| trans[i * k + j]),
-                trans_t_pad: pad_rows(k, |i, j| trans[j * k + i]),
+                trans_pad: pad_rows(k, |i, j| trans[i * k + j] * MIX_SCALE),
+                trans_t_pad: pad_rows(k, |i, j| trans[j * k + i] * MIX_SCALE),
                 preds,
                 succs,
             }
@@ -221,22 +231,36 @@ fn mix_block<const W: usize>(x: &[f64], m: &[f64], stride: usize, jb: usize, out
 }
 
 /// `Σ_i x_i · m[i, jb..jb + W]` for a row-padded matrix of row stride `stride`: the columns are
-/// summed in fixed-size accumulators, rows i mod 4 apart (four independent chains of additions,
-/// since the next frame waits on this sum), so the whole sum stays in registers.
+/// summed in fixed-size accumulators, rows i mod C apart (C independent chains of additions,
+/// since the next frame waits on this sum), so the whole sum stays in registers. C is 4 up to
+/// eight columns, 2 up to sixteen and 1 beyond: more accumulators than the sixteen vector
+/// registers hold would be spilled to the stack, and every addition would then wait on a store.
 #[inline(always)]
 fn mix_columns<const W: usize>(x: &[f64], m: &[f64], stride: usize, jb: usize) -> [f64; W] {
+    if W <= 8 {
+        mix_columns_in::<W, 4>(x, m, stride, jb)
+    } else if W <= 16 {
+        mix_columns_in::<W, 2>(x, m, stride, jb)
+    } else {
+        mix_columns_in::<W, 1>(x, m, stride, jb)
+    }
+}
+
+/// [`mix_columns`] with C chains of accumulators.
+#[inline(always)]
+fn mix_columns_in<const W: usize, const C: usize>(x: &[f64], m: &[f64], stride: usize, jb: usize) -> [f64; W] {
     let k = x.len();
     let row = |i: usize| -> &[f64; W] { m[i * stride + jb..i * stride + jb + W].try_into().expect("padded row") };
-    let mut acc = [[0.0f64; W]; 4];
+    let mut acc = [[0.0f64; W]; C];
     let mut i = 0;
-    while i + 3 < k {
+    while i + C <= k {
         for (l, a) in acc.iter_mut().enumerate() {
             let (x, r) = (x[i + l], row(i + l));
             for c in 0..W {
                 a[c] += x * r[c];
             }
         }
-        i += 4;
+        i += C;
     }
     for (l, a) in acc.iter_mut().enumerate().take(k - i) {
         let (x, r) = (x[i + l], row(i + l));
@@ -246,7 +270,11 @@ fn mix_columns<const W: usize>(x: &[f64], m: &[f64], stride: usize, jb: usize) -
     }
     let mut sum = [0.0f64; W];
     for c in 0..W {
-        sum[c] = (acc[0][c] + acc[2][c]) + (acc[1][c] + acc[3][c]);
+        sum[c] = match C {
+            4 => (acc[0][c] + acc[2 % C][c]) + (acc[1 % C][c] + acc[3 % C][c]),
+            2 => acc[0][c] + acc[1 % C][c],
+            _ => acc[0][c],
+        };
     }
     sum
 }
@@ -1091,8 +1119,11 @@ impl<'a> ScaledForward<'a> {
     fn step(&mut self, t: usize) -> bool {
         let chain = self.chain;
         let (k, st) = (chain.k, self.stride);
+        // The mixing sums (`pred`) are kept times MIX_SCALE, as the padded matrices give them.
         if t == 0 {
-            self.pred.copy_from_slice(&chain.start_prob);
+            for (p, &s) in self.pred.iter_mut().zip(&chain.start_prob) {
+                *p = s * MIX_SCALE;
+            }
         } else {
             self.reach.step(chain);
             let prev = &self.alpha[(t - 1) * st..(t - 1) * st + k];
@@ -1100,13 +1131,13 @@ impl<'a> ScaledForward<'a> {
                 mix_rows(prev, &chain.adj().trans_pad, self.pred);
             } else {
                 for j in 0..k {
-                    self.pred[j] = chain.adj().preds[j].iter().map(|&(i, a)| prev[i] * a).sum();
+                    self.pred[j] = chain.adj().preds[j].iter().map(|&(i, a)| prev[i] * a).sum::<f64>() * MIX_SCALE;
                 }
             }
             if self.strict {
                 let any_lost = self.lost.iter().any(|&l| l);
                 for j in 0..k {
-                    if self.pred[j] > LOST_MARGIN || (self.pred[j] > 0.0 && !any_lost) {
+                    if self.pred[j] > LOST_MARGIN * MIX_SCALE || (self.pred[j] > 0.0 && !any_lost) {
                         continue;
                     }
                     // Small or zero: was mass lost on the way in (dropped, or products underflowed)?
@@ -1119,7 +1150,8 @@ impl<'a> ScaledForward<'a> {
             }
         }
         let mut e_row = &self.emit[t * st..t * st + k];
-        let mut sum: f64 = e_row.iter().zip(self.pred.iter()).map(|(e, p)| e * p).sum();
+        let mut scaled_sum: f64 = e_row.iter().zip(self.pred.iter()).map(|(e, p)| e * p).sum();
+        let mut sum = scaled_sum * MIX_UNSCALE;
         if sum.is_nan() || sum <= SAFE_SUM {
             // The fed states are far below the best reachable one: redo the frame relative to the
             // best fed state (and give up if an emission factor would overflow).
@@ -1134,7 +1166,8 @@ impl<'a> ScaledForward<'a> {
             for ((e, &v), &ok) in self.local.iter_mut().zip(row).zip(&self.reach.states) {
                 *e = if ok { exp_or_zero(v - fed_max) } else { 0.0 };
             }
-            sum = self.local.iter().zip(self.pred.iter()).map(|(e, p)| e * p).sum();
+            scaled_sum = self.local.iter().zip(self.pred.iter()).map(|(e, p)| e * p).sum();
+            sum = scaled_sum * MIX_UNSCALE;
             if !(sum > SAFE_SUM && self.local.iter().all(|e| (e / sum).is_finite())) {
                 return false;
             }
@@ -1143,7 +1176,7 @@ impl<'a> ScaledForward<'a> {
             self.patch_emit.extend_from_slice(self.local);
             e_row = self.local;
         }
-        let inv = 1.0 / sum;
+        let inv = 1.0 / scaled_sum;
         let a_row = &mut self.alpha[t * st..t * st + k];
         for ((a, &e), &p) in a_row.iter_mut().zip(e_row).zip(self.pred.iter()) {
             let v = e * p * inv;
@@ -1154,7 +1187,7 @@ impl<'a> ScaledForward<'a> {
                 self.lost[j] = a_row[j] == 0.0 && self.pred[j] > 0.0;
             }
         }
-        let fed_min = min_reachable(&self.pred[..k], &self.reach);
+        let fed_min = min_reachable(&self.pred[..k], &self.reach) * MIX_UNSCALE;
         self.finish(t, sum, fed_min)
     }
 
@@ -1165,10 +1198,11 @@ impl<'a> ScaledForward<'a> {
     fn step_fixed<const S: usize>(&mut self, t: usize) -> bool {
         let chain = self.chain;
         let k = chain.k;
+        // Mixing sums times MIX_SCALE (see `step`).
         let pred: [f64; S] = if t == 0 {
             let mut p = [0.0f64; S];
             for (c, v) in p.iter_mut().enumerate().take(k) {
-                *v = chain.start_prob[c];
+                *v = chain.start_prob[c] * MIX_SCALE;
             }
             p
         } else {
@@ -1179,15 +1213,16 @@ impl<'a> ScaledForward<'a> {
         for c in 0..S {
             prod[c] = e[c] * pred[c];
         }
-        let sum = tree_sum(&prod);
+        let scaled_sum = tree_sum(&prod);
+        let sum = scaled_sum * MIX_UNSCALE;
         if sum.is_nan() || sum <= SAFE_SUM {
             return self.step(t);
         }
         if t > 0 {
             self.reach.step(chain);
         }
-        let fed_min = min_reachable(&pred[..k], &self.reach);
-        let inv = 1.0 / sum;
+        let fed_min = min_reachable(&pred[..k], &self.reach) * MIX_UNSCALE;
+        let inv = 1.0 / scaled_sum;
         let a_row: &mut [f64; S] = (&mut self.alpha[t * S..(t + 1) * S]).try_into().expect("padded row");
         for c in 0..S {
             let v = prod[c] * inv;
@@ -1262,15 +1297,16 @@ impl ScaledBackward<'_> {
         }
         let e_max = e.iter().fold(0.0f64, |m, &v| m.max(v));
         let b_t = &mut head[t * st..t * st + k];
+        // The sums times MIX_SCALE, as the padded matrix gives them (see `ScaledForward::step`).
         if chain.mix_dense() {
             // β_t = Σ_j w_j A[:, j].
             mix_rows(w, &chain.adj().trans_t_pad, b_t);
         } else {
             for i in 0..k {
-                b_t[i] = chain.adj().succs[i].iter().map(|&(j, a)| a * w[j]).sum::<f64>();
+                b_t[i] = chain.adj().succs[i].iter().map(|&(j, a)| a * w[j]).sum::<f64>() * MIX_SCALE;
             }
         }
-        let u_min = b_t.iter().fold(f64::INFINITY, |m, &v| if v < m { v } else { m });
+        let u_min = b_t.iter().fold(f64::INFINITY, |m, &v| if v < m { v } else { m }) * MIX_UNSCALE;
         self.error += k as f64 * LOST * e_max / u_min;
         let norm: f64 = b_t.iter().sum();
         // A frame no state can continue from: leave it at zero (the posteriors' check fails).
@@ -1279,7 +1315,7 @@ impl ScaledBackward<'_> {
             let v = *b * inv;
             *b = if v < LOST { 0.0 } else { v };
         }
-        self.beta_norm[t] = norm;
+        self.beta_norm[t] = norm * MIX_UNSCALE;
     }
 
     /// [`Self::step`] with whole rows padded to S = stride (see [`ScaledForward::step_fixed`]).
@@ -1298,8 +1334,9 @@ impl ScaledBackward<'_> {
         let w_row: &mut [f64; S] = (&mut self.w[t * S..(t + 1) * S]).try_into().expect("padded row");
         *w_row = w;
         let e_max = e.iter().fold(0.0f64, |m, &v| m.max(v));
+        // (Sums times MIX_SCALE, see `step`.)
         let u = mix_fixed::<S>(&w[..k], &self.chain.adj().trans_t_pad);
-        let u_min = u[..k].iter().fold(f64::INFINITY, |m, &v| if v < m { v } else { m });
+        let u_min = u[..k].iter().fold(f64::INFINITY, |m, &v| if v < m { v } else { m }) * MIX_UNSCALE;
         self.error += k as f64 * LOST * e_max / u_min;
         let norm = tree_sum(&u);
         let inv = if norm > 0.0 { 1.0 / norm } else { 0.0 };
@@ -1308,7 +1345,7 @@ impl ScaledBackward<'_> {
             let x = u[c] * inv;
             b_row[c] = if x < LOST { 0.0 } else { x };
         }
-        self.beta_norm[t] = norm;
+        self.beta_norm[t] = norm * MIX_UNSCALE;
     }
 }
 
@@ -2189,7 +2226,17 @@ mod tests {
         for case in 0..400 {
             let k = [3, 5, 8, 10, 20, 40][case % 6];
             let left_to_right = case % 2 == 0;
-            let c = chain(k, left_to_right, &mut rng);
+            let mut c = chain(k, left_to_right, &mut rng);
+            if case % 10 == 3 {
+                // Ergodic with transitions down to 1e-300: products with forward and backward
+                // values underflow unless the mixing is scaled (see MIX_SCALE).
+                let mut trans: Vec<f64> = (0..k * k).map(|_| 10f64.powf(-rng.random_range(0.0..300.0))).collect();
+                for row in trans.chunks_exact_mut(k) {
+                    let s: f64 = row.iter().sum();
+                    row.iter_mut().for_each(|v| *v /= s);
+                }
+                c = Chain::new(&vec![1.0 / k as f64; k], &trans);
+            }
             let spread = [1.0, 30.0, 300.0, 3000.0][(case / 6) % 4];
             let t_len = rng.random_range(2..300);
             let logb = walk(k, t_len, spread, &mut rng);
