@@ -71,6 +71,7 @@ pub fn publish(args: PublishArgs) -> Result<()> {
         }
         std::thread::sleep(Duration::from_millis(20));
     }
+    publisher.settle();
     let t0 = rec.times[0];
     let period = rec.times[rec.times.len() - 1] - t0 + 1.0;
     let mut sequence = 0u64;

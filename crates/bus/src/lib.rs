@@ -718,14 +718,26 @@ pub fn wake_listener(factory: &EventFactory<ipc::Service>) -> Result<Listener<ip
     factory.listener_builder().create().map_err(BusError::ipc)
 }
 
+/// How long a new [`InputPublisher`] lets running subscribers connect to it before its first
+/// frame. With iceoryx2 0.10 a subscriber that already runs when a publisher appears can miss
+/// every sample sent before it has attached to the new publisher, although the sends report
+/// delivery: a daemon started first and `mneme publish --speed max` right after lost all 318
+/// frames of a recording in 8 of 18 runs here, none in 22 runs with a 200 ms pause. The daemon
+/// attaches at its next poll (a few milliseconds; the wake-up sent on creation shortens it).
+pub const CONNECT_SETTLE: std::time::Duration = std::time::Duration::from_millis(200);
+
 /// A publisher of poses and marker frames that wakes the daemon after each send: lossless (it waits
 /// while the daemon's buffer is full) and ingested at once rather than at the daemon's next poll.
+/// Its first frame waits until [`CONNECT_SETTLE`] has passed since it was created.
 pub struct InputPublisher {
     poses: PubSubFactory<ipc::Service, PoseFrame, ()>,
     markers: PubSubFactory<ipc::Service, MarkerFrame, ()>,
     pose_publisher: Publisher<ipc::Service, PoseFrame, ()>,
     marker_publisher: Publisher<ipc::Service, MarkerFrame, ()>,
     wake: Notifier<ipc::Service>,
+    /// When the first frame may go out, and whether that time has been waited for.
+    settled_at: std::time::Instant,
+    settled: std::sync::atomic::AtomicBool,
 }
 
 impl InputPublisher {
@@ -740,11 +752,36 @@ impl InputPublisher {
             .create()
             .map_err(BusError::ipc)?;
         let wake = wake_service(node, names)?.notifier_builder().create().map_err(BusError::ipc)?;
-        Ok(Self { poses, markers, pose_publisher, marker_publisher, wake })
+        let publisher = Self {
+            poses,
+            markers,
+            pose_publisher,
+            marker_publisher,
+            wake,
+            settled_at: std::time::Instant::now() + CONNECT_SETTLE,
+            settled: std::sync::atomic::AtomicBool::new(false),
+        };
+        // Wakes a waiting daemon, whose next poll attaches it to the new publishers.
+        publisher.notify();
+        Ok(publisher)
+    }
+
+    /// Waits (once) until subscribers have had [`CONNECT_SETTLE`] to attach. The first send does
+    /// it anyway; a caller that stamps frames with their send time calls it first, so that the
+    /// wait does not count as latency.
+    pub fn settle(&self) {
+        if !self.settled.load(std::sync::atomic::Ordering::Relaxed) {
+            let now = std::time::Instant::now();
+            if self.settled_at > now {
+                std::thread::sleep(self.settled_at - now);
+            }
+            self.settled.store(true, std::sync::atomic::Ordering::Relaxed);
+        }
     }
 
     /// Sends one pose frame and wakes the daemon.
     pub fn send_pose(&self, frame: PoseFrame) -> Result<()> {
+        self.settle();
         self.pose_publisher.send_copy(frame).map_err(BusError::ipc)?;
         self.notify();
         Ok(())
@@ -752,6 +789,7 @@ impl InputPublisher {
 
     /// Sends one marker frame and wakes the daemon.
     pub fn send_markers(&self, frame: MarkerFrame) -> Result<()> {
+        self.settle();
         self.marker_publisher.send_copy(frame).map_err(BusError::ipc)?;
         self.notify();
         Ok(())

@@ -59,6 +59,9 @@ impl Client {
         let node = mneme_bus::node(false).map_err(bus_error)?;
         let names = ServiceNames::new(prefix);
         let input = mneme_bus::InputPublisher::new(&node, &names).map_err(bus_error)?;
+        // Lets a running daemon attach before the first frame (see `mneme_bus::CONNECT_SETTLE`),
+        // here rather than in the first publish, whose frame would carry the wait as latency.
+        input.settle();
         let event_service = mneme_bus::event_service(&node, &names).map_err(bus_error)?;
         let events = event_service
             .subscriber_builder()
