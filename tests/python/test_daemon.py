@@ -173,9 +173,11 @@ def test_kill_9_at_several_points_loses_at_most_the_frames_since_the_last_snapsh
     d = Daemon(mneme_bin, prefix, mem, "--snapshot-every", "0")
     assert d.status()["learned"] == 0
     run(mneme_bin, "publish", recording, "--prefix", prefix, "--speed", "max")
-    # With a 30 s limit this wait timed out in 2 of 26 runs, both while a build loaded both cores (the
-    # learner runs at nice 10, the build at 0); on an idle machine it takes under a second. The
-    # cause was not pinned down further; the full status is in the message if it recurs.
+    # With a 30 s limit this wait timed out in 2 of 26 runs. The likely cause, found later: a
+    # publisher that starts right after the daemon could lose every frame it sent before the daemon
+    # had attached to it (an iceoryx2 race, now avoided by mneme_bus::CONNECT_SETTLE); the marker
+    # test below lost all its frames that way in 1 of 3 runs. On an idle machine this takes under
+    # a second; the full status is in the message if it recurs.
     d.wait_learned(n, timeout=120.0)
     code, log = d.stop()
     assert code == 0 and "restored" in log, log
