@@ -44,10 +44,8 @@ fn split_scalar(x: f64) -> (f64, f64) {
         return (0.0, f64::NEG_INFINITY);
     }
     let (x, bias) = if x < f64::MIN_POSITIVE { (x * 2f64.powi(64), 64.0) } else { (x, 0.0) };
-    let bits = x.to_bits();
-    let e = ((bits >> 52) & 0x7ff) as f64 - 1023.0;
-    let m = f64::from_bits((bits & ((1u64 << 52) - 1)) | (1023u64 << 52));
-    (m, e - bias)
+    let (m, e) = crate::core::split_bits(x);
+    (m, e as f64 - bias)
 }
 
 impl Diagonals {

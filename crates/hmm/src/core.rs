@@ -268,6 +268,7 @@ fn mix_columns_in<const W: usize, const C: usize>(x: &[f64], m: &[f64], stride: 
             a[c] += x * r[c];
         }
     }
+    // (Indices are taken mod C so that the arms of the other accumulator counts still compile.)
     let mut sum = [0.0f64; W];
     for c in 0..W {
         sum[c] = match C {
@@ -299,6 +300,14 @@ fn tree_sum<const S: usize>(v: &[f64; S]) -> f64 {
     (lanes[0] + lanes[2]) + (lanes[1] + lanes[3])
 }
 
+/// Mantissa (in [1, 2)) and unbiased exponent of a double, read from its bits: exact for a
+/// positive normal x (the exponent is −1023 for zeros and subnormals, 1024 for infinities and NaN).
+#[inline(always)]
+pub(crate) fn split_bits(x: f64) -> (f64, i64) {
+    let bits = x.to_bits();
+    (f64::from_bits((bits & 0x000f_ffff_ffff_ffff) | (1023 << 52)), ((bits >> 52) & 0x7ff) as i64 - 1023)
+}
+
 /// Running product of positive factors kept as mantissa and binary exponent, so that the sum of
 /// their logarithms costs one logarithm in all (at the end) instead of one per factor.
 #[derive(Debug, Clone, Copy)]
@@ -315,9 +324,9 @@ impl LogProduct {
     /// Multiplies by a positive normal `x`.
     #[inline(always)]
     pub fn mul(&mut self, x: f64) {
-        let bits = (self.mantissa * x).to_bits();
-        self.exponent += ((bits >> 52) & 0x7ff) as i64 - 1023;
-        self.mantissa = f64::from_bits((bits & 0x000f_ffff_ffff_ffff) | (1023 << 52));
+        let (m, e) = split_bits(self.mantissa * x);
+        self.exponent += e;
+        self.mantissa = m;
     }
 
     /// Σ ln x over `xs` with one logarithm: the exponents are summed as integers and the
@@ -330,11 +339,10 @@ impl LogProduct {
         for chunk in xs.chunks(8) {
             let mut m = 1.0;
             for &x in chunk {
-                let bits = x.to_bits();
-                let field = (bits >> 52) & 0x7ff;
-                abnormal |= field == 0 || field == 0x7ff;
-                exponents += field as i64 - 1023;
-                m *= f64::from_bits((bits & 0x000f_ffff_ffff_ffff) | (1023 << 52));
+                let (mantissa, e) = split_bits(x);
+                abnormal |= e == -1023 || e == 1024;
+                exponents += e;
+                m *= mantissa;
             }
             total.mul(m);
         }
