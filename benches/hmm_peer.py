@@ -47,8 +47,15 @@ def model_json(k, d, topology, startprob, transmat, means, covars) -> str:
                        "means": list(map(float, np.ravel(means))), "covars": list(map(float, np.ravel(covars)))})
 
 
+def settle():
+    """OpenBLAS's worker threads spin for a while after numpy's products (hmmlearn's); a pause
+    before each mneme run keeps them from taking its cores (as in python_peer.py)."""
+    time.sleep(0.5)
+
+
 def run_mneme(tmp, X, lengths, init, iterations, single_thread=False):
     np.save(tmp / "x.npy", X)
+    settle()
     (tmp / "init.json").write_text(init)
     args = [str(MNEME), "hmm", "fit", "--input", str(tmp / "x.npy"), "--lengths", ",".join(map(str, lengths)),
             "--init-from", str(tmp / "init.json"), "--init-params", "", "--iterations", str(iterations), "--tol", "-1",
@@ -102,6 +109,7 @@ def main() -> None:
             ll_ref = ref.score(X)
         t_score = (time.perf_counter() - t0) / 3
         np.save(tmp / "x.npy", X)
+        settle()
         subprocess.run([str(MNEME), "hmm", "score", "--model", str(tmp / "trained.json"), "--input", str(tmp / "x.npy"),
                         "--repeats", "5", "--json", str(tmp / "score.json")], check=True, capture_output=True)
         sc = json.loads((tmp / "score.json").read_text())

@@ -22,7 +22,7 @@ use serde::{Deserialize, Serialize};
 
 use crate::core::{
     Chain, ForwardState, LogProduct, argmax, emission_factors, forward_backward, forward_log_likelihood, forward_step,
-    scaled_stride, viterbi,
+    grow_zeroed, scaled_stride, viterbi,
 };
 use crate::data::Sequences;
 use crate::error::{HmmError, Result};
@@ -466,18 +466,45 @@ impl GaussianHmm {
 
     /// [`Self::prepare`] into `z` (replacing its contents, reusing its capacity).
     fn prepare_into(&self, x: &[f64], center: &[f64], z: &mut Vec<f64>) {
+        self.prepare_all(x, center, z, false);
+    }
+
+    /// [`Self::prepare_into`], in blocks of [`ROW_BLOCK`] frames on the thread pool when
+    /// `parallel`: the prepared copy of a long sequence is several megabytes, whose first touch
+    /// is then shared between the threads.
+    fn prepare_all(&self, x: &[f64], center: &[f64], z: &mut Vec<f64>, parallel: bool) {
         let d = self.dim;
-        z.clear();
+        let width = if self.covariance == Covariance::Diagonal { 2 * d } else { d };
+        let rows = x.len() / d;
+        grow_zeroed(z, rows * width);
+        let fill = |(x, z): (&[f64], &mut [f64])| self.prepare_rows(x, center, z);
+        if parallel && rows > ROW_BLOCK {
+            x.par_chunks(ROW_BLOCK * d).zip(z.par_chunks_mut(ROW_BLOCK * width)).for_each(fill);
+        } else {
+            fill((x, &mut z[..]));
+        }
+    }
+
+    /// Prepared rows of `x` into `z` (exactly as many rows).
+    fn prepare_rows(&self, x: &[f64], center: &[f64], z: &mut [f64]) {
+        let d = self.dim;
         match self.covariance {
             Covariance::Diagonal => {
-                z.reserve(x.len() * 2);
-                for row in x.chunks_exact(d) {
-                    z.extend(row.iter().zip(center).map(|(a, c)| (a - c) * (a - c)));
-                    z.extend(row.iter().zip(center).map(|(a, c)| a - c));
+                for (row, out) in x.chunks_exact(d).zip(z.chunks_exact_mut(2 * d)) {
+                    let (sq, lin) = out.split_at_mut(d);
+                    for j in 0..d {
+                        let v = row[j] - center[j];
+                        sq[j] = v * v;
+                        lin[j] = v;
+                    }
                 }
             }
             Covariance::Full => {
-                z.extend(x.chunks_exact(d).flat_map(|row| row.iter().zip(center).map(|(a, c)| a - c)));
+                for (row, out) in x.chunks_exact(d).zip(z.chunks_exact_mut(d)) {
+                    for j in 0..d {
+                        out[j] = row[j] - center[j];
+                    }
+                }
             }
         }
     }
@@ -666,13 +693,14 @@ impl GaussianHmm {
         let full = self.covariance == Covariance::Full;
         FitScratch::with(|scratch| {
             let FitScratch { z, logb, gamma, emit, shift, pool, .. } = scratch;
-            self.prepare_into(seqs.all(), &center, z);
+            self.prepare_all(seqs.all(), &center, z, config.parallel);
             let width = z.len() / seqs.frames();
             let n = seqs.frames();
             let st = scaled_stride(&self.chain());
+            // (Every value is written before it is read: the emissions and the posteriors of each
+            // iteration fill them whole.)
             for (v, len) in [(&mut *logb, n * k), (&mut *gamma, n * k), (&mut *emit, n * st), (&mut *shift, n)] {
-                v.clear();
-                v.resize(len, 0.0);
+                grow_zeroed(v, len);
             }
             let pool = pool.get_or_insert_with(LatticePool::new);
             let mut report = FitReport::new();
