@@ -434,16 +434,10 @@ pub(crate) fn forward_step(chain: &Chain, state: &mut ForwardState, logb: &[f64]
     let mut shift = f64::NEG_INFINITY;
     let mut any_slow = first;
     if chain.dense && !first {
-        // Mixing sums row by row (contiguous, vectorisable): sums = Σ_i α_i A[i, :].
-        state.sums.fill(0.0);
-        for i in 0..k {
-            let ai = state.alpha[i];
-            if ai != 0.0 {
-                for (s, &a) in state.sums.iter_mut().zip(&chain.trans[i * k..(i + 1) * k]) {
-                    *s += ai * a;
-                }
-            }
-        }
+        // Mixing sums Σ_i α_i A[i, :] with the padded matrix, 2^600 times too large (see
+        // MIX_SCALE): products of small forward values and transition probabilities stay clear of
+        // subnormal numbers, whose arithmetic is many times slower.
+        mix_rows(&state.alpha, &chain.adj().trans_pad, &mut state.sums);
     }
     for j in 0..k {
         if first {
@@ -453,7 +447,9 @@ pub(crate) fn forward_step(chain: &Chain, state: &mut ForwardState, logb: &[f64]
             continue;
         }
         let s = if chain.dense {
-            state.sums[j]
+            // (A sum too small for the fast path is redone exactly below.)
+            let m = state.sums[j];
+            if m > SAFE_SUM * MIX_SCALE { m * MIX_UNSCALE } else { 0.0 }
         } else {
             chain.adj().preds[j].iter().map(|&(i, a)| state.alpha[i] * a).sum()
         };
@@ -1725,8 +1721,85 @@ fn exp_kernel<const FMA: bool>(x: f64) -> f64 {
     if x > EXP_CUTOFF { y } else { 0.0 }
 }
 
-/// Exact forward-backward over the whole double range (see the module docs).
+/// ln x, written so that the compiler vectorises a loop of it (branch-free): fdlibm's reduction
+/// x = 2^k (1 + f) with √2/2 < 1 + f ≤ √2 and its polynomial in s = f / (2 + f), the exponent read
+/// from the bits (subnormals scaled by 2^54 first). Within 1 ulp of `f64::ln`; 0 gives −∞, +∞
+/// gives +∞, negative numbers and NaN give NaN.
+#[inline(always)]
+fn ln_kernel(x: f64) -> f64 {
+    const LN2_HI: f64 = f64::from_bits(0x3fe6_2e42_fee0_0000);
+    const LN2_LO: f64 = f64::from_bits(0x3dea_39ef_3579_3c76);
+    // fdlibm's Lg1..Lg7 (e_log.c), as bits.
+    const LG: [f64; 7] = [
+        f64::from_bits(0x3fe5_5555_5555_5593),
+        f64::from_bits(0x3fd9_9999_9997_fa04),
+        f64::from_bits(0x3fd2_4924_9422_9359),
+        f64::from_bits(0x3fcc_71c5_1d8e_78af),
+        f64::from_bits(0x3fc7_4664_96cb_03de),
+        f64::from_bits(0x3fc3_9a09_d078_c69f),
+        f64::from_bits(0x3fc2_f112_df3e_5244),
+    ];
+    const TWO54: f64 = 18_014_398_509_481_984.0;
+    let tiny = x < f64::MIN_POSITIVE;
+    let xs = if tiny { x * TWO54 } else { x };
+    let bits = xs.to_bits();
+    let mut k = ((bits >> 52) & 0x7ff) as i64 - 1023 - if tiny { 54 } else { 0 };
+    let m = f64::from_bits((bits & 0x000f_ffff_ffff_ffff) | 0x3ff0_0000_0000_0000);
+    let high = m > std::f64::consts::SQRT_2;
+    let m = if high { 0.5 * m } else { m };
+    k += high as i64;
+    let f = m - 1.0;
+    let s = f / (2.0 + f);
+    let z = s * s;
+    let w = z * z;
+    let t1 = w * (LG[1] + w * (LG[3] + w * LG[5]));
+    let t2 = z * (LG[0] + w * (LG[2] + w * (LG[4] + w * LG[6])));
+    let r = t2 + t1;
+    let hfsq = 0.5 * f * f;
+    let kf = k as f64;
+    let y = kf * LN2_HI - ((hfsq - (s * (hfsq + r) + kf * LN2_LO)) - f);
+    let special = if x == 0.0 {
+        f64::NEG_INFINITY
+    } else if x == f64::INFINITY {
+        x
+    } else {
+        f64::NAN
+    };
+    if x > 0.0 && x < f64::INFINITY { y } else { special }
+}
+
+/// Exact forward-backward over the whole double range (see the module docs): the fallback of the
+/// scaled pass on dense chains. Values are kept as logarithms where a common scale would lose them;
+/// the exponentials and logarithms of whole rows (and, for the posteriors and transition counts,
+/// of the whole lattice) go through the vectorised kernels [`exp_kernel`] and [`ln_kernel`].
 fn forward_backward_exact(
+    chain: &Chain,
+    logb: &[f64],
+    lattice: &mut Lattice,
+    gamma: &mut [f64],
+    xi_sum: Option<&mut [f64]>,
+) -> f64 {
+    #[cfg(target_arch = "x86_64")]
+    if std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("fma") {
+        #[target_feature(enable = "avx2,fma")]
+        unsafe fn avx2_fma(
+            chain: &Chain,
+            logb: &[f64],
+            lattice: &mut Lattice,
+            gamma: &mut [f64],
+            xi_sum: Option<&mut [f64]>,
+        ) -> f64 {
+            forward_backward_exact_any::<true>(chain, logb, lattice, gamma, xi_sum)
+        }
+        // SAFETY: AVX2 and FMA are present (checked just above).
+        return unsafe { avx2_fma(chain, logb, lattice, gamma, xi_sum) };
+    }
+    forward_backward_exact_any::<false>(chain, logb, lattice, gamma, xi_sum)
+}
+
+/// [`forward_backward_exact`]; `FMA` as in [`emission_factors_any`].
+#[inline(always)]
+fn forward_backward_exact_any<const FMA: bool>(
     chain: &Chain,
     logb: &[f64],
     lattice: &mut Lattice,
@@ -1736,47 +1809,83 @@ fn forward_backward_exact(
     let k = chain.k;
     let logs = chain.logs();
     let t_len = logb.len() / k;
-    lattice.log_alpha.resize(t_len * k, 0.0);
-    lattice.log_beta.resize(t_len * k, 0.0);
-    lattice.log_norm.resize(t_len, 0.0);
-    lattice.log_w.resize(t_len * k, 0.0);
-    lattice.w.resize(t_len * k, 0.0);
-    lattice.w_max.resize(t_len, 0.0);
+    for v in [&mut lattice.log_alpha, &mut lattice.log_beta, &mut lattice.log_w, &mut lattice.w] {
+        grow_zeroed(v, t_len * k);
+    }
+    grow_zeroed(&mut lattice.log_norm, t_len);
+    grow_zeroed(&mut lattice.w_max, t_len);
+    let Lattice { log_alpha: la, log_beta: lb, log_norm: ln, log_w: lw_all, w: w_all, w_max, .. } = lattice;
+    // Forward: the normalised values go to `w_all` (0 for deep states, whose exact logarithms go
+    // straight to `la`), then `la` takes the logarithms of the others, all in one pass.
     let mut state = ForwardState::new(k);
     let mut ll = 0.0;
     for t in 0..t_len {
         let c = forward_step(chain, &mut state, &logb[t * k..(t + 1) * k], t == 0);
-        lattice.log_norm[t] = c;
+        ln[t] = c;
         ll += c;
         if ll == f64::NEG_INFINITY {
             return ll;
         }
+        let (a_row, la_row) = (&mut w_all[t * k..(t + 1) * k], &mut la[t * k..(t + 1) * k]);
+        a_row.copy_from_slice(&state.alpha);
         for i in 0..k {
-            lattice.log_alpha[t * k + i] = state.log_alpha(i);
+            if state.alpha[i] == 0.0 {
+                la_row[i] = state.log_alpha(i);
+            }
         }
     }
-    let Lattice { log_alpha: la, log_beta: lb, log_norm: ln, log_w: lw_all, w: w_all, w_max, .. } = lattice;
+    for (l, &a) in la.iter_mut().zip(w_all.iter()) {
+        let v = ln_kernel(a);
+        *l = if a > 0.0 { v } else { *l };
+    }
     // Backward in the same normalisation: log w_j = log b_{t+1}(j) − log c_{t+1} + log β_{t+1}(j),
-    // log β_t(i) = log Σ_j a_ij w_j. The weights are kept for the ξ sums below.
+    // log β_t(i) = log Σ_j a_ij w_j. The weights are kept for the ξ sums below. Dense chains mix
+    // with the padded transposed matrix, whose sums are 2^600 times too large (see MIX_SCALE):
+    // products of weights and small transition probabilities do not underflow there.
+    let mut sums = vec![0.0; k];
     lb[(t_len - 1) * k..].fill(0.0);
     for t in (0..t_len - 1).rev() {
+        let (done, next) = lb.split_at_mut((t + 1) * k);
+        let (lb_t, lb_next) = (&mut done[t * k..], &next[..k]);
         let lw = &mut lw_all[t * k..(t + 1) * k];
         let w = &mut w_all[t * k..(t + 1) * k];
-        let mw = next_weights(logb, lb, ln, t, k, lw, w);
+        let row = &logb[(t + 1) * k..(t + 2) * k];
+        let c_next = ln[t + 1];
+        let mut mw = f64::NEG_INFINITY;
+        for ((l, &b), &beta) in lw.iter_mut().zip(row).zip(lb_next) {
+            *l = b - c_next + beta;
+            mw = mw.max(*l);
+        }
+        for (x, &l) in w.iter_mut().zip(lw.iter()) {
+            *x = exp_kernel::<FMA>(l - mw);
+        }
         w_max[t] = mw;
-        for i in 0..k {
-            let mut s = 0.0;
-            for &(j, a) in &chain.adj().succs[i] {
-                s += a * w[j];
+        let unscale = if chain.mix_dense() {
+            mix_rows(w, &chain.adj().trans_t_pad, &mut sums);
+            MIX_UNSCALE
+        } else {
+            for (i, s) in sums.iter_mut().enumerate() {
+                *s = chain.adj().succs[i].iter().map(|&(j, a)| a * w[j]).sum::<f64>();
             }
-            lb[t * k + i] = if s > SAFE_SUM {
-                mw + s.ln()
-            } else {
+            1.0
+        };
+        let mut any_slow = false;
+        for (l, s) in lb_t.iter_mut().zip(sums.iter_mut()) {
+            *s *= unscale;
+            let v = mw + ln_kernel(*s);
+            any_slow |= *s <= SAFE_SUM;
+            *l = v;
+        }
+        if any_slow {
+            for i in 0..k {
+                if sums[i] > SAFE_SUM {
+                    continue;
+                }
                 let mut m = f64::NEG_INFINITY;
                 for &(j, _) in &chain.adj().succs[i] {
                     m = m.max(logs.log_trans[i * k + j] + lw[j]);
                 }
-                if m == f64::NEG_INFINITY {
+                lb_t[i] = if m == f64::NEG_INFINITY {
                     m
                 } else {
                     let mut acc = 0.0;
@@ -1784,73 +1893,85 @@ fn forward_backward_exact(
                         acc += (logs.log_trans[i * k + j] + lw[j] - m).exp();
                     }
                     m + acc.ln()
-                }
-            };
+                };
+            }
         }
     }
     // Posteriors, normalised per frame as hmmlearn does.
-    for t in 0..t_len {
-        let row = &mut gamma[t * k..(t + 1) * k];
+    for ((row, a), b) in gamma.chunks_exact_mut(k).zip(la.chunks_exact(k)).zip(lb.chunks_exact(k)) {
         let mut m = f64::NEG_INFINITY;
-        for i in 0..k {
-            row[i] = la[t * k + i] + lb[t * k + i];
-            m = m.max(row[i]);
+        for ((g, &x), &y) in row.iter_mut().zip(a).zip(b) {
+            *g = x + y;
+            m = m.max(*g);
         }
-        let mut s = 0.0;
         for g in row.iter_mut() {
-            *g = exp_or_zero(*g - m);
-            s += *g;
+            *g -= m;
         }
+    }
+    for g in gamma.iter_mut() {
+        *g = exp_kernel::<FMA>(*g);
+    }
+    for row in gamma.chunks_exact_mut(k) {
+        let s: f64 = row.iter().sum();
         for g in row.iter_mut() {
             *g /= s;
         }
     }
-    if let Some(xi) = xi_sum {
-        let mut a_exp = vec![0.0; k];
+    if let Some(xi) = xi_sum
+        && t_len > 1
+    {
+        // ξ_t(i, j) = exp(la_i − ma) a_ij w_j e^f with f = ma + mw: the first factors of all frames
+        // at once (into `lb`, no longer needed), then the sums. A frame with f > 600 would overflow
+        // e^f and takes logarithms instead.
+        let a_exp = lb;
+        let scale = ln;
+        // Summed with the padded matrix, 2^600 times too large (see MIX_SCALE), and unscaled at the
+        // end: small terms stay clear of subnormal numbers. e^f is then at most e^184 (2^600 =
+        // e^416), so that no term overflows.
+        let mut local = vec![0.0; k * k];
+        let st = padded_width(k);
+        let trans_pad = &chain.adj().trans_pad;
         for t in 0..t_len - 1 {
-            let (lw, w, mw) = (&lw_all[t * k..(t + 1) * k], &w_all[t * k..(t + 1) * k], w_max[t]);
-            let ma = la[t * k..(t + 1) * k].iter().fold(f64::NEG_INFINITY, |m, &x| m.max(x));
-            let f = ma + mw;
-            if f <= 600.0 {
-                // Fast path: ξ = exp(la_i − ma) a_ij w_j exp(f); any product lost to underflow is
-                // below 1e-308 e^600 ≈ 1e-47.
-                let scale = f.exp();
-                for i in 0..k {
-                    a_exp[i] = exp_or_zero(la[t * k + i] - ma);
-                }
-                for i in 0..k {
-                    if a_exp[i] == 0.0 {
+            let (a, l) = (&mut a_exp[t * k..(t + 1) * k], &la[t * k..(t + 1) * k]);
+            let ma = l.iter().fold(f64::NEG_INFINITY, |m, &x| m.max(x));
+            for (e, &x) in a.iter_mut().zip(l) {
+                *e = x - ma;
+            }
+            scale[t] = ma + w_max[t];
+        }
+        for e in a_exp[..(t_len - 1) * k].iter_mut() {
+            *e = exp_kernel::<FMA>(*e);
+        }
+        for t in 0..t_len - 1 {
+            let f = scale[t];
+            let (a, w) = (&a_exp[t * k..(t + 1) * k], &w_all[t * k..(t + 1) * k]);
+            if f <= 184.0 {
+                // Any product lost to underflow is below 1e-308 of ξ's frame total.
+                let sc = f.exp();
+                for (i, &ai) in a.iter().enumerate() {
+                    if ai == 0.0 {
                         continue;
                     }
-                    for &(j, a) in &chain.adj().succs[i] {
-                        xi[i * k + j] += a_exp[i] * a * w[j] * scale;
+                    let ai = ai * sc;
+                    let row = &mut local[i * k..(i + 1) * k];
+                    for ((x, &aij), &wj) in row.iter_mut().zip(&trans_pad[i * st..i * st + k]).zip(w) {
+                        *x += ai * aij * wj;
                     }
                 }
             } else {
+                let lw = &lw_all[t * k..(t + 1) * k];
                 for i in 0..k {
                     for &(j, _) in &chain.adj().succs[i] {
-                        xi[i * k + j] += exp_or_zero(la[t * k + i] + logs.log_trans[i * k + j] + lw[j]);
+                        local[i * k + j] += exp_or_zero(la[t * k + i] + logs.log_trans[i * k + j] + lw[j]) * MIX_SCALE;
                     }
                 }
             }
         }
+        for (x, l) in xi.iter_mut().zip(&local) {
+            *x += l * MIX_UNSCALE;
+        }
     }
     ll
-}
-
-/// Log weights of frame t+1 for the backward pass: `lw_j = log b_{t+1}(j) − log c_{t+1} + log β_{t+1}(j)`,
-/// their maximum `mw`, and `w_j = exp(lw_j − mw)`. Returns `mw`.
-#[inline]
-fn next_weights(logb: &[f64], lb: &[f64], ln: &[f64], t: usize, k: usize, lw: &mut [f64], w: &mut [f64]) -> f64 {
-    let mut mw = f64::NEG_INFINITY;
-    for j in 0..k {
-        lw[j] = logb[(t + 1) * k + j] - ln[t + 1] + lb[(t + 1) * k + j];
-        mw = mw.max(lw[j]);
-    }
-    for j in 0..k {
-        w[j] = exp_or_zero(lw[j] - mw);
-    }
-    mw
 }
 
 /// Viterbi path and its joint log-probability (log space, ties broken towards the lower state index
@@ -2141,6 +2262,71 @@ mod tests {
             let ulp = (want.to_bits() as i64 - e[i].to_bits() as i64).abs();
             assert!(ulp <= 2 || want < 1e-300, "factor for {x}: {} vs {want} ({ulp} ulp)", e[i]);
         }
+    }
+
+    #[test]
+    fn vectorised_logarithm_is_within_one_ulp() {
+        let mut rng = ChaCha8Rng::seed_from_u64(5);
+        let mut xs: Vec<f64> = (0..20_000).map(|_| rng.random_range(-1074.0..1024.0f64).exp2()).collect();
+        xs.extend((0..20_000).map(|_| rng.random_range(0.5..2.0)));
+        xs.extend([1.0, std::f64::consts::SQRT_2, f64::MIN_POSITIVE, 5e-324, f64::MAX, 1.0 - 1e-16, 1.0 + 2e-16]);
+        for &x in &xs {
+            let (got, want) = (ln_kernel(x), x.ln());
+            let ulp = (want.to_bits() as i64 - got.to_bits() as i64).abs();
+            assert!(ulp <= 1 || (got - want).abs() <= 1e-300, "ln({x:e}) = {got}, libm {want}: {ulp} ulp");
+        }
+        assert_eq!(ln_kernel(0.0), f64::NEG_INFINITY);
+        assert_eq!(ln_kernel(f64::INFINITY), f64::INFINITY);
+        assert!(ln_kernel(-1.0).is_nan() && ln_kernel(f64::NAN).is_nan());
+    }
+
+    #[test]
+    fn exact_pass_equals_the_per_state_log_recursion() {
+        // Dense chains (transitions down to 1e-300 in some), peaked emissions and impossible
+        // frames: the exact pass against the plain log-space recursion over the same chain.
+        let mut rng = ChaCha8Rng::seed_from_u64(17);
+        let mut checked = 0;
+        for case in 0..160 {
+            let k = [2, 3, 5, 8, 10, 13, 20, 40][case % 8];
+            let mut c = chain(k, false, &mut rng);
+            if case % 4 == 1 {
+                let mut trans: Vec<f64> = (0..k * k).map(|_| 10f64.powf(-rng.random_range(0.0..300.0))).collect();
+                for row in trans.chunks_exact_mut(k) {
+                    let s: f64 = row.iter().sum();
+                    row.iter_mut().for_each(|v| *v /= s);
+                }
+                c = Chain::new(&vec![1.0 / k as f64; k], &trans);
+            }
+            assert!(c.dense);
+            let t_len = [1, 2, 40, 300][case % 4];
+            let mut logb = walk(k, t_len, [1.0, 30.0, 300.0, 3000.0][(case / 8) % 4], &mut rng);
+            if case % 7 == 3 {
+                for t in 0..t_len {
+                    logb[t * k + (t * 3) % k] = f64::NEG_INFINITY;
+                }
+            }
+            let (ll, g, xi) = exact(&c, &logb);
+            let mut gamma_ref = vec![0.0; logb.len()];
+            let mut xi_ref = vec![0.0; k * k];
+            let ll_ref = forward_backward_log_sparse(
+                &c,
+                &logb,
+                &mut Lattice::default(),
+                &mut gamma_ref,
+                Some(&mut xi_ref),
+                false,
+            );
+            if ll_ref == f64::NEG_INFINITY {
+                assert_eq!(ll, ll_ref, "case {case}");
+                continue;
+            }
+            assert!((ll - ll_ref).abs() <= 1e-12 * (1.0 + ll_ref.abs()), "case {case}: {ll} vs {ll_ref}");
+            assert!(close(&g, &gamma_ref, 1e-10), "case {case}: posteriors");
+            let tol = 1e-10 + 2e-14 * ll_ref.abs();
+            assert!(close(&xi, &xi_ref, tol), "case {case}: transition counts");
+            checked += 1;
+        }
+        assert!(checked > 100, "{checked} cases compared");
     }
 
     #[test]

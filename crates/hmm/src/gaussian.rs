@@ -57,6 +57,17 @@ const LN_2PI: f64 = 1.837_877_066_409_345_3;
 /// Frames per block of the E-step's whole-data products: fixed, so that the sums come out the same
 /// whatever the number of threads.
 const ROW_BLOCK: usize = 1024;
+/// Scoring and decoding compute the emissions of a sequence at least this long on the thread pool.
+const PARALLEL_ROWS: usize = 4 * ROW_BLOCK;
+/// Frames per block when scoring and decoding: the prepared block (2 x D values per frame for
+/// diagonal models) stays in the level-2 cache between its writing and the product that reads it.
+const SCORE_BLOCK: usize = 256;
+
+thread_local! {
+    /// Prepared data of one block, per thread, for the parallel emissions of scoring and decoding
+    /// (apart from [`FitScratch`], which the caller holds).
+    static BLOCK_SCRATCH: std::cell::RefCell<Vec<f64>> = const { std::cell::RefCell::new(Vec::new()) };
+}
 /// Version of the serialised form written by this build.
 pub const FORMAT_VERSION: u32 = 1;
 
@@ -492,17 +503,17 @@ impl GaussianHmm {
             Covariance::Diagonal => {
                 for (row, out) in x.chunks_exact(d).zip(z.chunks_exact_mut(2 * d)) {
                     let (sq, lin) = out.split_at_mut(d);
-                    for j in 0..d {
-                        let v = row[j] - center[j];
-                        sq[j] = v * v;
-                        lin[j] = v;
+                    for ((s, l), (&a, &c)) in sq.iter_mut().zip(lin.iter_mut()).zip(row.iter().zip(center)) {
+                        let v = a - c;
+                        *s = v * v;
+                        *l = v;
                     }
                 }
             }
             Covariance::Full => {
                 for (row, out) in x.chunks_exact(d).zip(z.chunks_exact_mut(d)) {
-                    for j in 0..d {
-                        out[j] = row[j] - center[j];
+                    for (o, (&a, &c)) in out.iter_mut().zip(row.iter().zip(center)) {
+                        *o = a - c;
                     }
                 }
             }
@@ -517,15 +528,26 @@ impl GaussianHmm {
         self.log_emissions_into(z, terms, center, out);
     }
 
-    /// T x K log emission densities of one raw sequence into `out`, prepared [`ROW_BLOCK`] frames
+    /// T x K log emission densities of one raw sequence into `out`, prepared [`SCORE_BLOCK`] frames
     /// at a time in `z`: scoring and decoding read the data once, so the whole prepared copy
     /// (twice the data for diagonal models) would only cost memory and, in a fresh process, its
-    /// page faults.
+    /// page faults. A sequence of at least [`PARALLEL_ROWS`] frames has its blocks shared out to
+    /// the thread pool (each thread with its own block scratch); the values do not depend on it.
     fn log_emissions_blocked(&self, x: &[f64], terms: &Terms, center: &[f64], z: &mut Vec<f64>, out: &mut Vec<f64>) {
         let (d, k) = (self.dim, self.n_states);
-        out.clear();
-        out.resize(x.len() / d * k, 0.0);
-        for (rows, dst) in x.chunks(ROW_BLOCK * d).zip(out.chunks_mut(ROW_BLOCK * k)) {
+        let rows = x.len() / d;
+        grow_zeroed(out, rows * k);
+        if rows >= PARALLEL_ROWS {
+            x.par_chunks(SCORE_BLOCK * d).zip(out.par_chunks_mut(SCORE_BLOCK * k)).for_each(|(rows, dst)| {
+                BLOCK_SCRATCH.with(|z| {
+                    let z = &mut z.borrow_mut();
+                    self.prepare_into(rows, center, z);
+                    self.log_emissions_into(z, terms, center, dst);
+                })
+            });
+            return;
+        }
+        for (rows, dst) in x.chunks(SCORE_BLOCK * d).zip(out.chunks_mut(SCORE_BLOCK * k)) {
             self.prepare_into(rows, center, z);
             self.log_emissions_into(z, terms, center, dst);
         }
