@@ -58,7 +58,10 @@ const LN_2PI: f64 = 1.837_877_066_409_345_3;
 /// whatever the number of threads.
 const ROW_BLOCK: usize = 1024;
 /// Scoring and decoding compute the emissions of a sequence at least this long on the thread pool.
-const PARALLEL_ROWS: usize = 4 * ROW_BLOCK;
+/// Waking an idle worker costs up to a millisecond on a virtual machine (measured here: a decode
+/// of 12000 frames ran 2.8 ms on two threads after a pause, 2.1 ms on one), so only sequences
+/// whose emissions take several milliseconds are shared out.
+const PARALLEL_ROWS: usize = 32 * ROW_BLOCK;
 /// Frames per block when scoring and decoding: the prepared block (2 x D values per frame for
 /// diagonal models) stays in the level-2 cache between its writing and the product that reads it.
 const SCORE_BLOCK: usize = 256;
