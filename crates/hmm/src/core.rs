@@ -1921,13 +1921,12 @@ fn forward_backward_exact_any<const FMA: bool>(
         && t_len > 1
     {
         // ξ_t(i, j) = exp(la_i − ma) a_ij w_j e^f with f = ma + mw: the first factors of all frames
-        // at once (into `lb`, no longer needed), then the sums. A frame with f > 600 would overflow
-        // e^f and takes logarithms instead.
+        // at once (into `lb`, no longer needed), then the sums. These use the padded matrix, 2^600
+        // times too large (see MIX_SCALE), and are unscaled once at the end, so that small terms
+        // stay clear of subnormal numbers; no term overflows while e^f ≤ e^184 (2^600 = e^416).
+        // A frame with a larger f takes logarithms instead.
         let a_exp = lb;
         let scale = ln;
-        // Summed with the padded matrix, 2^600 times too large (see MIX_SCALE), and unscaled at the
-        // end: small terms stay clear of subnormal numbers. e^f is then at most e^184 (2^600 =
-        // e^416), so that no term overflows.
         let mut local = vec![0.0; k * k];
         let st = padded_width(k);
         let trans_pad = &chain.adj().trans_pad;

@@ -169,6 +169,23 @@ fn training_recovers_a_known_model() {
     assert!(agree as f64 / 3000.0 > 0.97, "state agreement {}", agree as f64 / 3000.0);
 }
 
+#[test]
+fn long_sequences_score_and_decode_as_the_unblocked_emissions_say() {
+    // 40 000 frames: scoring and decoding compute the emissions in blocks on the thread pool
+    // (from 32 768 frames); the results must be those of the whole-sequence emissions.
+    let mut m = GaussianHmm::new(3, 2, Covariance::Diagonal, Topology::Ergodic).unwrap();
+    m.set_means(&[-4.0, 0.0, 0.0, 4.0, 4.0, -4.0]).unwrap();
+    m.set_covars(&[0.3, 0.3, 0.5, 0.2, 0.4, 0.4]).unwrap();
+    m.set_transmat(&[0.9, 0.05, 0.05, 0.1, 0.85, 0.05, 0.05, 0.05, 0.9]).unwrap();
+    let (x, _) = m.sample(40_000, 5).unwrap();
+    let seqs = Sequences::single(&x, 2).unwrap();
+    let (ll, want) = (m.score(&seqs).unwrap(), reference_log_likelihood(&m, &x));
+    assert!((ll - want).abs() <= 1e-9 * want.abs(), "score {ll} vs {want}");
+    let (lp, path) = m.decode(&seqs).unwrap();
+    let want = m.path_log_probability(&x, &path).unwrap();
+    assert!((lp - want).abs() <= 1e-9 * want.abs(), "Viterbi {lp} vs the path's {want}");
+}
+
 /// Plain log-space forward (the textbook recursion), as an independent reference.
 fn reference_log_likelihood(m: &GaussianHmm, x: &[f64]) -> f64 {
     let logb = m.log_emissions(x).unwrap();
