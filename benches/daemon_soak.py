@@ -6,7 +6,7 @@ resident memory, publish-to-ingest latency (p50 / p99 / p99.9, from wall-clock s
 core; the ingest thread spins around each frame's due time).
 
     python3 benches/daemon_soak.py [--rate 1000] [--minutes 10] [--markers] [--sample 30] [--poll-us 200]
-        [--spin-us 1000] [--config mnemed.toml]
+        [--spin-us 1000] [--config mnemed.toml] [--mnemed path/to/another/mnemed]
 
 The recording is built from real clips (`mneme record`) at the requested rate and looped.
 """
@@ -53,6 +53,8 @@ def main() -> None:
     ap.add_argument("--sample", type=float, default=30.0, help="seconds between status samples")
     ap.add_argument("--poll-us", type=int, default=None, help="the daemon's --poll-us (default: its own)")
     ap.add_argument("--spin-us", type=int, default=None, help="the daemon's --spin-us (default: its own)")
+    ap.add_argument("--mnemed", type=pathlib.Path, default=BIN / "mnemed",
+                    help="the daemon binary (default: this checkout's release build), e.g. an older build to compare")
     ap.add_argument("--config", type=pathlib.Path, default=None,
                     help="a mnemed TOML (e.g. [learner.tree] caps, to see resident memory once they bind)")
     args = ap.parse_args()
@@ -63,7 +65,7 @@ def main() -> None:
         rec = pathlib.Path(tmp) / "rec.mcap"
         run(BIN / "mneme", "record", "--from", *clips, "--passes", "3", "--shuffle", "--seed", "1",
             "--rate", args.rate, "--out", rec)
-        daemon = subprocess.Popen([str(BIN / "mnemed"), "--prefix", prefix, "--memory-dir", str(pathlib.Path(tmp) / "mem"),
+        daemon = subprocess.Popen([str(args.mnemed), "--prefix", prefix, "--memory-dir", str(pathlib.Path(tmp) / "mem"),
                                    "--rate", str(args.rate), "--status-every", "0",
                                    *(["--poll-us", str(args.poll_us)] if args.poll_us else []),
                                    *(["--spin-us", str(args.spin_us)] if args.spin_us is not None else []),

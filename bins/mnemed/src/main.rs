@@ -80,8 +80,8 @@ struct Settings {
     /// Longest sleep of the ingest loop between polls of the input services (µs): the bound on
     /// the latency it adds to a frame, traded against the CPU the polling costs.
     poll_us: u64,
-    /// The ingest loop busy-polls from this long (µs) before the next frame is due (by the mean
-    /// interval between frames) until this long after it, instead of sleeping on the wake-up
+    /// The ingest loop busy-polls from this long (µs) before the next frame is due (by the
+    /// stream's schedule: see `SpinWindow`) until this long after it, instead of sleeping on the wake-up
     /// event, whose wake-up takes 40-400 µs on a virtual machine; 0 never spins. A stream at 1 kHz
     /// keeps one core spinning, one at 240 Hz about a third of one; a paused stream none.
     spin_us: u64,
@@ -316,14 +316,23 @@ fn lower_priority(nice: i32) {
 }
 
 /// When the ingest loop busy-polls rather than sleeps: from `width` before the next frame is due
-/// (the last arrival plus the mean interval between arrivals) until `width` after. Waking a
-/// sleeping thread costs tens to hundreds of microseconds on a virtual machine; a spinning one sees
-/// a frame within a few. A stream that pauses longer than the window lets the loop sleep.
+/// until `width` after. Waking a sleeping thread costs tens to hundreds of microseconds on a
+/// virtual machine; a spinning one sees a frame within a few. A stream that pauses longer than the
+/// window lets the loop sleep.
+///
+/// The due time follows the stream's schedule, not the last arrival: frames leave the rig on a
+/// regular clock and reach us with a delay of zero or more, so the schedule's phase is the lower
+/// envelope of the arrivals (counted in sequence numbers). One frame found late (a publisher or
+/// the ingest thread that lost its core for a moment) then does not shift the window for the next.
 struct SpinWindow {
     width: Duration,
-    last: Option<Instant>,
-    /// Exponential mean of the intervals between arrivals (ns); pauses over a second are left out.
+    /// The last arrival and its sequence number (for the interval between arrivals).
+    last: Option<(Instant, u64)>,
+    /// Exponential mean of the interval between consecutive frames (ns); pauses over a second are
+    /// left out.
     interval_ns: f64,
+    /// Where the schedule puts the frame with this sequence number: the phase.
+    anchor: Option<(Instant, u64)>,
 }
 
 /// What the ingest loop does until the next frame.
@@ -337,28 +346,56 @@ enum IngestWait {
 }
 
 impl SpinWindow {
+    /// Sequence numbers further apart than this (or going back) start a new schedule: a publisher
+    /// that restarted, or one whose numbering cannot be trusted.
+    const MAX_STEP: u64 = 1024;
+
     fn new(width: Duration) -> Self {
-        Self { width, last: None, interval_ns: 0.0 }
+        Self { width, last: None, interval_ns: 0.0, anchor: None }
     }
 
-    /// A frame arrived at `now`.
-    fn arrived(&mut self, now: Instant) {
-        if let Some(last) = self.last {
+    /// A frame with `sequence` arrived at `now`.
+    fn arrived(&mut self, now: Instant, sequence: u64) {
+        let step = |from: u64| sequence.checked_sub(from).filter(|d| (1..=Self::MAX_STEP).contains(d));
+        let mut paused = true;
+        if let Some((last, last_sequence)) = self.last
+            && let Some(frames) = step(last_sequence)
+        {
             let gap = now.saturating_duration_since(last).as_nanos() as f64;
             if gap < 1e9 {
+                paused = false;
+                let per_frame = gap / frames as f64;
                 // The first interval seeds the mean, so that a regular stream is caught from its
                 // third frame on.
-                self.interval_ns =
-                    if self.interval_ns == 0.0 { gap } else { self.interval_ns + (gap - self.interval_ns) / 16.0 };
+                self.interval_ns = if self.interval_ns == 0.0 {
+                    per_frame
+                } else {
+                    self.interval_ns + (per_frame - self.interval_ns) / 16.0
+                };
             }
         }
-        self.last = Some(now);
+        self.last = Some((now, sequence));
+        self.anchor = match self.anchor {
+            Some((anchor, anchor_sequence)) if !paused && self.interval_ns > 0.0 => match step(anchor_sequence) {
+                Some(frames) => {
+                    let due = anchor + Duration::from_nanos((self.interval_ns * frames as f64) as u64);
+                    // Earlier than the schedule said: the phase was late, take this arrival. Later:
+                    // mostly delay, so the phase follows by a sixteenth (a clock that drifts).
+                    let phase = if now <= due { now } else { due + (now - due) / 16 };
+                    Some((phase, sequence))
+                }
+                None => Some((now, sequence)),
+            },
+            _ => Some((now, sequence)),
+        };
     }
 
     /// What to do at `now`.
     fn plan(&self, now: Instant) -> IngestWait {
-        let Some(last) = self.last.filter(|_| !self.width.is_zero()) else { return IngestWait::Sleep(None) };
-        let due = last + Duration::from_nanos(self.interval_ns as u64);
+        let Some((anchor, _)) = self.anchor.filter(|_| !self.width.is_zero() && self.interval_ns > 0.0) else {
+            return IngestWait::Sleep(None);
+        };
+        let due = anchor + Duration::from_nanos(self.interval_ns as u64);
         let open = due.checked_sub(self.width).unwrap_or(due);
         if now >= due + self.width {
             IngestWait::Sleep(None)
@@ -915,8 +952,8 @@ fn run(args: Args) -> Result<()> {
         }
         let before = counters.received.load(Ordering::Relaxed);
         while let Some(sample) = subscriber.receive().map_err(mneme_bus::BusError::ipc)? {
-            window.arrived(Instant::now());
             let f: &PoseFrame = &sample;
+            window.arrived(Instant::now(), f.sequence);
             record_latency(&mut latency, f.timestamp_ns);
             let content = if f.version != BUS_VERSION {
                 Some(reject::VERSION)
@@ -930,8 +967,8 @@ fn run(args: Args) -> Result<()> {
             ingest.admit(content, f.sequence, f.timestamp_ns, || Item::Frame(*f));
         }
         while let Some(sample) = marker_subscriber.receive().map_err(mneme_bus::BusError::ipc)? {
-            window.arrived(Instant::now());
             let m: &MarkerFrame = &sample;
+            window.arrived(Instant::now(), m.sequence);
             record_latency(&mut latency, m.timestamp_ns);
             let count = m.count as usize;
             let content = if m.version != BUS_VERSION {
@@ -1092,36 +1129,71 @@ mod tests {
     #[test]
     fn the_ingest_spins_around_the_next_frame_and_sleeps_otherwise() {
         let ms = Duration::from_millis;
-        let mut w = SpinWindow::new(Duration::from_micros(500));
+        let us = Duration::from_micros;
+        let width = us(500);
+        let mut w = SpinWindow::new(width);
         let t0 = Instant::now();
         assert_eq!(w.plan(t0), IngestWait::Sleep(None), "nothing seen yet");
         // Frames every 4 ms: the first interval seeds the mean, which stays there.
-        w.arrived(t0);
-        w.arrived(t0 + ms(4));
+        w.arrived(t0, 0);
+        w.arrived(t0 + ms(4), 1);
         assert_eq!(w.interval_ns, 4e6);
         for k in 2..200 {
-            w.arrived(t0 + ms(4 * k));
+            w.arrived(t0 + ms(4 * k), k);
         }
         let last = t0 + ms(4 * 199);
         assert!((w.interval_ns - 4e6).abs() < 1e3, "{}", w.interval_ns);
         let due = last + Duration::from_nanos(w.interval_ns as u64);
-        let width = Duration::from_micros(500);
         assert_eq!(w.plan(last + ms(1)), IngestWait::Sleep(Some(due - width - (last + ms(1)))));
         assert_eq!(w.plan(due - width), IngestWait::Spin(due + width));
         assert_eq!(w.plan(due), IngestWait::Spin(due + width));
         assert_eq!(w.plan(due + width), IngestWait::Sleep(None), "a late frame: back to the wake-up event");
         // A pause of minutes does not move the mean; a stream faster than the window spins throughout.
-        w.arrived(last + ms(120_000));
+        w.arrived(last + ms(120_000), 200);
         assert!((w.interval_ns - 4e6).abs() < 1e3);
-        let mut fast = SpinWindow::new(Duration::from_micros(1000));
+        let mut fast = SpinWindow::new(us(1000));
         for k in 0..100 {
-            fast.arrived(t0 + ms(k));
+            fast.arrived(t0 + ms(k), k);
         }
         assert!(matches!(fast.plan(t0 + ms(99)), IngestWait::Spin(_)));
         assert_eq!(SpinWindow::new(Duration::ZERO).plan(t0), IngestWait::Sleep(None));
         let mut never = SpinWindow::new(Duration::ZERO);
-        never.arrived(t0);
+        never.arrived(t0, 0);
         assert_eq!(never.plan(t0), IngestWait::Sleep(None), "spin_us = 0 never spins");
+    }
+
+    #[test]
+    fn the_spin_window_follows_the_schedule_not_the_last_late_arrival() {
+        let ms = Duration::from_millis;
+        let us = Duration::from_micros;
+        let width = us(1000);
+        let t0 = Instant::now();
+        // 240 Hz-like: every 4 ms, with up to 150 µs of delay.
+        let mut w = SpinWindow::new(width);
+        let delay = |k: u64| us((k * 37) % 150);
+        for k in 0..100 {
+            w.arrived(t0 + ms(4 * k) + delay(k), k);
+        }
+        // Frame 100 is found 1.6 ms late (the ingest thread lost its core): frame 101 is still
+        // expected on the schedule, at 404 ms, so it falls inside the window (a window after the
+        // late arrival, 405.6 ± 1 ms, would open after it).
+        w.arrived(t0 + ms(400) + us(1600), 100);
+        let next = t0 + ms(404) + us(50);
+        assert!(matches!(w.plan(next - us(10)), IngestWait::Spin(_)), "{:?}", w.plan(next - us(10)));
+        assert!(matches!(w.plan(t0 + ms(402) + us(800)), IngestWait::Sleep(Some(_))));
+        // An arrival earlier than the schedule moves the phase to it at once.
+        w.arrived(t0 + ms(404) - us(300), 101);
+        let (anchor, sequence) = w.anchor.unwrap();
+        assert_eq!((anchor, sequence), (t0 + ms(404) - us(300), 101));
+        // A frame two numbers on (one lost) is due two intervals on, not one.
+        w.arrived(t0 + ms(412), 103);
+        assert!(w.anchor.unwrap().0 <= t0 + ms(412) && w.anchor.unwrap().0 >= t0 + ms(412) - us(400));
+        // A publisher that starts again at sequence 0 starts a new schedule.
+        w.arrived(t0 + ms(413), 0);
+        assert_eq!(w.anchor.unwrap(), (t0 + ms(413), 0));
+        assert!((w.interval_ns - 4e6).abs() < 0.1e6, "{}", w.interval_ns);
+        let due = t0 + ms(413) + Duration::from_nanos(w.interval_ns as u64);
+        assert_eq!(w.plan(due), IngestWait::Spin(due + width));
     }
 
     #[test]
