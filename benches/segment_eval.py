@@ -4,7 +4,8 @@
 For every stream condition (seed x warp x noise) this script
   1. builds the stream with `mneme stream` (two shuffled passes over the 15 clips, 1-2 cycles each),
   2. runs `mneme segment` with default parameters: Kohlmorgen-Lemm without and with scaffolding (known
-     states = the 15 clips, each played once), and the windowed mean-shift baseline,
+     states = the 15 clips, each played once), the same without its verification of switches, and the
+     windowed mean-shift baseline,
   3. runs ruptures (pinned in requirements-peers.txt) on the same CSV: Pelt and KernelCPD with an RBF
      kernel and a fixed penalty rule (pen = 2 log T on per-channel standardised signals, the same for
      every stream), and KernelCPD given the true number of boundaries (oracle upper bound),
@@ -74,9 +75,10 @@ def main():
     ap = argparse.ArgumentParser()
     ap.add_argument("--quick", action="store_true", help="two streams instead of six")
     ap.add_argument("--json", type=Path, help="write the aggregated table as JSON")
+    ap.add_argument("--seeds", default="1,2,3", help="stream seeds (comma-separated); 4-8 were held out")
     args = ap.parse_args()
     exe = mneme_bin()
-    conditions = [(seed, warp, noise) for seed in (1, 2, 3) for (warp, noise) in ((0.1, 0.0), (0.2, 0.02))]
+    conditions = [(seed, warp, noise) for seed in map(int, args.seeds.split(",")) for (warp, noise) in ((0.1, 0.0), (0.2, 0.02))]
     if args.quick:
         conditions = conditions[:2]
     totals = {}
@@ -90,8 +92,11 @@ def main():
             truth = json.loads(labels.read_text())
             frames, rate = truth["frames"], truth["rate"]
             results = {}
+            unverified = work / "unverified.toml"
+            unverified.write_text("verify_block = 0.0\n")
             for k, (name, extra) in enumerate((
                 ("mneme KL", []),
+                ("mneme KL without the verification", ["--config", str(unverified)]),
                 ("mneme KL + scaffolding (15 known clips)", ["--known", *CLIPS]),
                 ("mneme windowed mean shift (baseline)", ["--method", "window"]),
             )):

@@ -4,7 +4,7 @@
 //! memory at the end of that epoch), leaves vs true types, and the total-variation distance of the
 //! learned transition probabilities (primitives mapped to their majority type) to the true ones.
 //!
-//! Usage: learn_eval [epochs] [seed] [rate]
+//! Usage: learn_eval [epochs] [seed] [rate] [verify]
 
 use std::collections::BTreeMap;
 
@@ -28,7 +28,10 @@ fn main() {
     for w in stream.segments.windows(2) {
         true_counts[w[0].label][w[1].label] += 1.0;
     }
-    let mut learner = Learner::new(spec.dim(), stream.channels.clone(), LearnerConfig::at_rate(rate)).unwrap();
+    // A fourth argument `verify` lets the segmenter verify its switches (`verify_switches`).
+    let config =
+        LearnerConfig { verify_switches: args.get(3).is_some_and(|a| a == "verify"), ..LearnerConfig::at_rate(rate) };
+    let mut learner = Learner::new(spec.dim(), stream.channels.clone(), config).unwrap();
     let started = std::time::Instant::now();
     println!(
         "stream: {} frames at {rate} Hz ({:.0} s), {} instances of {n_types} types",

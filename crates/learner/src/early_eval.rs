@@ -183,7 +183,12 @@ fn run_method(
     };
     if let EarlyMethod::Tree { config, .. } = method {
         let mut m = Learner::new(dim, Vec::new(), LearnerConfig { rate, ..(**config).clone() })?.into_memory();
-        m.calibration = Some(KlCalibration { standardizer: standardizer.clone(), sigma: 1.0, switch_cost: 1.0 });
+        m.calibration = Some(KlCalibration {
+            standardizer: standardizer.clone(),
+            sigma: 1.0,
+            switch_cost: 1.0,
+            verify_gamma: None,
+        });
         memory = Some(m);
     }
     for (j, traj) in raw.iter().enumerate() {

@@ -87,6 +87,12 @@ pub struct LearnerConfig {
     pub consolidate_every: usize,
     /// Scaffold the segmenter with the tree's leaves.
     pub scaffold: bool,
+    /// Let the segmenter verify its switches (`segmenter.verify_block`) before a segment is cut.
+    /// Off by default: it cuts far fewer false segments inside long motions (boundary F1 0.61-0.71
+    /// → 0.77-0.84 by the third epoch of the continuous protocol) but also about half as many
+    /// segments in a first epoch, so that on a short session primitives form later or not at all
+    /// (docs/evaluation.md). When off, `segmenter.verify_block` is ignored.
+    pub verify_switches: bool,
     /// Segments shorter than this (s) are not inserted (they still close a segment).
     pub min_segment: f64,
     /// Longest segment kept (s): a longer one is closed at this length.
@@ -114,6 +120,7 @@ impl Default for LearnerConfig {
             tree: TreeConfig::default(),
             consolidate_every: 10,
             scaffold: true,
+            verify_switches: false,
             min_segment: 0.4,
             max_segment: 20.0,
             early_every: 0,
@@ -152,6 +159,16 @@ impl LearnerConfig {
         self.segmenter.rate = self.rate / self.segment_decimation() as f64;
         self.tree.rate = self.rate / self.decimation() as f64;
         Ok(self)
+    }
+
+    /// The segmenter's parameters as the learner runs them (the verification off unless
+    /// `verify_switches`).
+    pub fn segmenter_config(&self) -> KlConfig {
+        let mut c = self.segmenter.clone();
+        if !self.verify_switches {
+            c.verify_block = 0.0;
+        }
+        c
     }
 
     /// Frames averaged into one tree frame.
@@ -359,8 +376,8 @@ impl Learner {
             return Err(LearnerError::Memory("tree and memory disagree on the dimension".into()));
         }
         let segmenter = match &memory.calibration {
-            Some(c) => KlSegmenter::with_calibration(memory.dim, memory.config.segmenter.clone(), c.clone())?,
-            None => KlSegmenter::new(memory.dim, memory.config.segmenter.clone())?,
+            Some(c) => KlSegmenter::with_calibration(memory.dim, memory.config.segmenter_config(), c.clone())?,
+            None => KlSegmenter::new(memory.dim, memory.config.segmenter_config())?,
         };
         let dim = memory.dim;
         let mut learner = Self {

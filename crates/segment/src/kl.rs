@@ -29,6 +29,19 @@
 //! revision of the path before the last committed boundary is ignored (the one difference to the
 //! exhaustive off-line optimum over the same cost, see [`crate::offline`]).
 //!
+//! Verification. A window state matches one phase of a motion, so inside a motion whose cycle (or
+//! sequence of phases) is longer than `W` the path switches from phase to phase, and those switches
+//! look like changes of motion. Each committed switch is therefore checked before it is reported: the
+//! `B = verify_block` seconds of embedded points before the change are compared with the `B` seconds
+//! after it by the (biased) MMD² of a broad kernel `exp(-|u-v|² / 2h²)` (`h²` the median squared
+//! distance of warm-up points, the usual median rule), and that MMD² is divided by
+//! [`VERIFY_FLOOR`] plus the larger MMD² between the two halves of either block. A switch is reported
+//! when this contrast reaches `verify_threshold`: the two sides must differ more than each side
+//! differs within itself. Switches into or out of a known state are not verified: a known state
+//! holds every phase of its primitive, so matching it is evidence enough. Reports wait until the block after the change is complete (a further
+//! `B - lag - Δ` or so), and a dropped switch is still final for the path. The check costs
+//! `O((2B)²·m·D)` once per committed switch, not per frame.
+//!
 //! Scaffolding (Kulić and Nakamura 2008). A [`KnownState`] is a fixed density built from the frames of a
 //! known primitive, with per-channel weights that emphasise the channels that move in it. Switching
 //! into it costs `known_switch_factor · C` (the `C - 2ς² ln K_s` of the paper), and its distance uses
@@ -97,6 +110,16 @@ pub struct KlConfig {
     /// frame only, which is an exact on-line Viterbi but detects a new motion about `C / d` frames
     /// late.
     pub retrospective: bool,
+    /// Verification block `B` (s): before a switch of the path is reported, the `B` seconds of
+    /// embedded points before the change are compared with the `B` seconds after it by a kernel
+    /// two-sample statistic (MMD², broad kernel); the switch is dropped when the two blocks are alike.
+    /// Blocks long enough to hold a whole cycle of a motion tell a new motion from the next phase of
+    /// the same one, which a window state cannot. Decisions wait until the block after the change is
+    /// complete. 0 turns the verification off.
+    pub verify_block: f64,
+    /// A switch is kept when the MMD² of its two blocks (kernel `exp(-|u-v|² / 2h²)`, `h²` the median
+    /// squared distance of warm-up points, so in `[0, 2]` whatever the units) is at least this.
+    pub verify_threshold: f64,
 }
 
 impl Default for KlConfig {
@@ -121,6 +144,8 @@ impl Default for KlConfig {
             boundary_lag: None,
             min_segment: None,
             retrospective: true,
+            verify_block: 2.5,
+            verify_threshold: 0.35,
         }
     }
 }
@@ -131,6 +156,11 @@ impl KlConfig {
         Self { rate, ..Self::default() }
     }
 }
+
+/// The verification statistic's floor (in MMD², which lies in `[0, 2]`): the denominator of the
+/// contrast is at least this, so that blocks that are each nearly constant are compared by their
+/// MMD² alone.
+pub const VERIFY_FLOOR: f64 = 0.05;
 
 /// The frame counts derived from a [`KlConfig`].
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
@@ -151,6 +181,9 @@ pub struct KlGeometry {
     pub boundary_lag: usize,
     /// Shortest segment (frames).
     pub min_segment: usize,
+    /// Verification block (frames); 0 = no verification.
+    #[serde(default)]
+    pub verify_block: usize,
 }
 
 impl KlGeometry {
@@ -179,6 +212,10 @@ pub struct KlCalibration {
     pub sigma: f64,
     /// Switching cost `C`.
     pub switch_cost: f64,
+    /// `1 / 2h²` of the verification kernel, `h²` the median squared distance between warm-up points;
+    /// `None` (a calibration from before the verification existed) leaves switches unverified.
+    #[serde(default)]
+    pub verify_gamma: Option<f64>,
 }
 
 /// A known primitive to scaffold the segmenter with: frames of it (in the caller's units, in time
@@ -279,6 +316,8 @@ struct Core {
     known: Vec<KnownRuntime>,
     candidates: Vec<Candidate>,
     scratch_candidates: Vec<Candidate>,
+    /// Committed switches waiting for the block after their change (in commit order).
+    verifying: Vec<Candidate>,
     last_commit: usize,
     committed_any: bool,
     /// Next frame index.
@@ -288,13 +327,21 @@ struct Core {
     /// Scratch for strength computations.
     scratch_a: Vec<f64>,
     scratch_b: Vec<f64>,
+    /// `1 / 2h²` of the verification kernel; 0 = switches are not verified.
+    verify_gamma: f64,
+    /// MMD² a switch needs to be kept.
+    verify_threshold: f64,
+    /// Switches dropped by the verification (for diagnostics).
+    rejected: usize,
 }
 
 impl Core {
     fn new(geo: KlGeometry, dim: usize, sigma: f64, switch_cost: f64, known_switch_factor: f64) -> Self {
         let band = geo.band();
         let lag0 = geo.embedding_span();
-        let raw_cap = 2 * geo.history + 2 * geo.window + lag0 + 2;
+        // The ring holds the band, and a verification's two blocks as late as the history horizon.
+        let raw_cap =
+            (2 * geo.history + 2 * geo.window).max(geo.history + 2 * geo.verify_block + geo.window) + lag0 + 2;
         Self {
             geo,
             dim,
@@ -317,12 +364,16 @@ impl Core {
             known: Vec::new(),
             candidates: Vec::with_capacity(64),
             scratch_candidates: Vec::with_capacity(64),
+            verifying: Vec::with_capacity(64),
             last_commit: 0,
             committed_any: false,
             t: 0,
             xt: vec![0.0; geo.embedding * dim],
             scratch_a: Vec::new(),
             scratch_b: Vec::new(),
+            verify_gamma: 0.0,
+            verify_threshold: 0.0,
+            rejected: 0,
         }
     }
 
@@ -331,6 +382,7 @@ impl Core {
         self.last_commit = 0;
         self.committed_any = false;
         self.candidates.clear();
+        self.verifying.clear();
         for k in &mut self.known {
             k.window_self = 0.0;
             k.cost = 0.0;
@@ -665,18 +717,121 @@ impl Core {
             // Final once stable for Δ and no further switch within the shortest segment can join it.
             let settled = t - c.first_seen >= self.geo.commit && t >= c.last_entry + min_seg;
             if settled || c.entry + horizon <= t {
-                self.emit(c, decided_at, out);
+                self.commit(c, decided_at, out);
                 n += 1;
             } else {
                 break;
             }
         }
         self.candidates.drain(..n);
+        // Committed switches whose block after the change is complete are verified.
+        let span = self.verify_span();
+        let mut n = 0;
+        while n < self.verifying.len() && t + 1 >= self.verifying[n].entry.saturating_sub(self.geo.boundary_lag) + span
+        {
+            n += 1;
+        }
+        for k in 0..n {
+            let c = self.verifying[k];
+            self.verify(c, decided_at, out);
+        }
+        self.verifying.drain(..n);
+    }
+
+    /// Frames the verification needs after a change (0 when off).
+    fn verify_span(&self) -> usize {
+        if self.verify_gamma > 0.0 { self.geo.verify_block } else { 0 }
+    }
+
+    /// The verification statistic of a change at `c`: the MMD² between the embedded points of
+    /// `[c - B, c)` and `[c, c + B)` (as many as exist: the frames after the change up to the current
+    /// one), divided by [`VERIFY_FLOOR`] plus the larger MMD² between the two halves of either block.
+    /// A motion whose phases differ within a block is no evidence of a change unless the two sides
+    /// differ more than the halves of each side do. `None` when a block has fewer than `W` points.
+    fn verification(&self, c: usize) -> Option<f64> {
+        let geo = self.geo;
+        let (b, lag0) = (geo.verify_block, geo.embedding_span());
+        // Oldest frame whose whole embedding is still in the ring.
+        let oldest = (self.t + lag0).saturating_sub(self.raw_cap);
+        let lo = c.saturating_sub(b).max(lag0).max(oldest);
+        let hi = (c + b).min(self.t);
+        if c < lo + geo.window || hi < c + geo.window {
+            return None;
+        }
+        // Quarters: the two halves of the block before the change, then of the block after it.
+        let cuts = [lo, (lo + c) / 2, c, (c + hi) / 2, hi];
+        let quarter = |i: usize| (1..4).find(|&q| i < cuts[q]).unwrap_or(4) - 1;
+        let gamma = self.verify_gamma;
+        // sums[p][q]: kernel sum over ordered pairs of quarter p x quarter q (p <= q kept).
+        let mut sums = [[0.0f64; 4]; 4];
+        for i in lo..hi {
+            let qi = quarter(i);
+            sums[qi][qi] += 1.0;
+            for j in lo..i {
+                let mut e = 0.0;
+                for k in 0..geo.embedding {
+                    e += sq_dist(self.frame(i - k * geo.delay), self.frame(j - k * geo.delay));
+                }
+                let k = (-gamma * e).exp();
+                let qj = quarter(j);
+                if qi == qj {
+                    sums[qi][qi] += 2.0 * k;
+                } else {
+                    sums[qj][qi] += k;
+                }
+            }
+        }
+        let n: Vec<f64> = (0..4).map(|q| (cuts[q + 1] - cuts[q]) as f64).collect();
+        // MMD² between the union of quarters `a` and the union `b` (disjoint, contiguous ranges).
+        let mmd = |a: std::ops::Range<usize>, b: std::ops::Range<usize>| {
+            let within = |r: &std::ops::Range<usize>| {
+                let mut s = 0.0;
+                for p in r.clone() {
+                    s += sums[p][p];
+                    s += 2.0 * sums[p][p + 1..r.end].iter().sum::<f64>();
+                }
+                s
+            };
+            let na: f64 = n[a.clone()].iter().sum();
+            let nb: f64 = n[b.clone()].iter().sum();
+            let mut cross = 0.0;
+            for p in a.clone() {
+                for q in b.clone() {
+                    cross += sums[p][q];
+                }
+            }
+            (within(&a) / (na * na) + within(&b) / (nb * nb) - 2.0 * cross / (na * nb)).max(0.0)
+        };
+        let across = mmd(0..2, 2..4);
+        let within = if n.iter().all(|&x| x > 0.0) { mmd(0..1, 1..2).max(mmd(2..3, 3..4)) } else { 0.0 };
+        Some(across / (VERIFY_FLOOR + within))
+    }
+
+    /// A switch is final: it ends the revisable part of the path, and is reported now, or once the
+    /// verification has the block after its change.
+    fn commit(&mut self, c: Candidate, decided_at: usize, out: &mut Vec<SegmentBoundary>) {
+        self.last_commit = c.last_entry.max(c.entry);
+        self.committed_any = true;
+        let known = matches!(c.previous, SegmentState::Known(_)) || matches!(c.next, SegmentState::Known(_));
+        if self.verify_gamma > 0.0 && !known {
+            self.verifying.push(c);
+        } else {
+            self.emit(c, decided_at, out);
+        }
+    }
+
+    /// Reports a committed switch unless the blocks either side of its change are alike.
+    fn verify(&mut self, c: Candidate, decided_at: usize, out: &mut Vec<SegmentBoundary>) {
+        if let Some(contrast) = self.verification(c.entry.saturating_sub(self.geo.boundary_lag))
+            && contrast < self.verify_threshold
+        {
+            self.rejected += 1;
+        } else {
+            self.emit(c, decided_at, out);
+        }
     }
 
     fn emit(&mut self, c: Candidate, decided_at: usize, out: &mut Vec<SegmentBoundary>) {
-        self.last_commit = c.last_entry.max(c.entry);
-        self.committed_any = true;
         let strength = self.state_distance(c.previous, c.next);
         out.push(SegmentBoundary {
             frame: c.entry.saturating_sub(self.geo.boundary_lag),
@@ -691,10 +846,16 @@ impl Core {
     fn flush(&mut self, decided_at: usize, out: &mut Vec<SegmentBoundary>) {
         let pending = std::mem::take(&mut self.candidates);
         for c in &pending {
-            self.emit(*c, decided_at, out);
+            self.commit(*c, decided_at, out);
         }
         self.candidates = pending;
         self.candidates.clear();
+        let verifying = std::mem::take(&mut self.verifying);
+        for c in &verifying {
+            self.verify(*c, decided_at, out);
+        }
+        self.verifying = verifying;
+        self.verifying.clear();
         self.reset_stream();
     }
 
@@ -854,6 +1015,12 @@ impl KlSegmenter {
         if !(config.inactive_weight.is_finite() && config.inactive_weight >= 0.0) {
             return bad("inactive_weight must be non-negative");
         }
+        if !(config.verify_block.is_finite() && config.verify_block >= 0.0 && config.verify_block <= config.history) {
+            return bad("verify_block must be between 0 and the history length");
+        }
+        if !(config.verify_threshold.is_finite() && config.verify_threshold >= 0.0) {
+            return bad("verify_threshold must be non-negative");
+        }
         let delay = frames_of(config.delay, config.rate, 1);
         let window = frames_of(config.window, config.rate, 2);
         let history = frames_of(config.history, config.rate, 2);
@@ -867,6 +1034,7 @@ impl KlSegmenter {
             warmup: frames_of(config.warmup, config.rate, 0).max(span + 2 * window),
             boundary_lag: config.boundary_lag.unwrap_or((span + window - 1) / 2),
             min_segment: config.min_segment.map_or(window, |m| (m * config.rate).round() as usize),
+            verify_block: (config.verify_block * config.rate).round() as usize,
         };
         Ok(Self {
             config,
@@ -896,6 +1064,7 @@ impl KlSegmenter {
             && calibration.switch_cost > 0.0)
             || calibration.standardizer.scale.iter().any(|s| !(s.is_finite() && *s > 0.0))
             || calibration.standardizer.mean.iter().any(|m| !m.is_finite())
+            || calibration.verify_gamma.is_some_and(|g| !(g.is_finite() && g > 0.0))
         {
             return Err(SegmentError::Config("calibration values must be finite and positive".into()));
         }
@@ -937,7 +1106,8 @@ impl KlSegmenter {
                 * f
                 + c.entry.capacity() * std::mem::size_of::<usize>()
                 + c.best.capacity() * std::mem::size_of::<BestRecord>()
-                + (c.candidates.capacity() + c.scratch_candidates.capacity()) * std::mem::size_of::<Candidate>()
+                + (c.candidates.capacity() + c.scratch_candidates.capacity() + c.verifying.capacity())
+                    * std::mem::size_of::<Candidate>()
                 + c.known
                     .iter()
                     .map(|k| {
@@ -952,6 +1122,12 @@ impl KlSegmenter {
                     .sum::<usize>()
         });
         core + (self.warm.capacity() + self.scratch.capacity()) * f
+    }
+
+    /// Switches of the path that the verification dropped since the segmenter was made (the
+    /// difference between the decoder's committed switches and the reported boundaries).
+    pub fn rejected_switches(&self) -> usize {
+        self.core.as_ref().map_or(0, |c| c.rejected)
     }
 
     /// Known states as given by the caller.
@@ -1092,6 +1268,10 @@ impl KlSegmenter {
         let mut core =
             Core::new(self.geo, self.dim, calibration.sigma, calibration.switch_cost, self.config.known_switch_factor);
         core.retrospective = self.config.retrospective;
+        if self.geo.verify_block > 0 {
+            core.verify_gamma = calibration.verify_gamma.unwrap_or(0.0);
+            core.verify_threshold = self.config.verify_threshold;
+        }
         self.calibration = Some(calibration);
         self.core = Some(core);
         self.rebuild_known(&[]);
@@ -1137,7 +1317,8 @@ impl KlSegmenter {
                 (self.config.switch_cost_scale * w as f64 * q).max(1e-6 * w as f64)
             }
         };
-        KlCalibration { standardizer, sigma, switch_cost }
+        let verify_gamma = median_sq_distance(&z, dim, geo, self.config.rate).map(|h2| 0.5 / h2);
+        KlCalibration { standardizer, sigma, switch_cost, verify_gamma }
     }
 
     /// Calibrates from the buffer (if needed) and replays it.
@@ -1252,19 +1433,41 @@ pub(crate) fn window_distance(z: &[f64], dim: usize, geo: KlGeometry, a: usize, 
     ((s(a, a) - 2.0 * s(a, b) + s(b, b)) / (w * w) as f64).max(0.0)
 }
 
-/// Kohlmorgen and Lemm's σ: the mean distance of each embedded point to its `d` nearest neighbours,
-/// over warm-up points thinned to about 20 Hz (at most 400).
-fn nearest_neighbour_sigma(z: &[f64], dim: usize, geo: KlGeometry, rate: f64) -> f64 {
-    let n = z.len() / dim;
+/// Warm-up points thinned to about 20 Hz (at most 400), as frame indices of `z`.
+fn thinned_points(n: usize, geo: KlGeometry, rate: f64) -> Vec<usize> {
     let lag0 = geo.embedding_span();
     if n <= lag0 + 1 {
-        return 1.0;
+        return Vec::new();
     }
     let mut stride = ((rate / 20.0).round() as usize).max(1);
     while (n - lag0) / stride > 400 {
         stride += 1;
     }
-    let idx: Vec<usize> = (lag0..n).step_by(stride).collect();
+    (lag0..n).step_by(stride).collect()
+}
+
+/// The median squared distance between thinned warm-up embedded points (the bandwidth of the
+/// verification kernel); `None` when the warm-up holds fewer than two distinct points.
+fn median_sq_distance(z: &[f64], dim: usize, geo: KlGeometry, rate: f64) -> Option<f64> {
+    let idx = thinned_points(z.len() / dim, geo, rate);
+    let mut d: Vec<f64> = Vec::with_capacity(idx.len() * idx.len().saturating_sub(1) / 2);
+    for (a, &i) in idx.iter().enumerate() {
+        for &j in &idx[..a] {
+            d.push(embedded_sq(z, dim, geo, i, j));
+        }
+    }
+    if d.is_empty() {
+        return None;
+    }
+    let mid = d.len() / 2;
+    let (_, m, _) = d.select_nth_unstable_by(mid, f64::total_cmp);
+    (m.is_finite() && *m > 0.0).then_some(*m)
+}
+
+/// Kohlmorgen and Lemm's σ: the mean distance of each embedded point to its `d` nearest neighbours,
+/// over warm-up points thinned to about 20 Hz (at most 400).
+fn nearest_neighbour_sigma(z: &[f64], dim: usize, geo: KlGeometry, rate: f64) -> f64 {
+    let idx = thinned_points(z.len() / dim, geo, rate);
     if idx.len() < 2 {
         return 1.0;
     }

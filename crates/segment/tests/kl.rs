@@ -59,7 +59,7 @@ fn switching_stream(
 }
 
 fn fixed_calibration(dim: usize, sigma: f64, switch_cost: f64) -> KlCalibration {
-    KlCalibration { standardizer: Standardizer::identity(dim), sigma, switch_cost }
+    KlCalibration { standardizer: Standardizer::identity(dim), sigma, switch_cost, verify_gamma: None }
 }
 
 fn problem<'a>(frames: &'a [Vec<f64>], seg: &KlSegmenter, known: &'a [KnownModel]) -> OfflineProblem<'a> {
@@ -456,4 +456,99 @@ proptest::proptest! {
         let want: Vec<_> = offline.switches.iter().map(|s| (s.entry, s.previous, s.next)).collect();
         proptest::prop_assert_eq!(got, want);
     }
+}
+
+/// A stream of slow cycles, each passing through three postures held 0.8 s (a cycle of 2.4 s:
+/// longer than the window, shorter than the verification block, so each window sees one posture),
+/// and two fast modes in between. Returns frames and the true changes of motion.
+fn slow_cycle_stream(rate: f64, seed: u64) -> (Vec<Vec<f64>>, Vec<usize>) {
+    let mut rng = ChaCha8Rng::seed_from_u64(seed);
+    let noise = Normal::new(0.0, 0.05).unwrap();
+    let dim = 4;
+    let postures: Vec<Vec<f64>> = (0..3).map(|_| (0..dim).map(|_| rng.random_range(-2.0..2.0)).collect()).collect();
+    let mut frames = Vec::new();
+    let mut truth = Vec::new();
+    // (cyclic?, seconds, offset of the fast mode)
+    let plan = [(true, 9.6, 0.0), (false, 5.0, 3.0), (true, 7.2, 0.0), (false, 5.0, -3.0), (true, 9.6, 0.0)];
+    let tau = std::f64::consts::TAU;
+    for (i, &(cyclic, seconds, offset)) in plan.iter().enumerate() {
+        if i > 0 {
+            truth.push(frames.len());
+        }
+        for k in 0..(seconds * rate) as usize {
+            let t = k as f64 / rate;
+            frames.push(
+                (0..dim)
+                    .map(|c| {
+                        let v = if cyclic {
+                            // Posture p held, then a smooth 0.2-s move to the next one.
+                            let phase = (t / 0.8).floor() as usize;
+                            let into = t - 0.8 * phase as f64;
+                            let (from, to) = (&postures[phase % 3], &postures[(phase + 1) % 3]);
+                            let w = ((into - 0.6) / 0.2).clamp(0.0, 1.0);
+                            let w = w * w * (3.0 - 2.0 * w);
+                            from[c] * (1.0 - w) + to[c] * w + 0.3 * (tau * 2.0 * t + c as f64).sin()
+                        } else {
+                            offset + 0.5 * (tau * 2.5 * t + c as f64).sin()
+                        };
+                        v + noise.sample(&mut rng)
+                    })
+                    .collect(),
+            );
+        }
+    }
+    (frames, truth)
+}
+
+#[test]
+fn verification_drops_the_phases_of_a_slow_cycle_and_keeps_changes_of_motion() {
+    let rate = 30.0;
+    let (frames, truth) = slow_cycle_stream(rate, 7);
+    let run = |config: KlConfig| -> Vec<SegmentBoundary> {
+        let mut s = KlSegmenter::new(4, config).unwrap();
+        segment_all(&mut s, &frames).unwrap()
+    };
+    let plain = run(KlConfig { verify_block: 0.0, ..KlConfig::at_rate(rate) });
+    let verified = run(KlConfig::at_rate(rate));
+    let frames_of = |b: &[SegmentBoundary]| b.iter().map(|x| x.frame).collect::<Vec<_>>();
+    let tol = rate as usize;
+    let (hit_plain, n, m_plain) = f1_within(&truth, &frames_of(&plain), tol);
+    let (hit, _, m) = f1_within(&truth, &frames_of(&verified), tol);
+    // Window states alone cut the slow cycles apart; the verification keeps the changes of motion.
+    assert!(m_plain >= n + 3 && hit_plain == n, "without verification: truth {truth:?}, found {:?}", frames_of(&plain));
+    assert!(hit == n && m <= n + 1, "with verification: truth {truth:?}, found {:?}", frames_of(&verified));
+    // Every kept boundary is one of the plain decoder's, reported once the block after it is complete.
+    let block = (KlConfig::default().verify_block * rate) as usize;
+    for b in &verified {
+        assert!(plain.iter().any(|p| p.frame == b.frame && p.switch_frame == b.switch_frame), "{b:?}");
+        assert!(b.decided_at + 1 >= b.frame + block || b.decided_at + 1 == frames.len(), "{b:?}");
+    }
+}
+
+#[test]
+fn a_calibration_without_the_verification_kernel_leaves_switches_unverified() {
+    let rate = 30.0;
+    let (frames, _) = slow_cycle_stream(rate, 8);
+    let mut probe = KlSegmenter::new(4, KlConfig::at_rate(rate)).unwrap();
+    segment_all(&mut probe, &frames).unwrap();
+    let cal = probe.calibration().unwrap().clone();
+    let gamma = cal.verify_gamma.expect("calibrated from data");
+    assert!(gamma.is_finite() && gamma > 0.0);
+    // A calibration stored before the verification existed has no kernel width.
+    let mut json = serde_json::to_value(&cal).unwrap();
+    json.as_object_mut().unwrap().remove("verify_gamma");
+    let old: KlCalibration = serde_json::from_value(json).unwrap();
+    assert_eq!(old.verify_gamma, None);
+    let run = |config: KlConfig, cal: KlCalibration| {
+        let mut s = KlSegmenter::with_calibration(4, config, cal).unwrap();
+        segment_all(&mut s, &frames).unwrap()
+    };
+    let off = KlConfig { verify_block: 0.0, ..KlConfig::at_rate(rate) };
+    assert_eq!(run(KlConfig::at_rate(rate), old), run(off.clone(), cal.clone()));
+    assert!(run(KlConfig::at_rate(rate), cal.clone()).len() < run(off, cal.clone()).len());
+    // A bad kernel width or block is refused.
+    let bad = KlCalibration { verify_gamma: Some(f64::NAN), ..cal };
+    assert!(KlSegmenter::with_calibration(4, KlConfig::at_rate(rate), bad).is_err());
+    assert!(KlSegmenter::new(4, KlConfig { verify_block: 20.0, ..KlConfig::at_rate(rate) }).is_err());
+    assert!(KlSegmenter::new(4, KlConfig { verify_threshold: -1.0, ..KlConfig::at_rate(rate) }).is_err());
 }
