@@ -67,6 +67,10 @@ pub struct SegmentArgs {
     /// Segmentation method.
     #[arg(long, value_enum, default_value_t = Method::Kl)]
     pub method: Method,
+    /// Segmenter parameters (TOML with any fields of `KlConfig`, e.g. `window = 1.5`); `rate`
+    /// defaults to the stream's. The flags below override it.
+    #[arg(long)]
+    pub config: Option<PathBuf>,
     /// Override: window length (s).
     #[arg(long)]
     pub window: Option<f64>,
@@ -256,26 +260,46 @@ pub fn run(args: SegmentArgs) -> Result<()> {
     if dim == 0 {
         bail!("the input has no frames");
     }
-    let mut seg: Box<dyn Segmenter> = match args.method {
+    let mut kl_seg: Option<KlSegmenter> = None;
+    let mut window_seg: Option<WindowChangeDetector> = None;
+    let seg: &mut dyn Segmenter = match args.method {
         Method::Kl => {
-            let mut config = KlConfig::at_rate(data.rate);
+            let mut config = match &args.config {
+                Some(path) => {
+                    let text = std::fs::read_to_string(path).with_context(|| format!("reading {}", path.display()))?;
+                    let table: toml::Table = text.parse().with_context(|| format!("parsing {}", path.display()))?;
+                    let has_rate = table.contains_key("rate");
+                    let mut config: KlConfig = table
+                        .try_into()
+                        .with_context(|| format!("{}: not a segmenter configuration", path.display()))?;
+                    if !has_rate {
+                        config.rate = data.rate;
+                    }
+                    config
+                }
+                None => KlConfig::at_rate(data.rate),
+            };
             if let Some(w) = args.window {
                 config.window = w;
             }
-            config.switch_cost = args.switch_cost;
-            config.sigma = args.sigma;
+            if args.switch_cost.is_some() {
+                config.switch_cost = args.switch_cost;
+            }
+            if args.sigma.is_some() {
+                config.sigma = args.sigma;
+            }
             let mut kl = KlSegmenter::new(dim, config)?;
             if !args.known.is_empty() {
                 kl.set_known_states(known_states(&args.known, data.rate, dim)?)?;
             }
-            Box::new(kl)
+            kl_seg.insert(kl)
         }
         Method::Window => {
             let mut config = WindowChangeConfig { rate: data.rate, ..Default::default() };
             if let Some(w) = args.window {
                 config.window = w;
             }
-            Box::new(WindowChangeDetector::new(dim, config)?)
+            window_seg.insert(WindowChangeDetector::new(dim, config)?)
         }
     };
     let started = std::time::Instant::now();
@@ -289,11 +313,13 @@ pub fn run(args: SegmentArgs) -> Result<()> {
     }
     seg.flush(&mut boundaries);
     let elapsed = started.elapsed().as_secs_f64();
+    let rejected = kl_seg.as_ref().map(KlSegmenter::rejected_switches);
     println!(
-        "{frames} frames at {:.1} Hz ({:.1} s), {dim} channels: {} boundaries ({:.0}x real time{})",
+        "{frames} frames at {:.1} Hz ({:.1} s), {dim} channels: {} boundaries{} ({:.0}x real time{})",
         data.rate,
         frames as f64 / data.rate,
         boundaries.len(),
+        rejected.map(|r| format!(", {r} switches dropped by the verification")).unwrap_or_default(),
         (frames as f64 / data.rate) / elapsed.max(1e-9),
         if skipped > 0 { format!(", {skipped} bad rows skipped") } else { String::new() }
     );
@@ -312,6 +338,7 @@ pub fn run(args: SegmentArgs) -> Result<()> {
         "rate": data.rate,
         "method": format!("{:?}", args.method).to_lowercase(),
         "skipped_rows": skipped,
+        "rejected_switches": rejected,
         "seconds": elapsed,
         "boundaries": boundaries.iter().map(|b| json!({
             "frame": b.frame,
