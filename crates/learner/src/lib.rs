@@ -89,7 +89,7 @@ pub struct LearnerConfig {
     pub scaffold: bool,
     /// Let the segmenter verify its switches (`segmenter.verify_block`) before a segment is cut.
     /// Off by default: it cuts far fewer false segments inside long motions (boundary F1 0.61-0.71
-    /// → 0.77-0.84 by the third epoch of the continuous protocol) but also about half as many
+    /// → 0.77-0.81 by the third epoch of the continuous protocol) but also about half as many
     /// segments in a first epoch, so that on a short session primitives form later or not at all
     /// (docs/evaluation.md). When off, `segmenter.verify_block` is ignored.
     pub verify_switches: bool,

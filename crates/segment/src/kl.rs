@@ -781,7 +781,8 @@ impl Core {
                 }
             }
         }
-        let n: Vec<f64> = (0..4).map(|q| (cuts[q + 1] - cuts[q]) as f64).collect();
+        // Each quarter holds at least one point: both blocks hold at least `W >= 2`.
+        let n: [f64; 4] = std::array::from_fn(|q| (cuts[q + 1] - cuts[q]) as f64);
         // MMD² between the union of quarters `a` and the union `b` (disjoint, contiguous ranges).
         let mmd = |a: std::ops::Range<usize>, b: std::ops::Range<usize>| {
             let within = |r: &std::ops::Range<usize>| {
@@ -803,7 +804,7 @@ impl Core {
             (within(&a) / (na * na) + within(&b) / (nb * nb) - 2.0 * cross / (na * nb)).max(0.0)
         };
         let across = mmd(0..2, 2..4);
-        let within = if n.iter().all(|&x| x > 0.0) { mmd(0..1, 1..2).max(mmd(2..3, 3..4)) } else { 0.0 };
+        let within = mmd(0..1, 1..2).max(mmd(2..3, 3..4));
         Some(across / (VERIFY_FLOOR + within))
     }
 
