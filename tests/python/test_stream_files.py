@@ -42,6 +42,25 @@ def test_npy_matches_csv(mneme_bin, clips, tmp_path):
     np.testing.assert_array_equal(arr, csv[:, 1:])
 
 
+def test_marker_features_share_the_ground_truth_and_take_noise_in_metres(mneme_bin, clips, tmp_path):
+    common = ["stream", "--clips", *clips[:3], "--seed", "4", "--warp", "0.1"]
+    run(mneme_bin, *common, "--out", tmp_path / "h.csv")
+    run(mneme_bin, *common, "--features", "markers", "--out", tmp_path / "m.csv")
+    run(mneme_bin, *common, "--features", "markers", "--noise", "0.005", "--out", tmp_path / "n.csv")
+    heading = json.loads((tmp_path / "h.labels.json").read_text())
+    markers = json.loads((tmp_path / "m.labels.json").read_text())
+    assert markers["labels"] == heading["labels"] and markers["boundaries"] == heading["boundaries"]
+    assert len(markers["channels"]) == 141 and markers["channels"][:3] == ["root_0_x", "root_0_y", "root_0_z"]
+    clean = np.loadtxt(tmp_path / "m.csv", delimiter=",", skiprows=1)[:, 1:]
+    noisy = np.loadtxt(tmp_path / "n.csv", delimiter=",", skiprows=1)[:, 1:]
+    assert np.isfinite(clean).all()
+    # Heights (the humanoid's up is y) are world heights: the lowest marker touches the ground in a
+    # typical frame (the mocap's feet dip into it at times), and nothing is above 2.5 m.
+    heights = clean[:, 1::3]
+    assert abs(np.median(heights.min(1))) < 0.05 and heights.min() > -0.3 and heights.max() < 2.5
+    assert abs((noisy - clean).std() - 0.005) < 0.0005
+
+
 def test_bad_arguments_fail_clearly(mneme_bin, clips, tmp_path):
     r = run(mneme_bin, "stream", "--clips", tmp_path / "missing.txt", "--out", tmp_path / "x.csv", check=False)
     assert r.returncode == 1 and "missing.txt" in r.stderr

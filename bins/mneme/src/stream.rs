@@ -6,7 +6,10 @@ use std::path::{Path, PathBuf};
 use anyhow::{Context, Result, bail};
 use clap::{Args, ValueEnum};
 use mneme_eval::{StreamConfig, StreamLabels, build_stream, shuffled_order, write_csv, write_npy};
-use mneme_kinematics::{FeatureSpec, RootFeatures};
+use mneme_kinematics::{FeatureSpec, MarkerSet, Model, RootFeatures, nalgebra::Isometry3};
+use rand::SeedableRng;
+use rand_chacha::ChaCha8Rng;
+use rand_distr::{Distribution, Normal};
 
 /// Which root channels the features carry.
 #[derive(Debug, Clone, Copy, ValueEnum)]
@@ -17,6 +20,10 @@ pub enum FeatureKind {
     Full,
     /// Joints only.
     Joints,
+    /// Positions of the 47 virtual markers of the default set (141 channels), relative to the root's
+    /// horizontal position and heading: what a learner fed by a mocap rig's markers sees. --noise
+    /// is in metres here.
+    Markers,
 }
 
 /// Arguments of `mneme stream`.
@@ -105,9 +112,18 @@ pub fn run(args: StreamArgs) -> Result<()> {
         FeatureKind::Heading => RootFeatures::HeadingInvariant,
         FeatureKind::Full => RootFeatures::Full,
         FeatureKind::Joints => RootFeatures::None,
+        FeatureKind::Markers => RootFeatures::HeadingInvariant,
     };
     let spec = FeatureSpec::new(&model, root);
-    let stream = build_stream(&model, &clips, &order, &spec, &config)?;
+    let stream = match args.features {
+        FeatureKind::Markers => {
+            let mut stream =
+                build_stream(&model, &clips, &order, &spec, &StreamConfig { noise: 0.0, ..config.clone() })?;
+            marker_features(&model, &mut stream, config.noise, config.seed)?;
+            stream
+        }
+        _ => build_stream(&model, &clips, &order, &spec, &config)?,
+    };
     let labels_path = args.labels.clone().unwrap_or_else(|| default_labels_path(&args.out));
     write_stream_files(&args.out, &labels_path, &stream, &config)?;
     println!(
@@ -121,6 +137,30 @@ pub fn run(args: StreamArgs) -> Result<()> {
         args.out.display(),
         labels_path.display()
     );
+    Ok(())
+}
+
+/// Replaces the stream's features by the default marker set's heading-frame positions (clean poses
+/// in, then Gaussian noise of `noise` metres, seeded like the stream builder's feature noise).
+fn marker_features(model: &Model, stream: &mut mneme_eval::Stream, noise: f64, seed: u64) -> Result<()> {
+    let set = MarkerSet::from_collision_geometry(model)?;
+    let mut links = vec![Isometry3::identity(); model.links.len()];
+    let normal = Normal::new(0.0, noise).context("--noise")?;
+    let mut rng = ChaCha8Rng::seed_from_u64(seed.wrapping_add(0x9e37_79b9_7f4a_7c15));
+    stream.features = stream
+        .poses
+        .iter()
+        .map(|pose| {
+            model.forward_kinematics(pose, &mut links)?;
+            let mut row = vec![0.0; 3 * set.len()];
+            set.heading_frame_positions(&links, &pose.root, &model.up, &mut row)?;
+            if noise > 0.0 {
+                row.iter_mut().for_each(|v| *v += normal.sample(&mut rng));
+            }
+            Ok(row)
+        })
+        .collect::<Result<_>>()?;
+    stream.channels = set.feature_names();
     Ok(())
 }
 

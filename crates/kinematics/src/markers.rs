@@ -6,10 +6,11 @@
 //! sides so twist about the long axis is observable), 4 on a box (corners of its top face and one
 //! below). For the bundled humanoid this gives 47 markers on 15 links.
 
-use nalgebra::{Isometry3, Point3, Vector3};
+use nalgebra::{Isometry3, Point3, Unit, UnitQuaternion, Vector3};
 use serde::{Deserialize, Serialize};
 
 use crate::error::{KinematicsError, Result};
+use crate::features::yaw_about;
 use crate::model::{Model, Shape};
 
 /// One marker: a point fixed in a link frame.
@@ -98,5 +99,88 @@ impl MarkerSet {
             *o = link_poses[m.link] * m.offset;
         }
         Ok(())
+    }
+
+    /// Marker positions as heading-invariant features, `x, y, z` per marker into `out` (3 values per
+    /// marker, no allocation): relative to the root's horizontal position and turned by minus the
+    /// root's heading (its yaw about `up`), the component along `up` kept as a height. A body that
+    /// walks or turns keeps the same features; what a marker-based learner sees of a primitive.
+    pub fn heading_frame_positions(
+        &self,
+        link_poses: &[Isometry3<f64>],
+        root: &Isometry3<f64>,
+        up: &Unit<Vector3<f64>>,
+        out: &mut [f64],
+    ) -> Result<()> {
+        if out.len() != 3 * self.markers.len() {
+            return Err(KinematicsError::Dimension {
+                what: "marker feature buffer",
+                expected: 3 * self.markers.len(),
+                got: out.len(),
+            });
+        }
+        let heading = UnitQuaternion::from_axis_angle(up, -yaw_about(&root.rotation, up));
+        let origin = root.translation.vector - up.into_inner() * root.translation.vector.dot(up);
+        for (m, o) in self.markers.iter().zip(out.chunks_exact_mut(3)) {
+            let p = heading * ((link_poses[m.link] * m.offset).coords - origin);
+            o.copy_from_slice(p.as_slice());
+        }
+        Ok(())
+    }
+
+    /// Channel names of [`Self::heading_frame_positions`]: `<marker>_x`, `_y`, `_z`.
+    pub fn feature_names(&self) -> Vec<String> {
+        self.markers.iter().flat_map(|m| ["x", "y", "z"].map(|a| format!("{}_{a}", m.name))).collect()
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::bundled::bundled_humanoid;
+    use crate::pose::Pose;
+    use nalgebra::Translation3;
+
+    #[test]
+    fn heading_frame_positions_do_not_change_when_the_body_walks_or_turns() {
+        let model = bundled_humanoid().unwrap();
+        let set = MarkerSet::from_collision_geometry(&model).unwrap();
+        let mut pose = Pose::rest(&model);
+        // A tilted, raised root, so the heading is not the whole rotation.
+        pose.root =
+            Isometry3::from_parts(Translation3::new(0.3, 0.9, -0.2), UnitQuaternion::from_euler_angles(0.4, 0.2, -0.3));
+        let features = |pose: &Pose| {
+            let mut links = vec![Isometry3::identity(); model.links.len()];
+            model.forward_kinematics(pose, &mut links).unwrap();
+            let mut out = vec![0.0; 3 * set.len()];
+            set.heading_frame_positions(&links, &pose.root, &model.up, &mut out).unwrap();
+            out
+        };
+        let base = features(&pose);
+        // The same pose moved 2 m along the floor and turned 1.2 rad about up.
+        let up = model.up;
+        let floor_shift = Vector3::new(1.5, -0.7, 0.9);
+        let floor_shift = floor_shift - up.into_inner() * floor_shift.dot(&up);
+        let planar = Isometry3::from_parts(Translation3::from(floor_shift), UnitQuaternion::from_axis_angle(&up, 1.2));
+        let mut moved = pose.clone();
+        moved.root = planar * pose.root;
+        let after = features(&moved);
+        for (a, b) in base.iter().zip(&after) {
+            assert!((a - b).abs() < 1e-12, "{a} vs {b}");
+        }
+        // Heights are the markers' world heights; raising the body raises them all.
+        let mut raised = pose.clone();
+        raised.root =
+            Isometry3::from_parts(Translation3::from(up.into_inner() * 0.25), UnitQuaternion::identity()) * pose.root;
+        let lifted = features(&raised);
+        let height = |v: &[f64]| Vector3::new(v[0], v[1], v[2]).dot(&up);
+        for (a, b) in base.chunks(3).zip(lifted.chunks(3)) {
+            assert!((height(b) - height(a) - 0.25).abs() < 1e-12);
+        }
+        assert_eq!(set.feature_names().len(), base.len());
+        let mut short = vec![0.0; 5];
+        let mut links = vec![Isometry3::identity(); model.links.len()];
+        model.forward_kinematics(&pose, &mut links).unwrap();
+        assert!(set.heading_frame_positions(&links, &pose.root, &model.up, &mut short).is_err());
     }
 }
