@@ -316,9 +316,11 @@ fn lower_priority(nice: i32) {
 }
 
 /// When the ingest loop busy-polls rather than sleeps: from `width` before the next frame is due
-/// until `width` after. Waking a sleeping thread costs tens to hundreds of microseconds on a
-/// virtual machine; a spinning one sees a frame within a few. A stream that pauses longer than the
-/// window lets the loop sleep.
+/// until `width` after, or until [`SpinWindow::LATE_FRAMES`] intervals after (at most
+/// [`SpinWindow::LATE_SPIN`]) when that is longer. Waking a sleeping thread costs tens to hundreds
+/// of microseconds on a virtual machine; a spinning one sees a frame within a few. A frame that is
+/// late (a publisher that lost its core) mostly arrives soon after, so the loop keeps spinning for
+/// it; a stream that pauses longer lets the loop sleep.
 ///
 /// The due time follows the stream's schedule, not the last arrival: frames leave the rig on a
 /// regular clock and reach us with a delay of zero or more, so the schedule's phase is the lower
@@ -349,6 +351,10 @@ impl SpinWindow {
     /// Sequence numbers further apart than this (or going back) start a new schedule: a publisher
     /// that restarted, or one whose numbering cannot be trusted.
     const MAX_STEP: u64 = 1024;
+    /// A frame is waited for spinning until this many intervals after it was due...
+    const LATE_FRAMES: u32 = 4;
+    /// ...but no longer than this after it was due (unless the window is wider).
+    const LATE_SPIN: Duration = Duration::from_millis(4);
 
     fn new(width: Duration) -> Self {
         Self { width, last: None, interval_ns: 0.0, anchor: None }
@@ -395,12 +401,14 @@ impl SpinWindow {
         let Some((anchor, _)) = self.anchor.filter(|_| !self.width.is_zero() && self.interval_ns > 0.0) else {
             return IngestWait::Sleep(None);
         };
-        let due = anchor + Duration::from_nanos(self.interval_ns as u64);
+        let interval = Duration::from_nanos(self.interval_ns as u64);
+        let due = anchor + interval;
         let open = due.checked_sub(self.width).unwrap_or(due);
-        if now >= due + self.width {
+        let close = due + self.width.max((interval * Self::LATE_FRAMES).min(Self::LATE_SPIN));
+        if now >= close {
             IngestWait::Sleep(None)
         } else if now >= open {
-            IngestWait::Spin(due + self.width)
+            IngestWait::Spin(close)
         } else {
             IngestWait::Sleep(Some(open - now))
         }
@@ -1145,9 +1153,12 @@ mod tests {
         assert!((w.interval_ns - 4e6).abs() < 1e3, "{}", w.interval_ns);
         let due = last + Duration::from_nanos(w.interval_ns as u64);
         assert_eq!(w.plan(last + ms(1)), IngestWait::Sleep(Some(due - width - (last + ms(1)))));
-        assert_eq!(w.plan(due - width), IngestWait::Spin(due + width));
-        assert_eq!(w.plan(due), IngestWait::Spin(due + width));
-        assert_eq!(w.plan(due + width), IngestWait::Sleep(None), "a late frame: back to the wake-up event");
+        // Every 4 ms, four intervals are longer than the cap: a late frame is waited for 4 ms.
+        let close = due + SpinWindow::LATE_SPIN;
+        assert_eq!(w.plan(due - width), IngestWait::Spin(close));
+        assert_eq!(w.plan(due), IngestWait::Spin(close));
+        assert_eq!(w.plan(due + width), IngestWait::Spin(close), "a late frame: still spinning");
+        assert_eq!(w.plan(close), IngestWait::Sleep(None), "a pause: back to the wake-up event");
         // A pause of minutes does not move the mean; a stream faster than the window spins throughout.
         w.arrived(last + ms(120_000), 200);
         assert!((w.interval_ns - 4e6).abs() < 1e3);
@@ -1156,6 +1167,9 @@ mod tests {
             fast.arrived(t0 + ms(k), k);
         }
         assert!(matches!(fast.plan(t0 + ms(99)), IngestWait::Spin(_)));
+        // At 1 kHz a frame is waited for four intervals: one found 3 ms late was spun for.
+        assert_eq!(fast.plan(t0 + ms(102)), IngestWait::Spin(t0 + ms(104)));
+        assert_eq!(fast.plan(t0 + ms(104)), IngestWait::Sleep(None));
         assert_eq!(SpinWindow::new(Duration::ZERO).plan(t0), IngestWait::Sleep(None));
         let mut never = SpinWindow::new(Duration::ZERO);
         never.arrived(t0, 0);
@@ -1193,7 +1207,7 @@ mod tests {
         assert_eq!(w.anchor.unwrap(), (t0 + ms(413), 0));
         assert!((w.interval_ns - 4e6).abs() < 0.1e6, "{}", w.interval_ns);
         let due = t0 + ms(413) + Duration::from_nanos(w.interval_ns as u64);
-        assert_eq!(w.plan(due), IngestWait::Spin(due + width));
+        assert_eq!(w.plan(due), IngestWait::Spin(due + SpinWindow::LATE_SPIN));
     }
 
     #[test]
