@@ -21,32 +21,17 @@ mean detection delay). No peers needed; numpy only (the peers venv has it):
 
 import argparse
 import json
-import os
-import subprocess
 import sys
 import tempfile
 from pathlib import Path
 
 import numpy as np
 
-ROOT = Path(__file__).resolve().parent.parent
-CLIPS = sorted(str(p) for p in (ROOT / "fixtures" / "motions").glob("humanoid3d_*.txt"))
+from segment_eval import CLIPS, mneme_bin, run  # same directory: one way to find and call the CLI
 
 SIX = ["root_height", "root_up_x", "root_up_y", "root_up_z", "right_knee", "left_knee"]
 SIXTEEN = SIX + ["root_vel_x", "root_vel_y", "root_vel_z", "root_yaw_rate",
                  "right_hip_rx", "right_hip_ry", "right_hip_rz", "left_hip_rx", "left_hip_ry", "left_hip_rz"]
-
-
-def mneme_bin() -> str:
-    exe = os.environ.get("MNEME_BIN")
-    if exe:
-        return exe
-    subprocess.run(["cargo", "build", "--release", "-q", "-p", "mneme-cli"], cwd=ROOT, check=True)
-    return str(ROOT / "target" / "release" / "mneme")
-
-
-def run(cmd):
-    return subprocess.run(cmd, check=True, capture_output=True, text=True).stdout
 
 
 def select(csv: Path, names, out: Path):
@@ -74,7 +59,6 @@ def main():
     conditions.append(("60 Hz, 28 joint channels (no root)", 60, "joints", None, None))
     conditions.append(("60 Hz, 141 marker channels (47 markers, no noise)", 60, "markers", None, 0.0))
     conditions.append(("60 Hz, 141 marker channels (5 mm noise)", 60, "markers", None, 0.005))
-    unverified_cfg = None
     print("| stream | channels | P / R / F1 ±0.5 s | without the verification | delay (s) |")
     print("|---|---|---|---|---|")
     with tempfile.TemporaryDirectory() as tmp:
