@@ -157,7 +157,7 @@ mod tests {
             out
         };
         let base = features(&pose);
-        // The same pose moved 2 m along the floor and turned 1.2 rad about up.
+        // The same pose moved along the floor and turned 1.2 rad about up.
         let up = model.up;
         let floor_shift = Vector3::new(1.5, -0.7, 0.9);
         let floor_shift = floor_shift - up.into_inner() * floor_shift.dot(&up);
