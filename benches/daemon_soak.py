@@ -6,7 +6,7 @@ resident memory, publish-to-ingest latency (p50 / p99 / p99.9, from wall-clock s
 core; the ingest thread spins around each frame's due time).
 
     python3 benches/daemon_soak.py [--rate 1000] [--minutes 10] [--markers] [--sample 30] [--poll-us 200]
-        [--spin-us 1000] [--config mnemed.toml] [--mnemed path/to/another/mnemed]
+        [--spin-us 1000] [--config mnemed.toml] [--mnemed path/to/another/mnemed] [--publisher path/to/another/mneme]
 
 The recording is built from real clips (`mneme record`) at the requested rate and looped.
 """
@@ -55,6 +55,8 @@ def main() -> None:
     ap.add_argument("--spin-us", type=int, default=None, help="the daemon's --spin-us (default: its own)")
     ap.add_argument("--mnemed", type=pathlib.Path, default=BIN / "mnemed",
                     help="the daemon binary (default: this checkout's release build), e.g. an older build to compare")
+    ap.add_argument("--publisher", type=pathlib.Path, default=BIN / "mneme",
+                    help="the CLI binary that runs `mneme publish` (default: this checkout's), e.g. an older build")
     ap.add_argument("--config", type=pathlib.Path, default=None,
                     help="a mnemed TOML (e.g. [learner.tree] caps, to see resident memory once they bind)")
     args = ap.parse_args()
@@ -72,7 +74,7 @@ def main() -> None:
                                    *(["--config", str(args.config.resolve())] if args.config else [])],
                                   stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
         status(prefix)
-        pub = [str(BIN / "mneme"), "publish", str(rec), "--prefix", prefix, "--speed", "1.0", "--loop", "--stamp-now"]
+        pub = [str(args.publisher), "publish", str(rec), "--prefix", prefix, "--speed", "1.0", "--loop", "--stamp-now"]
         if args.markers:
             pub.append("--markers")
         publisher = subprocess.Popen(pub, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)

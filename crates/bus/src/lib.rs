@@ -917,3 +917,42 @@ pub fn request_status(prefix: &str, kind: u32, timeout: std::time::Duration) -> 
     let request = ControlRequest { version: BUS_VERSION, reserved: 0, kind };
     request_once(&ServiceNames::new(prefix).control, request, timeout)
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn the_input_publisher_delivers_every_frame_in_order() {
+        let names = ServiceNames::new(&format!("mneme_bus_test_{}", std::process::id()));
+        let node = node(false).unwrap();
+        let poses = pose_subscriber(&pose_service(&node, &names).unwrap()).unwrap();
+        let markers = marker_service(&node, &names).unwrap().subscriber_builder().create().unwrap();
+        let publisher = InputPublisher::new(&node, &names).unwrap();
+        publisher.settle();
+        // The subscribers attach to the new publishers when they next look.
+        assert!(poses.receive().unwrap().is_none() && markers.receive().unwrap().is_none());
+        let xyz = [[0.1, 0.2, 0.3], [f64::NAN, 0.0, 0.0]];
+        for k in 0..6u64 {
+            let frame = PoseFrame { sequence: k, timestamp_ns: 1000 + k, len: 3, ..PoseFrame::default() };
+            publisher.send_pose(frame).unwrap();
+            publisher.send_markers(MarkerFrame::new(k, 2000 + k, 7, &xyz, &[true, false]).unwrap()).unwrap();
+            if k == 2 {
+                // A pause, as between the frames of a rig.
+                std::thread::sleep(std::time::Duration::from_millis(5));
+            }
+        }
+        let mut got = Vec::new();
+        while let Some(sample) = poses.receive().unwrap() {
+            got.push((sample.sequence, sample.timestamp_ns, sample.len));
+        }
+        assert_eq!(got, (0..6).map(|k| (k, 1000 + k, 3)).collect::<Vec<_>>());
+        let mut got = Vec::new();
+        while let Some(sample) = markers.receive().unwrap() {
+            assert_eq!((sample.count, sample.subject, sample.valid[0], sample.valid[1]), (2, 7, 1, 0));
+            assert_eq!(sample.positions[0], [0.1, 0.2, 0.3]);
+            got.push(sample.sequence);
+        }
+        assert_eq!(got, (0..6).collect::<Vec<_>>());
+    }
+}
