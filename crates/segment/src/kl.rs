@@ -38,9 +38,9 @@
 //! [`VERIFY_FLOOR`] plus the larger MMD² between the two halves of either block. A switch is reported
 //! when this contrast reaches `verify_threshold`: the two sides must differ more than each side
 //! differs within itself. Switches into or out of a known state are not verified: a known state
-//! holds every phase of its primitive, so matching it is evidence enough. Reports wait until the block after the change is complete (a further
-//! `B - lag - Δ` or so), and a dropped switch is still final for the path. The check costs
-//! `O((2B)²·m·D)` once per committed switch, not per frame.
+//! holds every phase of its primitive, so matching it is evidence enough. Reports wait until the
+//! block after the change is complete (a further `B - lag - Δ` or so), and a dropped switch is still
+//! final for the path. The check costs `O((2B)²·m·D)` once per committed switch, not per frame.
 //!
 //! Scaffolding (Kulić and Nakamura 2008). A [`KnownState`] is a fixed density built from the frames of a
 //! known primitive, with per-channel weights that emphasise the channels that move in it. Switching
@@ -117,8 +117,10 @@ pub struct KlConfig {
     /// the same one, which a window state cannot. Decisions wait until the block after the change is
     /// complete. 0 turns the verification off.
     pub verify_block: f64,
-    /// A switch is kept when the MMD² of its two blocks (kernel `exp(-|u-v|² / 2h²)`, `h²` the median
-    /// squared distance of warm-up points, so in `[0, 2]` whatever the units) is at least this.
+    /// A switch is kept when its contrast is at least this: the MMD² of its two blocks (kernel
+    /// `exp(-|u-v|² / 2h²)`, `h²` the median squared distance of warm-up points, so in `[0, 2]`
+    /// whatever the units) over [`VERIFY_FLOOR`] plus the larger MMD² between the halves of either
+    /// block.
     pub verify_threshold: f64,
 }
 
@@ -329,7 +331,7 @@ struct Core {
     scratch_b: Vec<f64>,
     /// `1 / 2h²` of the verification kernel; 0 = switches are not verified.
     verify_gamma: f64,
-    /// MMD² a switch needs to be kept.
+    /// Contrast a switch needs to be kept.
     verify_threshold: f64,
     /// Switches dropped by the verification (for diagnostics).
     rejected: usize,
