@@ -1,7 +1,8 @@
 //! Criterion benches of the HMM paths that run per segment or per frame: scoring one 100-frame,
 //! 43-dimensional segment against one model (target < 20 µs), one incremental filter step, and a
-//! Viterbi pass over the same segment. Data: real features of the bundled clips (36 channels plus 7
-//! velocity channels).
+//! Viterbi pass over the same segment; and decoding a long sequence with an ergodic model (issue
+//! 3's Viterbi case, T = 12000, K = 10). Data: real features of the bundled clips (36 channels plus
+//! 7 velocity channels).
 
 use criterion::{Criterion, criterion_group, criterion_main};
 use mneme::eval::{StreamConfig, build_stream, shuffled_order};
@@ -54,5 +55,23 @@ fn segment_paths(c: &mut Criterion) {
     }
 }
 
-criterion_group!(benches, segment_paths);
+/// Issue 3's Viterbi case: T = 12000 frames of real features (the stream repeated), K = 10
+/// ergodic states trained on them for five iterations; what `benches/hmm_peer.py` compares with
+/// hmmlearn's `decode`.
+fn long_decode(c: &mut Criterion) {
+    let (x, d) = real_frames();
+    let x: Vec<f64> = x.iter().copied().cycle().take(12000 * d).collect();
+    let seqs = Sequences::single(&x, d).unwrap();
+    let mut m = GaussianHmm::new(10, d, Covariance::Diagonal, Topology::Ergodic).unwrap();
+    let config = TrainConfig { max_iter: 5, ..TrainConfig::default() };
+    m.fit(&seqs, &config, &GaussianPrior::default()).unwrap();
+    let mut g = c.benchmark_group("hmm");
+    g.sample_size(30);
+    g.bench_function(format!("decode_ergodic_12000x{d}_k10"), |b| {
+        b.iter(|| black_box(m.decode(black_box(&seqs)).unwrap()))
+    });
+    g.finish();
+}
+
+criterion_group!(benches, segment_paths, long_decode);
 criterion_main!(benches);

@@ -599,6 +599,8 @@ pub(crate) struct Lattice {
     /// The banded pass's lattices, and the transitions of [`log_posteriors`].
     band: BandScratch,
     edges: Vec<(usize, usize)>,
+    /// Viterbi back-pointers (T x K) of [`viterbi_dense_blocks`].
+    back: Vec<u8>,
 }
 
 impl Lattice {
@@ -617,6 +619,7 @@ impl Lattice {
             + reach.capacity()
             + self.band.heap_bytes()
             + self.edges.capacity() * 16
+            + self.back.capacity()
     }
 }
 
@@ -2043,72 +2046,226 @@ fn viterbi_scalar(chain: &Chain, logb: &[f64], path: &mut Vec<usize>) -> f64 {
 /// records the winning i; the path then follows these back-pointers. The comparisons are the
 /// ones a backtracking pass would make, so the path is the same.
 fn viterbi_dense(chain: &Chain, logb: &[f64], path: &mut Vec<usize>, lattice: &mut Lattice) -> f64 {
+    let k = chain.k;
+    let t_len = logb.len() / k;
+    viterbi_dense_blocks(chain, t_len, t_len.max(1), lattice, path, |start, out| {
+        out.copy_from_slice(&logb[start * k..start * k + out.len()]);
+    })
+}
+
+/// Whether [`viterbi_dense_blocks`] takes this chain: dense, with back-pointers that fit a byte.
+pub(crate) fn viterbi_blocks_apply(chain: &Chain) -> bool {
+    chain.dense && chain.k <= 256
+}
+
+/// [`viterbi_dense`] over a sequence of `t_len` frames whose log emissions are asked for `block`
+/// frames at a time: `fill(start, out)` writes the rows of frames `start..` into `out` (as many
+/// rows as it holds), and the recursion runs over them while they are in cache. Only two rows
+/// of δ and one byte per state and frame (the back-pointers) are kept, so decoding a long
+/// sequence holds neither its whole emission lattice nor a δ lattice. Needs
+/// [`viterbi_blocks_apply`].
+pub(crate) fn viterbi_dense_blocks(
+    chain: &Chain,
+    t_len: usize,
+    block: usize,
+    lattice: &mut Lattice,
+    path: &mut Vec<usize>,
+    fill: impl FnMut(usize, &mut [f64]),
+) -> f64 {
     #[cfg(target_arch = "x86_64")]
     if std::arch::is_x86_feature_detected!("avx2") {
         #[target_feature(enable = "avx2")]
-        fn avx2(chain: &Chain, logb: &[f64], path: &mut Vec<usize>, lattice: &mut Lattice) -> f64 {
-            viterbi_dense_any(chain, logb, path, lattice)
+        fn avx2(
+            chain: &Chain,
+            t_len: usize,
+            block: usize,
+            lattice: &mut Lattice,
+            path: &mut Vec<usize>,
+            fill: impl FnMut(usize, &mut [f64]),
+        ) -> f64 {
+            viterbi_dense_any::<true>(chain, t_len, block, lattice, path, fill)
         }
         // SAFETY: AVX2 is present (checked just above).
-        return unsafe { avx2(chain, logb, path, lattice) };
+        return unsafe { avx2(chain, t_len, block, lattice, path, fill) };
     }
-    viterbi_dense_any(chain, logb, path, lattice)
+    viterbi_dense_any::<false>(chain, t_len, block, lattice, path, fill)
 }
 
+/// The recursion of [`viterbi_dense_blocks`]; `AVX2` (only inlined into a function compiled for
+/// it, on a machine that has it) takes chains of up to 16 states through [`viterbi_frame_avx2`].
 #[inline(always)]
-fn viterbi_dense_any(chain: &Chain, logb: &[f64], path: &mut Vec<usize>, lattice: &mut Lattice) -> f64 {
+fn viterbi_dense_any<const AVX2: bool>(
+    chain: &Chain,
+    t_len: usize,
+    block: usize,
+    lattice: &mut Lattice,
+    path: &mut Vec<usize>,
+    mut fill: impl FnMut(usize, &mut [f64]),
+) -> f64 {
+    debug_assert!(viterbi_blocks_apply(chain) && block > 0);
     let k = chain.k;
     let logs = chain.logs();
-    let t_len = logb.len() / k;
     let w = k.div_ceil(4) * 4;
-    let Lattice { log_alpha: delta, log_beta: back, w: lt, .. } = lattice;
+    path.clear();
+    if t_len == 0 {
+        return 0.0;
+    }
+    let Lattice { log_alpha: rows, log_beta: emissions, w: lt, back, .. } = lattice;
     // ln a_ij in rows padded with −∞ (padding states are never chosen).
     lt.clear();
     lt.resize(k * w, f64::NEG_INFINITY);
     for i in 0..k {
         lt[i * w..i * w + k].copy_from_slice(&logs.log_trans[i * k..(i + 1) * k]);
     }
-    delta.clear();
-    delta.resize(t_len * w, f64::NEG_INFINITY);
-    back.clear();
-    back.resize(t_len * w, 0.0);
-    for j in 0..k {
-        delta[j] = logs.log_start[j] + logb[j];
-    }
-    for t in 1..t_len {
-        let (done, next) = delta.split_at_mut(t * w);
-        let prev = &done[(t - 1) * w..(t - 1) * w + k];
-        let (next, bp) = (&mut next[..w], &mut back[t * w..(t + 1) * w]);
-        for (b, (out, arg)) in next.chunks_exact_mut(4).zip(bp.chunks_exact_mut(4)).enumerate() {
-            let mut best = [f64::NEG_INFINITY; 4];
-            let mut from = [0.0f64; 4];
-            for (i, &p) in prev.iter().enumerate() {
-                let row: &[f64; 4] = lt[i * w + 4 * b..i * w + 4 * b + 4].try_into().expect("padded row");
-                for l in 0..4 {
-                    let v = p + row[l];
-                    let better = v > best[l];
-                    best[l] = if better { v } else { best[l] };
-                    from[l] = if better { i as f64 } else { from[l] };
+    // δ of the previous and the current frame, and the back-pointers (every entry of frames
+    // 1.. is written before it is read).
+    rows.clear();
+    rows.resize(2 * w, f64::NEG_INFINITY);
+    back.resize(t_len * k, 0);
+    emissions.resize(block.min(t_len) * k, 0.0);
+    let (mut prev, mut next) = rows.split_at_mut(w);
+    let mut start = 0;
+    while start < t_len {
+        let n = block.min(t_len - start);
+        let logb = &mut emissions[..n * k];
+        fill(start, logb);
+        for (r, e) in logb.chunks_exact(k).enumerate() {
+            let t = start + r;
+            if t == 0 {
+                for (j, d) in prev[..k].iter_mut().enumerate() {
+                    *d = logs.log_start[j] + e[j];
+                }
+                continue;
+            }
+            let bp = &mut back[t * k..(t + 1) * k];
+            #[cfg(target_arch = "x86_64")]
+            if AVX2 && w <= 16 {
+                // SAFETY: AVX2 is present (`AVX2` is only set under the check); `lt` holds k rows
+                // of w values and `next` w values.
+                unsafe {
+                    match w / 4 {
+                        1 => viterbi_frame_avx2::<1>(&prev[..k], lt, next, bp),
+                        2 => viterbi_frame_avx2::<2>(&prev[..k], lt, next, bp),
+                        3 => viterbi_frame_avx2::<3>(&prev[..k], lt, next, bp),
+                        _ => viterbi_frame_avx2::<4>(&prev[..k], lt, next, bp),
+                    }
+                }
+                for (d, &x) in next[..k].iter_mut().zip(e) {
+                    *d += x;
+                }
+                std::mem::swap(&mut prev, &mut next);
+                continue;
+            }
+            match w / 4 {
+                1 => viterbi_frame::<1>(&prev[..k], lt, next, bp),
+                2 => viterbi_frame::<2>(&prev[..k], lt, next, bp),
+                3 => viterbi_frame::<3>(&prev[..k], lt, next, bp),
+                4 => viterbi_frame::<4>(&prev[..k], lt, next, bp),
+                _ => {
+                    for (b, out) in next.chunks_exact_mut(4).enumerate() {
+                        let (best, from) = viterbi_lanes::<1>(&prev[..k], lt, w, 4 * b);
+                        out.copy_from_slice(&best[0]);
+                        for (l, &f) in from[0].iter().enumerate().take(k.saturating_sub(4 * b)) {
+                            bp[4 * b + l] = f as u8;
+                        }
+                    }
                 }
             }
-            out.copy_from_slice(&best);
-            arg.copy_from_slice(&from);
+            for (d, &x) in next[..k].iter_mut().zip(e) {
+                *d += x;
+            }
+            std::mem::swap(&mut prev, &mut next);
         }
-        for (d, &e) in next[..k].iter_mut().zip(&logb[t * k..(t + 1) * k]) {
-            *d += e;
-        }
+        start += n;
     }
-    let last = &delta[(t_len - 1) * w..(t_len - 1) * w + k];
+    let last = &prev[..k];
     let mut state = argmax(last);
     let score = last[state];
-    path.clear();
     path.resize(t_len, 0);
     path[t_len - 1] = state;
     for t in (1..t_len).rev() {
-        state = back[t * w + state] as usize;
+        state = back[t * k + state] as usize;
         path[t - 1] = state;
     }
     score
+}
+
+/// One frame of [`viterbi_dense_any`] for chains of `4·NB` padded states: every state's best
+/// predecessor at once, so that the `NB` lane groups' comparison chains run side by side.
+#[inline(always)]
+fn viterbi_frame<const NB: usize>(prev: &[f64], lt: &[f64], next: &mut [f64], bp: &mut [u8]) {
+    let k = prev.len();
+    let (best, from) = viterbi_lanes::<NB>(prev, lt, 4 * NB, 0);
+    for (b, (lanes, out)) in best.iter().zip(next.chunks_exact_mut(4)).enumerate() {
+        out.copy_from_slice(lanes);
+        for (l, &f) in from[b].iter().enumerate().take(k.saturating_sub(4 * b)) {
+            bp[4 * b + l] = f as u8;
+        }
+    }
+}
+
+/// [`viterbi_frame`] in AVX2 intrinsics: the compiler's own vectorisation of the lane loops
+/// turned the comparisons of some groups back into branches.
+///
+/// # Safety
+/// AVX2 present; `lt.len() >= prev.len() * 4·NB`, `next.len() >= 4·NB`, `bp.len() >= prev.len()`.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2")]
+#[inline]
+unsafe fn viterbi_frame_avx2<const NB: usize>(prev: &[f64], lt: &[f64], next: &mut [f64], bp: &mut [u8]) {
+    use std::arch::x86_64::*;
+    let (k, w) = (prev.len(), 4 * NB);
+    debug_assert!(lt.len() >= k * w && next.len() >= w && bp.len() >= k);
+    let mut best = [_mm256_set1_pd(f64::NEG_INFINITY); NB];
+    let mut from = [_mm256_setzero_pd(); NB];
+    for (i, &p) in prev.iter().enumerate() {
+        let (pv, iv) = (_mm256_set1_pd(p), _mm256_set1_pd(i as f64));
+        for b in 0..NB {
+            // SAFETY: row i of lt has w = 4·NB values (the caller's bound).
+            let v = _mm256_add_pd(pv, unsafe { _mm256_loadu_pd(lt.as_ptr().add(i * w + 4 * b)) });
+            // Strictly greater (false for NaN): ties keep the lower i.
+            let better = _mm256_cmp_pd::<_CMP_GT_OQ>(v, best[b]);
+            best[b] = _mm256_blendv_pd(best[b], v, better);
+            from[b] = _mm256_blendv_pd(from[b], iv, better);
+        }
+    }
+    for b in 0..NB {
+        let mut f = [0.0f64; 4];
+        // SAFETY: next holds w values (the caller's bound); f holds four.
+        unsafe {
+            _mm256_storeu_pd(next.as_mut_ptr().add(4 * b), best[b]);
+            _mm256_storeu_pd(f.as_mut_ptr(), from[b]);
+        }
+        for (l, &i) in f.iter().enumerate().take(k.saturating_sub(4 * b)) {
+            bp[4 * b + l] = i as u8;
+        }
+    }
+}
+
+/// For the `4·NB` states from `first` on (rows of `lt` are `w` wide): the best δ_{t−1}(i) + ln a_ij
+/// over i in increasing order (a strictly larger value replaces the best: ties go to the lower
+/// i) and the winning i, held as a double so that the choice stays a vector blend.
+#[inline(always)]
+fn viterbi_lanes<const NB: usize>(
+    prev: &[f64],
+    lt: &[f64],
+    w: usize,
+    first: usize,
+) -> ([[f64; 4]; NB], [[f64; 4]; NB]) {
+    let mut best = [[f64::NEG_INFINITY; 4]; NB];
+    let mut from = [[0.0f64; 4]; NB];
+    for (i, &p) in prev.iter().enumerate() {
+        let row = &lt[i * w + first..i * w + first + 4 * NB];
+        for b in 0..NB {
+            for l in 0..4 {
+                let v = p + row[4 * b + l];
+                let better = v > best[b][l];
+                best[b][l] = if better { v } else { best[b][l] };
+                from[b][l] = if better { i as f64 } else { from[b][l] };
+            }
+        }
+    }
+    (best, from)
 }
 
 /// Index of the first maximum (0 for an all −∞ or empty slice).
@@ -2422,6 +2579,15 @@ mod tests {
             let s = viterbi_dense(&c, &logb, &mut p, &mut Lattice::default());
             assert_eq!(p, p_ref, "case {case}");
             assert!(s == s_ref || (s - s_ref).abs() <= 1e-12 * s_ref.abs(), "case {case}: {s} vs {s_ref}");
+            // Fed in blocks that do not divide the sequence, reusing a lattice: the same.
+            let mut lattice = Lattice::default();
+            for block in [1, 7, 64] {
+                let mut pb = Vec::new();
+                let sb = viterbi_dense_blocks(&c, t_len, block, &mut lattice, &mut pb, |start, out| {
+                    out.copy_from_slice(&logb[start * k..start * k + out.len()]);
+                });
+                assert_eq!((sb.to_bits(), &pb), (s.to_bits(), &p), "case {case}, blocks of {block}");
+            }
         }
     }
 

@@ -22,7 +22,7 @@ use serde::{Deserialize, Serialize};
 
 use crate::core::{
     Chain, ForwardState, LogProduct, argmax, emission_factors, forward_backward, forward_log_likelihood, forward_step,
-    grow_zeroed, scaled_stride, viterbi,
+    grow_zeroed, scaled_stride, viterbi, viterbi_blocks_apply, viterbi_dense_blocks,
 };
 use crate::data::Sequences;
 use crate::error::{HmmError, Result};
@@ -662,8 +662,20 @@ impl GaussianHmm {
         let total = FitScratch::with(|FitScratch { z, logb, lattice, .. }| {
             let mut total = 0.0;
             for i in 0..seqs.len() {
-                self.log_emissions_blocked(seqs.get(i), terms, center, z, logb);
-                total += viterbi(chain, logb, &mut path, lattice);
+                let x = seqs.get(i);
+                let rows = x.len() / self.dim;
+                if viterbi_blocks_apply(chain) && rows < PARALLEL_ROWS {
+                    // Emissions a block at a time, each decoded while it is in cache.
+                    let d = self.dim;
+                    total += viterbi_dense_blocks(chain, rows, SCORE_BLOCK, lattice, &mut path, |start, out| {
+                        let n = out.len() / self.n_states;
+                        self.prepare_into(&x[start * d..(start + n) * d], center, z);
+                        self.log_emissions_into(z, terms, center, out);
+                    });
+                } else {
+                    self.log_emissions_blocked(x, terms, center, z, logb);
+                    total += viterbi(chain, logb, &mut path, lattice);
+                }
                 all.extend_from_slice(&path);
             }
             total
