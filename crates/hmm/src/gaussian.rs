@@ -67,8 +67,8 @@ const PARALLEL_ROWS: usize = 32 * ROW_BLOCK;
 const SCORE_BLOCK: usize = 256;
 
 thread_local! {
-    /// Prepared data of one block, per thread, for the parallel emissions of scoring and decoding
-    /// (apart from [`FitScratch`], which the caller holds).
+    /// Prepared data of one block, per thread, for training and for the parallel emissions of
+    /// scoring and decoding (apart from [`FitScratch`], which the caller holds).
     static BLOCK_SCRATCH: std::cell::RefCell<Vec<f64>> = const { std::cell::RefCell::new(Vec::new()) };
 }
 /// Version of the serialised form written by this build.
@@ -480,23 +480,22 @@ impl GaussianHmm {
 
     /// [`Self::prepare`] into `z` (replacing its contents, reusing its capacity).
     fn prepare_into(&self, x: &[f64], center: &[f64], z: &mut Vec<f64>) {
-        self.prepare_all(x, center, z, false);
+        let width = if self.covariance == Covariance::Diagonal { 2 * self.dim } else { self.dim };
+        grow_zeroed(z, x.len() / self.dim * width);
+        self.prepare_rows(x, center, z);
     }
 
-    /// [`Self::prepare_into`], in blocks of [`ROW_BLOCK`] frames on the thread pool when
-    /// `parallel`: the prepared copy of a long sequence is several megabytes, whose first touch
-    /// is then shared between the threads.
-    fn prepare_all(&self, x: &[f64], center: &[f64], z: &mut Vec<f64>, parallel: bool) {
-        let d = self.dim;
-        let width = if self.covariance == Covariance::Diagonal { 2 * d } else { d };
-        let rows = x.len() / d;
-        grow_zeroed(z, rows * width);
-        let fill = |(x, z): (&[f64], &mut [f64])| self.prepare_rows(x, center, z);
-        if parallel && rows > ROW_BLOCK {
-            x.par_chunks(ROW_BLOCK * d).zip(z.par_chunks_mut(ROW_BLOCK * width)).for_each(fill);
-        } else {
-            fill((x, &mut z[..]));
-        }
+    /// Runs `f` on the prepared copy of `rows` (at most a [`ROW_BLOCK`] of frames), made in this
+    /// thread's block scratch. Training prepares each block as it reads it, twice per iteration,
+    /// instead of holding a prepared copy of the whole data (for diagonal models twice the data's
+    /// size): each iteration then reads the data, not that copy, and a long fit needs no memory
+    /// beyond its data and its lattices.
+    fn with_prepared<R>(&self, rows: &[f64], center: &[f64], f: impl FnOnce(&[f64]) -> R) -> R {
+        BLOCK_SCRATCH.with(|z| {
+            let z = &mut z.borrow_mut();
+            self.prepare_into(rows, center, z);
+            f(z)
+        })
     }
 
     /// Prepared rows of `x` into `z` (exactly as many rows).
@@ -729,9 +728,8 @@ impl GaussianHmm {
         // depend on the number of threads), forward-backward in parallel over sequences.
         let full = self.covariance == Covariance::Full;
         FitScratch::with(|scratch| {
-            let FitScratch { z, logb, gamma, emit, shift, pool, .. } = scratch;
-            self.prepare_all(seqs.all(), &center, z, config.parallel);
-            let width = z.len() / seqs.frames();
+            let FitScratch { logb, gamma, emit, shift, pool, .. } = scratch;
+            let x = seqs.all();
             let n = seqs.frames();
             let st = scaled_stride(&self.chain());
             // (Every value is written before it is read: the emissions and the posteriors of each
@@ -754,8 +752,8 @@ impl GaussianHmm {
                 // the scaled pass's emission factors while the block is in cache.
                 type Block<'a> = (((&'a mut [f64], &'a [f64]), &'a mut [f64]), &'a mut [f64]);
                 let factors = !chain.banded_pass();
-                let emissions = |(((out, z), e), m): Block| {
-                    self.log_emissions_into(z, terms, &center, out);
+                let emissions = |(((out, rows), e), m): Block| {
+                    self.with_prepared(rows, &center, |z| self.log_emissions_into(z, terms, &center, out));
                     if factors {
                         emission_factors(out, k, st, e, m);
                     }
@@ -764,28 +762,29 @@ impl GaussianHmm {
                 let parallel = config.parallel && n > ROW_BLOCK;
                 if parallel {
                     logb.par_chunks_mut(ROW_BLOCK * k)
-                        .zip(z.par_chunks(ROW_BLOCK * width))
+                        .zip(x.par_chunks(ROW_BLOCK * d))
                         .zip(emit.par_chunks_mut(ROW_BLOCK * st))
                         .zip(shift.par_chunks_mut(ROW_BLOCK))
                         .for_each(emissions);
                 } else {
                     logb.chunks_mut(ROW_BLOCK * k)
-                        .zip(z.chunks(ROW_BLOCK * width))
+                        .zip(x.chunks(ROW_BLOCK * d))
                         .zip(emit.chunks_mut(ROW_BLOCK * st))
                         .zip(shift.chunks_mut(ROW_BLOCK))
                         .for_each(emissions);
                 }
                 let stats =
                     forward_backward_all(&chain, seqs.bounds(), logb, emit, shift, gamma, config.parallel, pool)?;
-                let block_stats =
-                    |((z, g), out): ((&[f64], &[f64]), &mut GaussianStats)| gaussian_stats(z, g, k, d, full, out);
+                let block_stats = |((rows, g), out): ((&[f64], &[f64]), &mut GaussianStats)| {
+                    self.with_prepared(rows, &center, |z| gaussian_stats(z, g, k, d, full, out))
+                };
                 if parallel {
-                    z.par_chunks(ROW_BLOCK * width)
+                    x.par_chunks(ROW_BLOCK * d)
                         .zip(gamma.par_chunks(ROW_BLOCK * k))
                         .zip(parts.par_iter_mut())
                         .for_each(block_stats);
                 } else {
-                    z.chunks(ROW_BLOCK * width)
+                    x.chunks(ROW_BLOCK * d)
                         .zip(gamma.chunks(ROW_BLOCK * k))
                         .zip(parts.iter_mut())
                         .for_each(block_stats);

@@ -273,8 +273,9 @@ impl LatticePool {
     }
 }
 
-/// Whole-data buffers of one Gaussian training run (prepared data, log emissions, posteriors,
-/// emission factors and the lattices; scoring and decoding use some of them too), kept per thread
+/// Whole-data buffers of one Gaussian training run (log emissions, posteriors, emission factors
+/// and the lattices; scoring and decoding use some of them, and `z` for a block of prepared
+/// data), kept per thread
 /// between runs so that repeated fits reuse
 /// their pages instead of faulting in fresh ones: from Python, where the allocator returns large
 /// freed blocks to the system, that cost as much as two EM iterations of a 12 000-frame fit.
