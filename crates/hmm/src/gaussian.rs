@@ -65,6 +65,20 @@ const PARALLEL_ROWS: usize = 32 * ROW_BLOCK;
 /// Frames per block when scoring and decoding: the prepared block (2 x D values per frame for
 /// diagonal models) stays in the level-2 cache between its writing and the product that reads it.
 const SCORE_BLOCK: usize = 256;
+/// Training keeps a prepared copy of the whole data up to this size (bytes), so that short fits,
+/// whose iterations cost microseconds, prepare it once; larger data is prepared block by block
+/// in each iteration (see [`GaussianHmm::with_prepared`]), which measured as fast on case A of
+/// issue 3 (12 000 x 43 frames) and needs 2x the data's size less memory.
+const PREPARED_WHOLE_BYTES: usize = 4 << 20;
+
+/// [`PREPARED_WHOLE_BYTES`], which tests can override on their thread to run either path.
+fn prepared_whole_bytes() -> usize {
+    #[cfg(test)]
+    if let Some(limit) = tests::PREPARED_WHOLE_OVERRIDE.get() {
+        return limit;
+    }
+    PREPARED_WHOLE_BYTES
+}
 
 thread_local! {
     /// Prepared data of one block, per thread, for training and for the parallel emissions of
@@ -486,11 +500,11 @@ impl GaussianHmm {
     }
 
     /// Runs `f` on the prepared copy of `rows` (at most a [`ROW_BLOCK`] of frames), made in this
-    /// thread's block scratch. Training prepares each block as it reads it, twice per iteration,
-    /// instead of holding a prepared copy of the whole data (for diagonal models twice the data's
-    /// size): each iteration then reads the data, not that copy, and a long fit needs no memory
-    /// beyond its data and its lattices.
-    fn with_prepared<R>(&self, rows: &[f64], center: &[f64], f: impl FnOnce(&[f64]) -> R) -> R {
+    /// thread's block scratch. Training on more than [`PREPARED_WHOLE_BYTES`] of prepared data
+    /// prepares each block as it reads it, twice per iteration, instead of holding a prepared copy
+    /// of the whole data (for diagonal models twice the data's size): each iteration then reads
+    /// the data, not that copy, and a long fit needs no memory beyond its data and its lattices.
+    fn with_prepared(&self, rows: &[f64], center: &[f64], f: &mut dyn FnMut(&[f64])) {
         BLOCK_SCRATCH.with(|z| {
             let z = &mut z.borrow_mut();
             self.prepare_into(rows, center, z);
@@ -728,9 +742,19 @@ impl GaussianHmm {
         // depend on the number of threads), forward-backward in parallel over sequences.
         let full = self.covariance == Covariance::Full;
         FitScratch::with(|scratch| {
-            let FitScratch { logb, gamma, emit, shift, pool, .. } = scratch;
-            let x = seqs.all();
+            let FitScratch { z, logb, gamma, emit, shift, pool, .. } = scratch;
             let n = seqs.frames();
+            // The data the products read, a block of ROW_BLOCK frames at a time: the prepared
+            // copy of the whole data when it is small (prepared once), otherwise the data itself,
+            // each block prepared as it is read (see `with_prepared`).
+            let width = if full { d } else { 2 * d };
+            let whole = n * width * 8 <= prepared_whole_bytes();
+            let (x, stride) = if whole {
+                self.prepare_into(seqs.all(), &center, z);
+                (&z[..], width)
+            } else {
+                (seqs.all(), d)
+            };
             let st = scaled_stride(&self.chain());
             // (Every value is written before it is read: the emissions and the posteriors of each
             // iteration fill them whole.)
@@ -748,12 +772,15 @@ impl GaussianHmm {
                 let chain = self.chain();
                 let previous = terms.take();
                 let terms = terms.insert(self.terms_reusing(&center, previous)?);
+                let prepared = |rows: &[f64], f: &mut dyn FnMut(&[f64])| {
+                    if whole { f(rows) } else { self.with_prepared(rows, &center, f) }
+                };
                 // Log emissions, then (unless the chain goes straight to the banded pass)
                 // the scaled pass's emission factors while the block is in cache.
                 type Block<'a> = (((&'a mut [f64], &'a [f64]), &'a mut [f64]), &'a mut [f64]);
                 let factors = !chain.banded_pass();
                 let emissions = |(((out, rows), e), m): Block| {
-                    self.with_prepared(rows, &center, |z| self.log_emissions_into(z, terms, &center, out));
+                    prepared(rows, &mut |z| self.log_emissions_into(z, terms, &center, out));
                     if factors {
                         emission_factors(out, k, st, e, m);
                     }
@@ -762,13 +789,13 @@ impl GaussianHmm {
                 let parallel = config.parallel && n > ROW_BLOCK;
                 if parallel {
                     logb.par_chunks_mut(ROW_BLOCK * k)
-                        .zip(x.par_chunks(ROW_BLOCK * d))
+                        .zip(x.par_chunks(ROW_BLOCK * stride))
                         .zip(emit.par_chunks_mut(ROW_BLOCK * st))
                         .zip(shift.par_chunks_mut(ROW_BLOCK))
                         .for_each(emissions);
                 } else {
                     logb.chunks_mut(ROW_BLOCK * k)
-                        .zip(x.chunks(ROW_BLOCK * d))
+                        .zip(x.chunks(ROW_BLOCK * stride))
                         .zip(emit.chunks_mut(ROW_BLOCK * st))
                         .zip(shift.chunks_mut(ROW_BLOCK))
                         .for_each(emissions);
@@ -776,15 +803,15 @@ impl GaussianHmm {
                 let stats =
                     forward_backward_all(&chain, seqs.bounds(), logb, emit, shift, gamma, config.parallel, pool)?;
                 let block_stats = |((rows, g), out): ((&[f64], &[f64]), &mut GaussianStats)| {
-                    self.with_prepared(rows, &center, |z| gaussian_stats(z, g, k, d, full, out))
+                    prepared(rows, &mut |z| gaussian_stats(z, g, k, d, full, out))
                 };
                 if parallel {
-                    x.par_chunks(ROW_BLOCK * d)
+                    x.par_chunks(ROW_BLOCK * stride)
                         .zip(gamma.par_chunks(ROW_BLOCK * k))
                         .zip(parts.par_iter_mut())
                         .for_each(block_stats);
                 } else {
-                    x.chunks(ROW_BLOCK * d)
+                    x.chunks(ROW_BLOCK * stride)
                         .zip(gamma.chunks(ROW_BLOCK * k))
                         .zip(parts.iter_mut())
                         .for_each(block_stats);
@@ -1455,4 +1482,44 @@ fn make_positive_definite(cov: &mut [f64], d: usize, floor: &[f64]) -> Option<()
         ridge *= 10.0;
     }
     None
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::train::{Tolerance, TrainConfig};
+
+    thread_local! {
+        /// Overrides [`PREPARED_WHOLE_BYTES`] on this thread.
+        pub(super) static PREPARED_WHOLE_OVERRIDE: std::cell::Cell<Option<usize>> = const { std::cell::Cell::new(None) };
+    }
+
+    #[test]
+    fn training_on_blocks_prepared_as_read_equals_training_on_a_prepared_copy() {
+        // Two sequences over three blocks of frames, both covariance types, ergodic and
+        // left-to-right: the two ways of preparing the data give the same models bit for bit.
+        let d = 6;
+        let x: Vec<f64> = (0..2600 * d)
+            .map(|i| {
+                let (t, j) = ((i / d) as f64, (i % d) as f64);
+                (t * (0.02 + 0.01 * j)).sin() * (1.0 + j) + ((i * 7919) % 101) as f64 * 0.01
+            })
+            .collect();
+        let seqs = Sequences::new(&x, d, &[1500, 1100]).unwrap();
+        for covariance in [Covariance::Diagonal, Covariance::Full] {
+            for topology in [Topology::Ergodic, Topology::LeftToRight] {
+                let config =
+                    TrainConfig { max_iter: 4, tolerance: Tolerance::Absolute(-1.0), ..TrainConfig::default() };
+                let fit = |limit: usize| {
+                    PREPARED_WHOLE_OVERRIDE.set(Some(limit));
+                    let mut m = GaussianHmm::new(4, d, covariance, topology).unwrap();
+                    let report = m.fit(&seqs, &config, &GaussianPrior::default()).unwrap();
+                    PREPARED_WHOLE_OVERRIDE.set(None);
+                    (serde_json::to_string(&m).unwrap(), report.history)
+                };
+                let (whole, by_block) = (fit(usize::MAX), fit(0));
+                assert_eq!(whole, by_block, "{covariance:?} {topology:?}");
+            }
+        }
+    }
 }
