@@ -1978,10 +1978,14 @@ fn forward_backward_exact_any<const FMA: bool>(
 
 /// Viterbi path and its joint log-probability (log space, ties broken towards the lower state index
 /// as hmmlearn does). Returns −∞ and an arbitrary path when the sequence is impossible. Dense
-/// chains run [`viterbi_dense`].
+/// chains of up to 256 states run [`viterbi_dense`].
 /// `lattice` lends its buffers to the dense kernel.
 pub(crate) fn viterbi(chain: &Chain, logb: &[f64], path: &mut Vec<usize>, lattice: &mut Lattice) -> f64 {
-    if chain.dense { viterbi_dense(chain, logb, path, lattice) } else { viterbi_scalar(chain, logb, path) }
+    if viterbi_blocks_apply(chain) {
+        viterbi_dense(chain, logb, path, lattice)
+    } else {
+        viterbi_scalar(chain, logb, path)
+    }
 }
 
 /// [`viterbi`] state by state, backtracking by recomputing each frame's best predecessor (sparse
@@ -2044,7 +2048,7 @@ fn viterbi_scalar(chain: &Chain, logb: &[f64], path: &mut Vec<usize>) -> f64 {
 /// once, the best of δ_{t−1}(i) + ln a_ij over i in increasing order (a strictly larger value
 /// replaces the best, so ties go to the lower i, as the backtracking of hmmlearn chooses) and
 /// records the winning i; the path then follows these back-pointers. The comparisons are the
-/// ones a backtracking pass would make, so the path is the same.
+/// ones a backtracking pass would make, so the path is the same. Needs [`viterbi_blocks_apply`].
 fn viterbi_dense(chain: &Chain, logb: &[f64], path: &mut Vec<usize>, lattice: &mut Lattice) -> f64 {
     let k = chain.k;
     let t_len = logb.len() / k;
@@ -2589,6 +2593,19 @@ mod tests {
                 assert_eq!((sb.to_bits(), &pb), (s.to_bits(), &p), "case {case}, blocks of {block}");
             }
         }
+        // More states than a byte-sized back-pointer holds: `viterbi` takes them state by state.
+        let c = chain(300, false, &mut rng);
+        let logb: Vec<f64> = (0..40 * 300)
+            .map(|i| {
+                let (t, j) = ((i / 300) as f64, (i % 300) as f64);
+                -(j - (250.0 + (t * 7.0) % 50.0)).powi(2) + rng.random_range(-1.0..1.0)
+            })
+            .collect();
+        let (mut p_ref, mut p) = (Vec::new(), Vec::new());
+        let s_ref = viterbi_scalar(&c, &logb, &mut p_ref);
+        let s = viterbi(&c, &logb, &mut p, &mut Lattice::default());
+        assert!(p_ref.iter().any(|&state| state >= 256), "the test needs states past 255");
+        assert_eq!((s.to_bits(), p), (s_ref.to_bits(), p_ref));
     }
 
     #[test]
