@@ -750,7 +750,16 @@ impl GaussianHmm {
             let width = if full { d } else { 2 * d };
             let whole = n * width * 8 <= prepared_whole_bytes();
             let (x, stride) = if whole {
-                self.prepare_into(seqs.all(), &center, z);
+                // In blocks on the thread pool when there are several, so that both threads take
+                // the first touches of the copy's pages (the values do not depend on it).
+                let all = seqs.all();
+                grow_zeroed(z, n * width);
+                let fill = |(rows, out): (&[f64], &mut [f64])| self.prepare_rows(rows, &center, out);
+                if config.parallel && n > ROW_BLOCK {
+                    all.par_chunks(ROW_BLOCK * d).zip(z.par_chunks_mut(ROW_BLOCK * width)).for_each(fill);
+                } else {
+                    fill((all, &mut z[..]));
+                }
                 (&z[..], width)
             } else {
                 (seqs.all(), d)
