@@ -2095,8 +2095,9 @@ pub(crate) fn viterbi_dense_blocks(
     viterbi_dense_any::<false>(chain, t_len, block, lattice, path, fill)
 }
 
-/// The recursion of [`viterbi_dense_blocks`]; `AVX2` (only inlined into a function compiled for
-/// it, on a machine that has it) takes chains of up to 16 states through [`viterbi_frame_avx2`].
+/// The recursion of [`viterbi_dense_blocks`], four states at a time; `AVX2` (only inlined into a
+/// function compiled for it, on a machine that has it) takes chains of up to 16 states through
+/// [`viterbi_frame_avx2`].
 #[inline(always)]
 fn viterbi_dense_any<const AVX2: bool>(
     chain: &Chain,
@@ -2143,7 +2144,11 @@ fn viterbi_dense_any<const AVX2: bool>(
             }
             let bp = &mut back[t * k..(t + 1) * k];
             #[cfg(target_arch = "x86_64")]
-            if AVX2 && w <= 16 {
+            let vectorised = AVX2 && w <= 16;
+            #[cfg(not(target_arch = "x86_64"))]
+            let vectorised = false;
+            if vectorised {
+                #[cfg(target_arch = "x86_64")]
                 // SAFETY: AVX2 is present (`AVX2` is only set under the check); `lt` holds k rows
                 // of w values and `next` w values.
                 unsafe {
@@ -2154,24 +2159,12 @@ fn viterbi_dense_any<const AVX2: bool>(
                         _ => viterbi_frame_avx2::<4>(&prev[..k], lt, next, bp),
                     }
                 }
-                for (d, &x) in next[..k].iter_mut().zip(e) {
-                    *d += x;
-                }
-                std::mem::swap(&mut prev, &mut next);
-                continue;
-            }
-            match w / 4 {
-                1 => viterbi_frame::<1>(&prev[..k], lt, next, bp),
-                2 => viterbi_frame::<2>(&prev[..k], lt, next, bp),
-                3 => viterbi_frame::<3>(&prev[..k], lt, next, bp),
-                4 => viterbi_frame::<4>(&prev[..k], lt, next, bp),
-                _ => {
-                    for (b, out) in next.chunks_exact_mut(4).enumerate() {
-                        let (best, from) = viterbi_lanes::<1>(&prev[..k], lt, w, 4 * b);
-                        out.copy_from_slice(&best[0]);
-                        for (l, &f) in from[0].iter().enumerate().take(k.saturating_sub(4 * b)) {
-                            bp[4 * b + l] = f as u8;
-                        }
+            } else {
+                for (b, out) in next.chunks_exact_mut(4).enumerate() {
+                    let (best, from) = viterbi_lanes(&prev[..k], lt, w, 4 * b);
+                    out.copy_from_slice(&best);
+                    for (l, &f) in from.iter().enumerate().take(k.saturating_sub(4 * b)) {
+                        bp[4 * b + l] = f as u8;
                     }
                 }
             }
@@ -2194,22 +2187,10 @@ fn viterbi_dense_any<const AVX2: bool>(
     score
 }
 
-/// One frame of [`viterbi_dense_any`] for chains of `4·NB` padded states: every state's best
-/// predecessor at once, so that the `NB` lane groups' comparison chains run side by side.
-#[inline(always)]
-fn viterbi_frame<const NB: usize>(prev: &[f64], lt: &[f64], next: &mut [f64], bp: &mut [u8]) {
-    let k = prev.len();
-    let (best, from) = viterbi_lanes::<NB>(prev, lt, 4 * NB, 0);
-    for (b, (lanes, out)) in best.iter().zip(next.chunks_exact_mut(4)).enumerate() {
-        out.copy_from_slice(lanes);
-        for (l, &f) in from[b].iter().enumerate().take(k.saturating_sub(4 * b)) {
-            bp[4 * b + l] = f as u8;
-        }
-    }
-}
-
-/// [`viterbi_frame`] in AVX2 intrinsics: the compiler's own vectorisation of the lane loops
-/// turned the comparisons of some groups back into branches.
+/// One frame of [`viterbi_dense_any`] for chains of `4·NB` padded states in AVX2 intrinsics:
+/// every state's best predecessor at once, so that the `NB` lane groups' comparison chains run
+/// side by side (the compiler's own vectorisation of such lane loops turned the comparisons of
+/// some groups back into branches).
 ///
 /// # Safety
 /// AVX2 present; `lt.len() >= prev.len() * 4·NB`, `next.len() >= 4·NB`, `bp.len() >= prev.len()`.
@@ -2246,27 +2227,20 @@ unsafe fn viterbi_frame_avx2<const NB: usize>(prev: &[f64], lt: &[f64], next: &m
     }
 }
 
-/// For the `4·NB` states from `first` on (rows of `lt` are `w` wide): the best δ_{t−1}(i) + ln a_ij
+/// For the four states from `first` on (rows of `lt` are `w` wide): the best δ_{t−1}(i) + ln a_ij
 /// over i in increasing order (a strictly larger value replaces the best: ties go to the lower
 /// i) and the winning i, held as a double so that the choice stays a vector blend.
 #[inline(always)]
-fn viterbi_lanes<const NB: usize>(
-    prev: &[f64],
-    lt: &[f64],
-    w: usize,
-    first: usize,
-) -> ([[f64; 4]; NB], [[f64; 4]; NB]) {
-    let mut best = [[f64::NEG_INFINITY; 4]; NB];
-    let mut from = [[0.0f64; 4]; NB];
+fn viterbi_lanes(prev: &[f64], lt: &[f64], w: usize, first: usize) -> ([f64; 4], [f64; 4]) {
+    let mut best = [f64::NEG_INFINITY; 4];
+    let mut from = [0.0f64; 4];
     for (i, &p) in prev.iter().enumerate() {
-        let row = &lt[i * w + first..i * w + first + 4 * NB];
-        for b in 0..NB {
-            for l in 0..4 {
-                let v = p + row[4 * b + l];
-                let better = v > best[b][l];
-                best[b][l] = if better { v } else { best[b][l] };
-                from[b][l] = if better { i as f64 } else { from[b][l] };
-            }
+        let row = &lt[i * w + first..i * w + first + 4];
+        for l in 0..4 {
+            let v = p + row[l];
+            let better = v > best[l];
+            best[l] = if better { v } else { best[l] };
+            from[l] = if better { i as f64 } else { from[l] };
         }
     }
     (best, from)

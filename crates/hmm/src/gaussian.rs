@@ -494,9 +494,23 @@ impl GaussianHmm {
 
     /// [`Self::prepare`] into `z` (replacing its contents, reusing its capacity).
     fn prepare_into(&self, x: &[f64], center: &[f64], z: &mut Vec<f64>) {
-        let width = if self.covariance == Covariance::Diagonal { 2 * self.dim } else { self.dim };
-        grow_zeroed(z, x.len() / self.dim * width);
-        self.prepare_rows(x, center, z);
+        self.prepare_all(x, center, z, false);
+    }
+
+    /// [`Self::prepare_into`], in blocks of [`ROW_BLOCK`] frames on the thread pool when
+    /// `parallel`: the prepared copy of a long sequence is megabytes, whose first touch is then
+    /// shared between the threads.
+    fn prepare_all(&self, x: &[f64], center: &[f64], z: &mut Vec<f64>, parallel: bool) {
+        let d = self.dim;
+        let width = if self.covariance == Covariance::Diagonal { 2 * d } else { d };
+        let rows = x.len() / d;
+        grow_zeroed(z, rows * width);
+        let fill = |(x, z): (&[f64], &mut [f64])| self.prepare_rows(x, center, z);
+        if parallel && rows > ROW_BLOCK {
+            x.par_chunks(ROW_BLOCK * d).zip(z.par_chunks_mut(ROW_BLOCK * width)).for_each(fill);
+        } else {
+            fill((x, &mut z[..]));
+        }
     }
 
     /// Runs `f` on the prepared copy of `rows` (at most a [`ROW_BLOCK`] of frames), made in this
@@ -750,16 +764,7 @@ impl GaussianHmm {
             let width = if full { d } else { 2 * d };
             let whole = n * width * 8 <= prepared_whole_bytes();
             let (x, stride) = if whole {
-                // In blocks on the thread pool when there are several, so that both threads take
-                // the first touches of the copy's pages (the values do not depend on it).
-                let all = seqs.all();
-                grow_zeroed(z, n * width);
-                let fill = |(rows, out): (&[f64], &mut [f64])| self.prepare_rows(rows, &center, out);
-                if config.parallel && n > ROW_BLOCK {
-                    all.par_chunks(ROW_BLOCK * d).zip(z.par_chunks_mut(ROW_BLOCK * width)).for_each(fill);
-                } else {
-                    fill((all, &mut z[..]));
-                }
+                self.prepare_all(seqs.all(), &center, z, config.parallel);
                 (&z[..], width)
             } else {
                 (seqs.all(), d)
