@@ -10,7 +10,11 @@ Cases (issue 3):
 Both start from the same parameters (hmmlearn `init_params=""`, mneme `--init-from`), use
 hmmlearn's M-step (`--hmmlearn-priors`) and run every iteration; the log-likelihood histories
 are compared as a check that both did the same work. mneme's times are measured inside the
-process (no start-up or file I/O); hmmlearn's around `fit`/`decode`/`score`.
+process (no start-up or file I/O); hmmlearn's around `fit`/`decode`/`score`. Each fit runs
+REPEATS times from the same start on both sides; the table gives the first fit (mneme's pays for
+the first touch of its buffers, a fresh process's page faults) and the best of the repeats (the
+steady cost per iteration, as in a Python session or the daemon, and less exposed to noise).
+(The stream has 11 852 frames, so case A's "T = 12000" is all of it.)
 
     make peers && cargo build --release -p mneme-cli && .venv-peers/bin/python benches/hmm_peer.py
 """
@@ -53,13 +57,17 @@ def settle():
     time.sleep(0.5)
 
 
+REPEATS = 3
+
+
 def run_mneme(tmp, X, lengths, init, iterations, single_thread=False):
     np.save(tmp / "x.npy", X)
     settle()
     (tmp / "init.json").write_text(init)
     args = [str(MNEME), "hmm", "fit", "--input", str(tmp / "x.npy"), "--lengths", ",".join(map(str, lengths)),
             "--init-from", str(tmp / "init.json"), "--init-params", "", "--iterations", str(iterations), "--tol", "-1",
-            "--hmmlearn-priors", "--out", str(tmp / "model.json"), "--json", str(tmp / "report.json")]
+            "--hmmlearn-priors", "--repeats", str(REPEATS), "--out", str(tmp / "model.json"),
+            "--json", str(tmp / "report.json")]
     if single_thread:
         args.append("--single-thread")
     r = subprocess.run(args, capture_output=True, text=True)
@@ -69,11 +77,15 @@ def run_mneme(tmp, X, lengths, init, iterations, single_thread=False):
 
 
 def hmmlearn_fit(X, lengths, k, startprob, transmat, means, covars, iterations):
-    m = hmm.GaussianHMM(k, covariance_type="diag", n_iter=iterations, tol=-np.inf, init_params="", params="stmc")
-    m.startprob_, m.transmat_, m.means_, m.covars_ = startprob, transmat, means, covars
-    t0 = time.perf_counter()
-    m.fit(X, lengths)
-    return m, (time.perf_counter() - t0) / iterations
+    """The fitted model and its time per iteration: of the first fit, and the best of REPEATS."""
+    times = []
+    for _ in range(REPEATS):
+        m = hmm.GaussianHMM(k, covariance_type="diag", n_iter=iterations, tol=-np.inf, init_params="", params="stmc")
+        m.startprob_, m.transmat_, m.means_, m.covars_ = startprob, transmat, means, covars
+        t0 = time.perf_counter()
+        m.fit(X, lengths)
+        times.append((time.perf_counter() - t0) / iterations)
+    return m, times[0], min(times)
 
 
 def agree(a, b):
@@ -94,9 +106,11 @@ def main() -> None:
         trans = np.full((k, k), 0.1 / (k - 1)) + np.eye(k) * (0.9 - 0.1 / (k - 1))
         means = X[np.linspace(0, len(X) - 1, k).astype(int)]
         covars = np.tile(X.var(axis=0), (k, 1))
-        ref, t_ref = hmmlearn_fit(X, [len(X)], k, start, trans, means, covars, 10)
+        ref, t_ref, t_best = hmmlearn_fit(X, [len(X)], k, start, trans, means, covars, 10)
         rep = run_mneme(tmp, X, [len(X)], model_json(k, d, "Ergodic", start, trans, means, covars), 10)
-        rows.append(("A fit, K=10 ergodic, T=12000, per iteration", t_ref, rep["seconds_per_iteration"], agree(rep["history"], ref.monitor_.history)))
+        diff = agree(rep["history"], ref.monitor_.history)
+        rows.append((f"A fit, K=10 ergodic, T={len(X)}, per iteration, first fit", t_ref, rep["seconds_per_iteration"], diff))
+        rows.append((f"A fit, same, best of {REPEATS} fits", t_best, rep["best_seconds_per_iteration"], diff))
 
         # C: Viterbi and scoring over T=12000 with the trained model.
         (tmp / "trained.json").write_text((tmp / "model.json").read_text())
@@ -132,18 +146,21 @@ def main() -> None:
         parts = np.array_split(np.arange(100), k)
         means = np.array([XB[:100][p].mean(axis=0) for p in parts])
         covars = np.tile(XB.var(axis=0), (k, 1))
-        ref, t_ref = hmmlearn_fit(XB, lengths, k, start, trans, means, covars, 20)
+        ref, t_ref, t_best = hmmlearn_fit(XB, lengths, k, start, trans, means, covars, 20)
         init = model_json(k, d, "LeftToRight", start, trans, means, covars)
         rep2 = run_mneme(tmp, XB, lengths, init, 20)
         rep1 = run_mneme(tmp, XB, lengths, init, 20, single_thread=True)
-        rows.append(("B fit, 60 x 100 frames, K=8 LR, per iteration (2 threads)", t_ref, rep2["seconds_per_iteration"], agree(rep2["history"], ref.monitor_.history)))
-        rows.append(("B fit, same, 1 thread", t_ref, rep1["seconds_per_iteration"], agree(rep1["history"], ref.monitor_.history)))
+        diff2, diff1 = agree(rep2["history"], ref.monitor_.history), agree(rep1["history"], ref.monitor_.history)
+        rows.append(("B fit, 60 x 100 frames, K=8 LR, per iteration (2 threads), first fit", t_ref, rep2["seconds_per_iteration"], diff2))
+        rows.append((f"B fit, same, best of {REPEATS} fits", t_best, rep2["best_seconds_per_iteration"], diff2))
+        rows.append(("B fit, same, 1 thread, first fit", t_ref, rep1["seconds_per_iteration"], diff1))
+        rows.append((f"B fit, same, 1 thread, best of {REPEATS} fits", t_best, rep1["best_seconds_per_iteration"], diff1))
 
     print(f"machine: {platform.machine()}, {platform.python_implementation()} {platform.python_version()}, hmmlearn {hmmlearn.__version__}, numpy {np.__version__}")
     print(f"data: real features, D = {d}; identical initial parameters; every iteration run")
-    print(f"{'case':<58} {'hmmlearn':>10} {'mneme':>10} {'ratio':>8} {'rel. diff':>10}")
+    print(f"{'case':<66} {'hmmlearn':>10} {'mneme':>10} {'ratio':>8} {'rel. diff':>10}")
     for name, a, b, diff in rows:
-        print(f"{name:<58} {a * 1e3:>8.2f}ms {b * 1e3:>8.3f}ms {a / b:>7.1f}x {diff:>10.1e}")
+        print(f"{name:<66} {a * 1e3:>8.2f}ms {b * 1e3:>8.3f}ms {a / b:>7.1f}x {diff:>10.1e}")
     print(f"Viterbi paths identical on {100 * same_path:.2f} % of frames")
 
 

@@ -89,6 +89,10 @@ pub struct FitArgs {
     /// Train on one thread.
     #[arg(long)]
     pub single_thread: bool,
+    /// Run the fit this many times from the same start, for timing: the first fit in a process
+    /// also pays for its buffers' first touch; the report gives every fit's time per iteration.
+    #[arg(long, default_value_t = 1)]
+    pub repeats: usize,
     /// Where to write the trained model (JSON).
     #[arg(long)]
     pub out: PathBuf,
@@ -187,9 +191,20 @@ fn fit(args: FitArgs) -> Result<()> {
         ..TrainConfig::default()
     };
     let prior = if args.hmmlearn_priors { GaussianPrior::hmmlearn() } else { GaussianPrior::default() };
-    let started = Instant::now();
-    let report = model.fit(&seqs, &config, &prior)?;
-    let seconds = started.elapsed().as_secs_f64();
+    // Every repeat starts from the same model; training is deterministic, so all end the same.
+    let start = model.clone();
+    let mut per_fit = Vec::with_capacity(args.repeats.max(1));
+    let mut report = None;
+    for _ in 0..args.repeats.max(1) {
+        model = start.clone();
+        let started = Instant::now();
+        report = Some(model.fit(&seqs, &config, &prior)?);
+        per_fit.push(started.elapsed().as_secs_f64());
+    }
+    let report = report.expect("at least one fit");
+    let seconds = per_fit[0];
+    let per_iteration: Vec<f64> = per_fit.iter().map(|s| s / report.iterations as f64).collect();
+    let best = per_iteration.iter().copied().fold(f64::INFINITY, f64::min);
     std::fs::write(&args.out, serde_json::to_string(&model)?)
         .with_context(|| format!("writing {}", args.out.display()))?;
     println!(
@@ -199,6 +214,9 @@ fn fit(args: FitArgs) -> Result<()> {
         report.history.last().copied().unwrap_or(f64::NAN),
         1e3 * seconds / report.iterations as f64
     );
+    if per_fit.len() > 1 {
+        println!("best of {} fits: {:.3} ms per iteration", per_fit.len(), 1e3 * best);
+    }
     if let Some(path) = &args.json {
         write_json(
             path,
@@ -206,6 +224,7 @@ fn fit(args: FitArgs) -> Result<()> {
                 "frames": seqs.frames(), "dim": dim, "sequences": seqs.len(),
                 "history": report.history, "iterations": report.iterations, "converged": report.converged,
                 "seconds": seconds, "seconds_per_iteration": seconds / report.iterations as f64,
+                "repeat_seconds_per_iteration": per_iteration, "best_seconds_per_iteration": best,
             }),
         )?;
     }
