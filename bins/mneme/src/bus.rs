@@ -79,10 +79,10 @@ pub fn publish(args: PublishArgs) -> Result<()> {
     let started = Instant::now();
     // A termination request (SIGINT, SIGTERM) stops at the next frame: the node's wait reports it.
     let mut stopped = false;
-    // With --stamp-now the stamp is taken when the frame is ready to go (after IK's forward
-    // kinematics for markers), so that it measures publish-to-ingest latency only.
-    let wall =
-        || -> Result<u64> { Ok(std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH)?.as_nanos() as u64) };
+    // With --stamp-now the stamp is taken in shared memory right before the send (after the
+    // markers' forward kinematics and the sample's loan and copy), so that it measures
+    // publish-to-ingest latency only.
+    let wall = || std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).map_or(0, |d| d.as_nanos() as u64);
     'passes: loop {
         for (t, pose) in rec.times.iter().zip(&rec.poses) {
             let at = pass as f64 * period + (t - t0);
@@ -99,17 +99,19 @@ pub fn publish(args: PublishArgs) -> Result<()> {
                 model.forward_kinematics(pose, &mut links)?;
                 set.positions(&links, &mut points)?;
                 let xyz: Vec<[f64; 3]> = points.iter().map(|p| [p.x, p.y, p.z]).collect();
-                let mut frame = mneme_bus::MarkerFrame::new(sequence, ns, args.subject, &xyz, &valid)?;
+                let frame = mneme_bus::MarkerFrame::new(sequence, ns, args.subject, &xyz, &valid)?;
                 if args.stamp_now {
-                    frame.timestamp_ns = wall()?;
+                    publisher.send_markers_stamped(frame, wall)?;
+                } else {
+                    publisher.send_markers(frame)?;
                 }
-                publisher.send_markers(frame)?;
             } else {
-                let mut frame = PoseFrame::from_pose(sequence, ns, args.subject, pose)?;
+                let frame = PoseFrame::from_pose(sequence, ns, args.subject, pose)?;
                 if args.stamp_now {
-                    frame.timestamp_ns = wall()?;
+                    publisher.send_pose_stamped(frame, wall)?;
+                } else {
+                    publisher.send_pose(frame)?;
                 }
-                publisher.send_pose(frame)?;
             }
             sequence += 1;
         }

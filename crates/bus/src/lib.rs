@@ -795,6 +795,29 @@ impl InputPublisher {
         Ok(())
     }
 
+    /// Sends one pose frame stamped by `stamp` (wall-clock nanoseconds) in shared memory right
+    /// before the send, after the sample was loaned and filled, then wakes the daemon. The stamp
+    /// then times the publish itself (the send, the daemon noticing and taking the sample), not
+    /// the publisher's loan and copy, which the daemon's latency figures should not include.
+    pub fn send_pose_stamped(&self, frame: PoseFrame, stamp: impl FnOnce() -> u64) -> Result<()> {
+        self.settle();
+        let mut sample = self.pose_publisher.loan_uninit().map_err(BusError::ipc)?.write_payload(frame);
+        sample.payload_mut().timestamp_ns = stamp();
+        sample.send().map_err(BusError::ipc)?;
+        self.notify();
+        Ok(())
+    }
+
+    /// [`Self::send_pose_stamped`] for a marker frame.
+    pub fn send_markers_stamped(&self, frame: MarkerFrame, stamp: impl FnOnce() -> u64) -> Result<()> {
+        self.settle();
+        let mut sample = self.marker_publisher.loan_uninit().map_err(BusError::ipc)?.write_payload(frame);
+        sample.payload_mut().timestamp_ns = stamp();
+        sample.send().map_err(BusError::ipc)?;
+        self.notify();
+        Ok(())
+    }
+
     /// Subscribers of the poses service (the daemon is one).
     pub fn pose_subscribers(&self) -> usize {
         self.poses.dynamic_config().number_of_subscribers()
