@@ -114,22 +114,26 @@ def main() -> None:
 
         # C: Viterbi and scoring over T=12000 with the trained model.
         (tmp / "trained.json").write_text((tmp / "model.json").read_text())
-        t0 = time.perf_counter()
-        for _ in range(3):
+        t_dec, t_score = [], []
+        for _ in range(5):
+            t0 = time.perf_counter()
             lp_ref, path_ref = ref.decode(X)
-        t_dec = (time.perf_counter() - t0) / 3
-        t0 = time.perf_counter()
-        for _ in range(3):
+            t_dec.append(time.perf_counter() - t0)
+        for _ in range(5):
+            t0 = time.perf_counter()
             ll_ref = ref.score(X)
-        t_score = (time.perf_counter() - t0) / 3
+            t_score.append(time.perf_counter() - t0)
         np.save(tmp / "x.npy", X)
         settle()
         subprocess.run([str(MNEME), "hmm", "score", "--model", str(tmp / "trained.json"), "--input", str(tmp / "x.npy"),
                         "--repeats", "5", "--json", str(tmp / "score.json")], check=True, capture_output=True)
         sc = json.loads((tmp / "score.json").read_text())
         same_path = float(np.mean(np.array(sc["viterbi_path"]) == path_ref))
-        rows.append(("C Viterbi (decode), T=12000, K=10", t_dec, sc["decode_seconds"], abs(sc["viterbi_logprob"] - lp_ref) / abs(lp_ref)))
-        rows.append(("C forward score, T=12000, K=10", t_score, sc["score_seconds"], abs(sc["log_likelihood"] - ll_ref) / abs(ll_ref)))
+        dv, ds = abs(sc["viterbi_logprob"] - lp_ref) / abs(lp_ref), abs(sc["log_likelihood"] - ll_ref) / abs(ll_ref)
+        rows.append((f"C Viterbi (decode), T={len(X)}, K=10, mean of 5", np.mean(t_dec), sc["decode_seconds"], dv))
+        rows.append(("C Viterbi, best of 5", min(t_dec), sc["decode_best_seconds"], dv))
+        rows.append(("C forward score, mean of 5", np.mean(t_score), sc["score_seconds"], ds))
+        rows.append(("C forward score, best of 5", min(t_score), sc["score_best_seconds"], ds))
 
         # B: 60 sequences x 100 frames, K=8 left-to-right, 20 iterations.
         k = 8

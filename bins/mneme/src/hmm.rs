@@ -109,7 +109,8 @@ pub struct ScoreArgs {
     /// The model (JSON, as written by `mneme hmm fit --out`).
     #[arg(long)]
     pub model: PathBuf,
-    /// Repeat scoring and decoding this many times for timing.
+    /// Repeat scoring and decoding this many times for timing (the report gives the mean and the
+    /// best).
     #[arg(long, default_value_t = 1)]
     pub repeats: usize,
     /// Where to write the result (JSON: log-likelihood, Viterbi path and score, timing).
@@ -240,18 +241,24 @@ fn score(args: ScoreArgs) -> Result<()> {
     let lengths = lengths_or_all(&args.data.lengths, data.len() / dim);
     let seqs = Sequences::new(&data, dim, &lengths)?;
     let repeats = args.repeats.max(1);
-    let started = Instant::now();
+    // Each call timed on its own: the mean over the repeats and the best one.
     let mut ll = 0.0;
+    let mut score_times = Vec::with_capacity(repeats);
     for _ in 0..repeats {
+        let started = Instant::now();
         ll = model.score(&seqs)?;
+        score_times.push(started.elapsed().as_secs_f64());
     }
-    let score_s = started.elapsed().as_secs_f64() / repeats as f64;
-    let started = Instant::now();
     let mut decoded = (0.0, Vec::new());
+    let mut decode_times = Vec::with_capacity(repeats);
     for _ in 0..repeats {
+        let started = Instant::now();
         decoded = model.decode(&seqs)?;
+        decode_times.push(started.elapsed().as_secs_f64());
     }
-    let decode_s = started.elapsed().as_secs_f64() / repeats as f64;
+    let mean = |v: &[f64]| v.iter().sum::<f64>() / v.len() as f64;
+    let best = |v: &[f64]| v.iter().copied().fold(f64::INFINITY, f64::min);
+    let (score_s, decode_s) = (mean(&score_times), mean(&decode_times));
     println!(
         "log-likelihood {ll:.6} ({:.4} per frame), Viterbi log-probability {:.6}; score {:.3} ms, decode {:.3} ms",
         ll / seqs.frames() as f64,
@@ -265,6 +272,7 @@ fn score(args: ScoreArgs) -> Result<()> {
             &serde_json::json!({
                 "frames": seqs.frames(), "log_likelihood": ll, "viterbi_logprob": decoded.0, "viterbi_path": decoded.1,
                 "score_seconds": score_s, "decode_seconds": decode_s,
+                "score_best_seconds": best(&score_times), "decode_best_seconds": best(&decode_times),
             }),
         )?;
     }
