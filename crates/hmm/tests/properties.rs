@@ -139,6 +139,50 @@ fn training_is_deterministic_and_independent_of_threads() {
     assert_eq!(a, c);
 }
 
+/// Many sequences (4 000 frames in 40, so that the E-step's products run over several blocks of
+/// frames and forward-backward over sequences in parallel): every iteration's log-likelihood is
+/// the score of the model the previous iterations left, i.e. each sequence counted once, and the
+/// fit is bitwise the same on one thread and on the pool. Both topologies, as they take different
+/// forward-backward passes (banded ones in pairs).
+#[test]
+fn training_on_many_sequences_counts_each_once_on_any_number_of_threads() {
+    let raw = [0.3, -0.7, 0.9, 0.1, -0.2, 0.5, -0.9, 0.4, 0.8, -0.1];
+    let lengths: Vec<usize> = (0..40).map(|i| 60 + (i * 37) % 81).collect();
+    for topology in [Topology::Ergodic, Topology::LeftToRight] {
+        let truth = model_from(4, 3, topology, &raw);
+        let mut x = Vec::new();
+        for (i, &len) in lengths.iter().enumerate() {
+            x.extend(truth.sample(len, i as u64).unwrap().0);
+        }
+        let seqs = Sequences::new(&x, 3, &lengths).unwrap();
+        let fit = |iterations, parallel| {
+            let mut m = GaussianHmm::new(4, 3, Covariance::Diagonal, topology).unwrap();
+            let config = TrainConfig {
+                max_iter: iterations,
+                tolerance: Tolerance::Absolute(f64::NEG_INFINITY),
+                parallel,
+                seed: 5,
+                ..TrainConfig::default()
+            };
+            let r = m.fit(&seqs, &config, &GaussianPrior::default()).unwrap();
+            (m, r)
+        };
+        let (a, ra) = fit(4, true);
+        let (b, rb) = fit(4, false);
+        assert_eq!(a, b, "{topology:?}: bitwise identical parameters");
+        assert_eq!(ra, rb);
+        for j in 1..4 {
+            let (m, _) = fit(j, true);
+            let ll = m.score(&seqs).unwrap();
+            assert!(
+                (ll - ra.history[j]).abs() <= 1e-9 * ll.abs(),
+                "{topology:?} iteration {j}: {ll} vs {}",
+                ra.history[j]
+            );
+        }
+    }
+}
+
 #[test]
 fn training_recovers_a_known_model() {
     let mut truth = GaussianHmm::new(3, 2, Covariance::Diagonal, Topology::Ergodic).unwrap();
