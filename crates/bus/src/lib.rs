@@ -801,9 +801,7 @@ impl InputPublisher {
     /// the publisher's loan and copy, which the daemon's latency figures should not include.
     pub fn send_pose_stamped(&self, frame: PoseFrame, stamp: impl FnOnce() -> u64) -> Result<()> {
         self.settle();
-        let mut sample = self.pose_publisher.loan_uninit().map_err(BusError::ipc)?.write_payload(frame);
-        sample.payload_mut().timestamp_ns = stamp();
-        sample.send().map_err(BusError::ipc)?;
+        send_stamped(&self.pose_publisher, frame, |f| &mut f.timestamp_ns, stamp)?;
         self.notify();
         Ok(())
     }
@@ -811,9 +809,7 @@ impl InputPublisher {
     /// [`Self::send_pose_stamped`] for a marker frame.
     pub fn send_markers_stamped(&self, frame: MarkerFrame, stamp: impl FnOnce() -> u64) -> Result<()> {
         self.settle();
-        let mut sample = self.marker_publisher.loan_uninit().map_err(BusError::ipc)?.write_payload(frame);
-        sample.payload_mut().timestamp_ns = stamp();
-        sample.send().map_err(BusError::ipc)?;
+        send_stamped(&self.marker_publisher, frame, |f| &mut f.timestamp_ns, stamp)?;
         self.notify();
         Ok(())
     }
@@ -939,6 +935,20 @@ pub fn pose_subscriber(
 pub fn request_status(prefix: &str, kind: u32, timeout: std::time::Duration) -> Result<StatusReply> {
     let request = ControlRequest { version: BUS_VERSION, reserved: 0, kind };
     request_once(&ServiceNames::new(prefix).control, request, timeout)
+}
+
+/// Loans a sample, writes `frame` into it, sets the field `time` points at to `stamp()` and
+/// sends it (see [`InputPublisher::send_pose_stamped`]).
+fn send_stamped<T: Copy + std::fmt::Debug + ZeroCopySend>(
+    publisher: &Publisher<ipc::Service, T, ()>,
+    frame: T,
+    time: impl FnOnce(&mut T) -> &mut u64,
+    stamp: impl FnOnce() -> u64,
+) -> Result<()> {
+    let mut sample = publisher.loan_uninit().map_err(BusError::ipc)?.write_payload(frame);
+    *time(sample.payload_mut()) = stamp();
+    sample.send().map_err(BusError::ipc)?;
+    Ok(())
 }
 
 #[cfg(test)]
