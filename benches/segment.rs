@@ -1,8 +1,8 @@
 //! Criterion benches of the on-line segmenter's per-frame cost on real features (the 15 fixture clips
 //! in a shuffled 60 Hz stream): the issue's configuration (D = 35, m = 2, W = 0.5 s, L = 10 s), the
-//! defaults (W = 1 s) without and with 15 known states. Before timing, one simulated hour of frames
-//! is pushed through the first configuration and its buffer size is printed at the start and the end
-//! (it must not change).
+//! defaults (W = 1 s) without and with 15 known states, and without seen states. Before timing, one
+//! simulated hour of frames is pushed through the first configuration and its buffer size is printed
+//! after 10, 30 and 60 minutes (it must not change once the seen states are full).
 
 use criterion::{Criterion, criterion_group, criterion_main};
 use mneme::eval::{StreamConfig, build_stream, shuffled_order};
@@ -47,27 +47,33 @@ fn per_frame(c: &mut Criterion) {
     let (frames, known) = stream(dim);
     let issue = KlConfig { window: 0.5, ..KlConfig::at_rate(60.0) };
 
-    // One hour at 60 Hz: the state must stay the same size.
+    // One hour at 60 Hz: the state must stay the same size once the seen states are full.
     let mut seg = calibrated(dim, issue.clone(), &frames, None);
-    let before = seg.memory_bytes();
     let mut out = Vec::with_capacity(1024);
+    let mut sizes = Vec::new();
     let started = std::time::Instant::now();
     for i in 0..216_000 {
         seg.push(&frames[i % frames.len()], &mut out).unwrap();
         if out.len() > 1000 {
             out.clear();
         }
+        if [36_000, 108_000, 215_999].contains(&i) {
+            sizes.push(seg.memory_bytes());
+        }
     }
     eprintln!(
-        "one hour (216000 frames): state {} bytes before, {} after; {:.1} us/frame",
-        before,
-        seg.memory_bytes(),
+        "one hour (216000 frames): state {} / {} / {} bytes after 10 / 30 / 60 min ({} seen states); {:.1} us/frame",
+        sizes[0],
+        sizes[1],
+        sizes[2],
+        seg.seen_count(),
         started.elapsed().as_secs_f64() * 1e6 / 216_000.0
     );
 
-    let cases: [(&str, KlConfig, bool); 3] = [
+    let cases: [(&str, KlConfig, bool); 4] = [
         ("segment/kl_d35_m2_w0.5s_l10s_60hz", issue, false),
         ("segment/kl_defaults_d35_w1s_60hz", KlConfig::at_rate(60.0), false),
+        ("segment/kl_defaults_d35_w1s_60hz_no_seen", KlConfig { seen_states: 0, ..KlConfig::at_rate(60.0) }, false),
         ("segment/kl_defaults_d35_w1s_60hz_15_known", KlConfig::at_rate(60.0), true),
     ];
     for (name, config, with_known) in cases {

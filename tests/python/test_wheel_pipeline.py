@@ -182,6 +182,19 @@ def test_segmenter_known_states_and_baseline(stream):
     assert len(base.push_many(X) + base.flush()) > 0
 
 
+def test_segmenter_seen_states(stream):
+    # The stream played twice: the second time, motions closed the first time are entered as seen states.
+    d, X = stream
+    XX = np.vstack([X, X])
+    seg = mneme.Segmenter(rate=30.0)
+    out = seg.push_many(XX) + seg.flush()
+    assert seg.params["seen_states"] == 16
+    assert any(isinstance(b["next"], dict) and "seen" in b["next"] for b in out), out
+    plain = mneme.Segmenter(rate=30.0, seen_states=0)
+    out = plain.push_many(XX) + plain.flush()
+    assert not any(isinstance(b["next"], dict) and "seen" in b["next"] for b in out)
+
+
 def channels(d):
     return (d / "s.csv").read_text().splitlines()[0].split(",")[1:]
 

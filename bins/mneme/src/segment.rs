@@ -201,6 +201,7 @@ fn state_json(s: SegmentState) -> serde_json::Value {
     match s {
         SegmentState::Window(f) => json!({"window": f}),
         SegmentState::Known(id) => json!({"known": id}),
+        SegmentState::Seen(id) => json!({"seen": id}),
         SegmentState::Unassigned => serde_json::Value::Null,
     }
 }

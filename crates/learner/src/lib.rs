@@ -161,13 +161,16 @@ impl LearnerConfig {
         Ok(self)
     }
 
-    /// The segmenter's parameters as the learner runs them (the verification off unless
-    /// `verify_switches`).
+    /// The segmenter's parameters as the learner runs them: the verification off unless
+    /// `verify_switches`, and no seen states. The learner's own leaves are its seen segments: they
+    /// scaffold the segmenter, and unlike the segmenter's seen states they are in the memory, so a
+    /// learner resumed from a snapshot continues exactly as the one that wrote it.
     pub fn segmenter_config(&self) -> KlConfig {
         let mut c = self.segmenter.clone();
         if !self.verify_switches {
             c.verify_block = 0.0;
         }
+        c.seen_states = 0;
         c
     }
 

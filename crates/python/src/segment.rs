@@ -24,6 +24,11 @@ fn state<'py>(py: Python<'py>, s: SegmentState) -> PyResult<Bound<'py, PyAny>> {
             d.set_item("known", id)?;
             d.into_any()
         }
+        SegmentState::Seen(id) => {
+            let d = PyDict::new(py);
+            d.set_item("seen", id)?;
+            d.into_any()
+        }
         SegmentState::Unassigned => py.None().into_bound(py),
     })
 }

@@ -37,8 +37,8 @@
 //! distance of warm-up points, the usual median rule), and that MMD² is divided by
 //! [`VERIFY_FLOOR`] plus the larger MMD² between the two halves of either block. A switch is reported
 //! when this contrast reaches `verify_threshold`: the two sides must differ more than each side
-//! differs within itself. Switches into or out of a known state are not verified: a known state
-//! holds every phase of its primitive, so matching it is evidence enough. Reports wait until the
+//! differs within itself. Switches into or out of a caller's known state are not verified: a known
+//! state holds every phase of its primitive, so matching it is evidence enough. Reports wait until the
 //! block after the change is complete (a further `B - lag - Δ` or so), and a dropped switch is still
 //! final for the path. The check costs `O((2B)²·m·D)` once per committed switch, not per frame.
 //!
@@ -47,6 +47,15 @@
 //! into it costs `known_switch_factor · C` (the `C - 2ς² ln K_s` of the paper), and its distance uses
 //! the weighted kernel `exp(-Δxᵀ W Δx / 4σ²)`. Known states never leave the history and can be
 //! replaced while the stream runs ([`KlSegmenter::set_known_states`]).
+//!
+//! Seen states. Besides the caller's known states, the segmenter scaffolds itself with what it has
+//! seen: every segment it reports that was decoded in a window state and lasts `seen_min_length` to
+//! `seen_max_length` seconds becomes a known state of its own ([`SegmentState::Seen`], weights from
+//! channel activity), the most recent `seen_states` of them kept. A motion that comes back is then
+//! entered whole, every phase at once, as with a known primitive; switches into or out of a seen
+//! state are verified like window switches, because a seen segment may hold part of a motion only.
+//! Seen states are kept across [`Segmenter::flush`] and known-state changes, and cost one known
+//! state's `O(W·m·D)` per frame each.
 //!
 //! Calibration. Unless given, the standardisation, `σ` (mean distance of an embedded point to its `d`
 //! nearest neighbours, over warm-up points thinned to about 20 Hz so that the rule does not depend on
@@ -122,6 +131,17 @@ pub struct KlConfig {
     /// whatever the units) over [`VERIFY_FLOOR`] plus the larger MMD² between the halves of either
     /// block.
     pub verify_threshold: f64,
+    /// How many of the segments this segmenter closed itself are kept as states (the most recent
+    /// ones; 0 keeps none). A seen segment is one more known state, built from its own frames: when
+    /// the motion comes again, the path can enter the whole of it at once, every phase included,
+    /// instead of switching from window to window. Switches into or out of a seen state are
+    /// verified like window switches.
+    pub seen_states: usize,
+    /// Shortest segment (s) kept as a seen state: shorter ones are mostly a phase of a motion, or a
+    /// transition.
+    pub seen_min_length: f64,
+    /// Longest segment (s) kept as a seen state: a longer one has mostly missed a change.
+    pub seen_max_length: f64,
 }
 
 impl Default for KlConfig {
@@ -148,6 +168,9 @@ impl Default for KlConfig {
             retrospective: true,
             verify_block: 2.5,
             verify_threshold: 0.35,
+            seen_states: 16,
+            seen_min_length: 1.5,
+            seen_max_length: 8.0,
         }
     }
 }
@@ -244,6 +267,8 @@ impl KnownState {
 #[derive(Debug, Clone)]
 struct KnownRuntime {
     id: u64,
+    /// A segment of the stream kept by the segmenter itself, not a caller's state.
+    seen: bool,
     weights: Vec<f64>,
     /// `weights` repeated for each delayed copy (length `m·D`).
     embedded_weights: Vec<f64>,
@@ -335,6 +360,16 @@ struct Core {
     verify_threshold: f64,
     /// Switches dropped by the verification (for diagnostics).
     rejected: usize,
+    /// Seen states kept at most, and the shortest and longest segment kept (frames).
+    seen_cap: usize,
+    seen_min: usize,
+    seen_max: usize,
+    /// Serial number of the next seen state.
+    seen_serial: u64,
+    /// Where the segment that the next reported boundary closes began (frame of this stream).
+    segment_start: usize,
+    /// Channel-activity rule of known states (threshold, inactive weight).
+    activity: (f64, f64),
 }
 
 impl Core {
@@ -376,6 +411,12 @@ impl Core {
             verify_gamma: 0.0,
             verify_threshold: 0.0,
             rejected: 0,
+            seen_cap: 0,
+            seen_min: 0,
+            seen_max: 0,
+            seen_serial: 0,
+            segment_start: 0,
+            activity: (0.1, 0.2),
         }
     }
 
@@ -383,6 +424,7 @@ impl Core {
         self.t = 0;
         self.last_commit = 0;
         self.committed_any = false;
+        self.segment_start = 0;
         self.candidates.clear();
         self.verifying.clear();
         for k in &mut self.known {
@@ -574,7 +616,7 @@ impl Core {
             kn.cost = c;
             if c < best_cost {
                 best_cost = c;
-                best = BestRecord { state: SegmentState::Known(kn.id), entry: kn.entry };
+                best = BestRecord { state: kn.state(), entry: kn.entry };
             }
         }
         self.optimum[t % orow] = best_cost;
@@ -836,14 +878,65 @@ impl Core {
 
     fn emit(&mut self, c: Candidate, decided_at: usize, out: &mut Vec<SegmentBoundary>) {
         let strength = self.state_distance(c.previous, c.next);
+        let frame = c.entry.saturating_sub(self.geo.boundary_lag);
         out.push(SegmentBoundary {
-            frame: c.entry.saturating_sub(self.geo.boundary_lag),
+            frame,
             switch_frame: c.entry,
             decided_at,
             strength,
             previous: c.previous,
             next: c.next,
         });
+        let start = std::mem::replace(&mut self.segment_start, frame);
+        // A segment decoded in a known or seen state is known already.
+        if matches!(c.previous, SegmentState::Window(_)) {
+            self.remember(start, frame);
+        }
+    }
+
+    /// Keeps the segment `[start, end)` as a seen state if its length qualifies and its frames are
+    /// still in the ring; the oldest seen state goes when there are more than `seen_cap`.
+    fn remember(&mut self, start: usize, end: usize) {
+        let len = end.saturating_sub(start);
+        let lag0 = self.geo.embedding_span();
+        if self.seen_cap == 0
+            || len < self.seen_min.max(lag0 + 1)
+            || len > self.seen_max
+            || self.t > start + self.raw_cap
+        {
+            return;
+        }
+        let rows: Vec<&[f64]> = (start..end).map(|i| self.frame(i)).collect();
+        let weights = activity_weights(&rows, self.activity.0, self.activity.1);
+        let rt = KnownRuntime::build(self.seen_serial, true, &rows, weights, self.geo, self.inv4s2, None);
+        self.seen_serial += 1;
+        if self.known.iter().filter(|k| k.seen).count() >= self.seen_cap
+            && let Some(oldest) = self.known.iter().position(|k| k.seen)
+        {
+            self.known.remove(oldest);
+        }
+        self.known.push(rt);
+        let kidx = self.known.len() - 1;
+        self.catch_up(kidx);
+    }
+
+    /// Brings a new known runtime's window sums up to date from the frames in the ring.
+    fn catch_up(&mut self, kidx: usize) {
+        let geo = self.geo;
+        let t_end = self.t;
+        let from = t_end.saturating_sub(2 * geo.window + geo.embedding_span() + 2);
+        for t in from..t_end {
+            self.update_known(kidx, t);
+        }
+    }
+
+    /// The known or seen runtime behind a state.
+    fn runtime(&self, s: SegmentState) -> Option<&KnownRuntime> {
+        match s {
+            SegmentState::Known(id) => self.known.iter().find(|k| !k.seen && k.id == id),
+            SegmentState::Seen(id) => self.known.iter().find(|k| k.seen && k.id == id),
+            _ => None,
+        }
     }
 
     fn flush(&mut self, decided_at: usize, out: &mut Vec<SegmentBoundary>) {
@@ -867,10 +960,7 @@ impl Core {
         let d = self.geo.embedding * self.dim;
         let weights: Vec<f64> = [b, a]
             .iter()
-            .find_map(|s| match s {
-                SegmentState::Known(id) => self.known.iter().find(|k| k.id == *id).map(|k| k.weights.clone()),
-                _ => None,
-            })
+            .find_map(|s| self.runtime(*s).map(|k| k.weights.clone()))
             .unwrap_or_else(|| vec![1.0; self.dim]);
         let mut pa = std::mem::take(&mut self.scratch_a);
         let mut pb = std::mem::take(&mut self.scratch_b);
@@ -928,7 +1018,7 @@ impl Core {
                 }
                 true
             }
-            SegmentState::Known(id) => match self.known.iter().find(|k| k.id == id) {
+            SegmentState::Known(_) | SegmentState::Seen(_) => match self.runtime(s) {
                 Some(k) => {
                     out.extend_from_slice(&k.points);
                     true
@@ -941,6 +1031,64 @@ impl Core {
 }
 
 impl KnownRuntime {
+    /// A runtime from standardised frames of the primitive (in time order) and its channel weights;
+    /// decoding state carried over from `old` (a state being rebuilt), else inactive.
+    fn build(
+        id: u64,
+        seen: bool,
+        z: &[&[f64]],
+        weights: Vec<f64>,
+        geo: KlGeometry,
+        inv4s2: f64,
+        old: Option<&KnownRuntime>,
+    ) -> Self {
+        let (w, lag0) = (geo.window, geo.embedding_span());
+        let dim = weights.len();
+        let d = geo.embedding * dim;
+        // Embedded points, evenly thinned to at most W (Kulić's known states hold L points).
+        let available = z.len() - lag0;
+        let n = available.min(w);
+        let mut points = Vec::with_capacity(n * d);
+        for p in 0..n {
+            let i = lag0 + (p * available) / n;
+            for j in 0..geo.embedding {
+                points.extend_from_slice(z[i - j * geo.delay]);
+            }
+        }
+        let mut self_sum = 0.0;
+        for a in points.chunks_exact(d) {
+            for b in points.chunks_exact(d) {
+                let mut e = 0.0;
+                for (c, (x, y)) in a.iter().zip(b).enumerate() {
+                    e += weights[c % dim] * (x - y) * (x - y);
+                }
+                self_sum += (-e * inv4s2).exp();
+            }
+        }
+        let embedded_weights: Vec<f64> = (0..d).map(|c| weights[c % dim]).collect();
+        Self {
+            id,
+            seen,
+            embedded_weights,
+            weights,
+            points,
+            n,
+            self_term: self_sum / (n * n) as f64,
+            d2w: vec![0.0; (lag0 + 1) * w],
+            kw: vec![0.0; (w + 1) * w],
+            window_self: 0.0,
+            cross: vec![0.0; w],
+            cost: old.map_or(0.0, |o| o.cost),
+            entry: old.map_or(0, |o| o.entry),
+            active: old.is_some_and(|o| o.active),
+        }
+    }
+
+    /// The decoder state this runtime stands for.
+    fn state(&self) -> SegmentState {
+        if self.seen { SegmentState::Seen(self.id) } else { SegmentState::Known(self.id) }
+    }
+
     fn distance(&self, w: usize) -> f64 {
         let cross: f64 = self.cross.iter().sum();
         let wf = w as f64;
@@ -1024,6 +1172,13 @@ impl KlSegmenter {
         if !(config.verify_threshold.is_finite() && config.verify_threshold >= 0.0) {
             return bad("verify_threshold must be non-negative");
         }
+        if !(config.seen_min_length.is_finite()
+            && config.seen_min_length >= 0.0
+            && config.seen_max_length.is_finite()
+            && config.seen_max_length >= config.seen_min_length)
+        {
+            return bad("need 0 <= seen_min_length <= seen_max_length");
+        }
         let delay = frames_of(config.delay, config.rate, 1);
         let window = frames_of(config.window, config.rate, 2);
         let history = frames_of(config.history, config.rate, 2);
@@ -1091,7 +1246,8 @@ impl KlSegmenter {
         self.calibration.as_ref()
     }
 
-    /// Bytes held by the segmenter's buffers: fixed once calibrated, whatever the stream length.
+    /// Bytes held by the segmenter's buffers: fixed once calibrated and the seen states are full,
+    /// whatever the stream length.
     pub fn memory_bytes(&self) -> usize {
         let f = std::mem::size_of::<f64>();
         let core = self.core.as_ref().map_or(0, |c| {
@@ -1127,6 +1283,11 @@ impl KlSegmenter {
         core + (self.warm.capacity() + self.scratch.capacity()) * f
     }
 
+    /// Seen states held now (at most `seen_states`).
+    pub fn seen_count(&self) -> usize {
+        self.core.as_ref().map_or(0, |c| c.known.iter().filter(|k| k.seen).count())
+    }
+
     /// Switches of the path that the verification dropped since the segmenter was made (the
     /// difference between the decoder's committed switches and the reported boundaries).
     pub fn rejected_switches(&self) -> usize {
@@ -1142,7 +1303,9 @@ impl KlSegmenter {
     /// the order given; empty before calibration.
     pub fn known_models(&self) -> Vec<(u64, Vec<f64>, Vec<f64>)> {
         match &self.core {
-            Some(core) => core.known.iter().map(|k| (k.id, k.points.clone(), k.weights.clone())).collect(),
+            Some(core) => {
+                core.known.iter().filter(|k| !k.seen).map(|k| (k.id, k.points.clone(), k.weights.clone())).collect()
+            }
             None => Vec::new(),
         }
     }
@@ -1191,13 +1354,13 @@ impl KlSegmenter {
         let Some(cal) = self.calibration.clone() else { return };
         let core = self.core.as_mut().expect("calibrated");
         let geo = self.geo;
-        let (dim, w, lag0) = (self.dim, geo.window, geo.embedding_span());
-        let d = geo.embedding * dim;
+        let (dim, first) = (self.dim, geo.first_window());
         let mut fresh = Vec::with_capacity(self.known.len());
         let mut rebuilt = Vec::new();
         for ks in &self.known {
+            let old = core.known.iter().find(|k| !k.seen && k.id == ks.id);
             if reuse.contains(&ks.id)
-                && let Some(old) = core.known.iter().find(|k| k.id == ks.id)
+                && let Some(old) = old
             {
                 fresh.push(old.clone());
                 continue;
@@ -1216,54 +1379,16 @@ impl KlSegmenter {
                 Some(w) => normalise_weights(w.clone()),
                 None => activity_weights(&z, self.config.activity_threshold, self.config.inactive_weight),
             };
-            // Embedded points, evenly thinned to at most W (Kulić's known states hold L points).
-            let available = z.len() - lag0;
-            let n = available.min(w);
-            let mut points = Vec::with_capacity(n * d);
-            for p in 0..n {
-                let i = lag0 + (p * available) / n;
-                for j in 0..geo.embedding {
-                    points.extend_from_slice(&z[i - j * geo.delay]);
-                }
-            }
-            let mut self_sum = 0.0;
-            for a in points.chunks_exact(d) {
-                for b in points.chunks_exact(d) {
-                    let mut e = 0.0;
-                    for (c, (x, y)) in a.iter().zip(b).enumerate() {
-                        e += weights[c % dim] * (x - y) * (x - y);
-                    }
-                    self_sum += (-e * core.inv4s2).exp();
-                }
-            }
-            let old = core.known.iter().find(|k| k.id == ks.id);
-            let embedded_weights: Vec<f64> = (0..d).map(|c| weights[c % dim]).collect();
-            let mut rt = KnownRuntime {
-                id: ks.id,
-                embedded_weights,
-                weights,
-                points,
-                n,
-                self_term: self_sum / (n * n) as f64,
-                d2w: vec![0.0; (lag0 + 1) * w],
-                kw: vec![0.0; (w + 1) * w],
-                window_self: 0.0,
-                cross: vec![0.0; w],
-                cost: old.map_or(0.0, |o| o.cost),
-                entry: old.map_or(0, |o| o.entry),
-                active: old.is_some_and(|o| o.active),
-            };
-            rt.active &= core.t > geo.first_window();
+            let rows: Vec<&[f64]> = z.iter().map(Vec::as_slice).collect();
+            let mut rt = KnownRuntime::build(ks.id, false, &rows, weights, geo, core.inv4s2, old);
+            rt.active &= core.t > first;
             fresh.push(rt);
         }
+        // Seen states stay as they are, after the caller's.
+        fresh.extend(core.known.iter().filter(|k| k.seen).cloned());
         core.known = fresh;
-        // Bring the new runtimes' window sums up to date from the frames in the ring.
-        let t_end = core.t;
-        let from = t_end.saturating_sub(2 * w + lag0 + 2);
         for kidx in rebuilt {
-            for t in from..t_end {
-                core.update_known(kidx, t);
-            }
+            core.catch_up(kidx);
         }
     }
 
@@ -1271,6 +1396,10 @@ impl KlSegmenter {
         let mut core =
             Core::new(self.geo, self.dim, calibration.sigma, calibration.switch_cost, self.config.known_switch_factor);
         core.retrospective = self.config.retrospective;
+        core.seen_cap = self.config.seen_states;
+        core.seen_min = (self.config.seen_min_length * self.config.rate).round() as usize;
+        core.seen_max = (self.config.seen_max_length * self.config.rate).round() as usize;
+        core.activity = (self.config.activity_threshold, self.config.inactive_weight);
         if self.geo.verify_block > 0 {
             core.verify_gamma = calibration.verify_gamma.unwrap_or(0.0);
             core.verify_threshold = self.config.verify_threshold;
@@ -1393,14 +1522,15 @@ fn normalise_weights(mut w: Vec<f64>) -> Vec<f64> {
 
 /// Per-channel weights from activity in standardised frames: 1 for channels whose variance reaches
 /// `threshold` times the mean variance, `inactive` otherwise, scaled to mean 1.
-pub fn activity_weights(frames: &[Vec<f64>], threshold: f64, inactive: f64) -> Vec<f64> {
-    let dim = frames.first().map_or(0, |f| f.len());
+pub fn activity_weights<F: AsRef<[f64]>>(frames: &[F], threshold: f64, inactive: f64) -> Vec<f64> {
+    let dim = frames.first().map_or(0, |f| f.as_ref().len());
     let n = frames.len() as f64;
-    let mut var = vec![0.0; dim];
-    for c in 0..dim {
-        let mean = frames.iter().map(|f| f[c]).sum::<f64>() / n;
-        var[c] = frames.iter().map(|f| (f[c] - mean).powi(2)).sum::<f64>() / n;
-    }
+    let var: Vec<f64> = (0..dim)
+        .map(|c| {
+            let mean = frames.iter().map(|f| f.as_ref()[c]).sum::<f64>() / n;
+            frames.iter().map(|f| (f.as_ref()[c] - mean).powi(2)).sum::<f64>() / n
+        })
+        .collect();
     let mean_var = var.iter().sum::<f64>() / dim.max(1) as f64;
     if mean_var.partial_cmp(&0.0) != Some(std::cmp::Ordering::Greater) {
         return vec![1.0; dim];

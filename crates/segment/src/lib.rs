@@ -8,7 +8,8 @@
 //! - [`KlSegmenter`]: Kohlmorgen and Lemm's on-line stochastic segmentation (a growing HMM whose
 //!   states are Gaussian-kernel densities of sliding windows of the delay-embedded stream, decoded by
 //!   on-line Viterbi with a switching cost), with Kulić's scaffolding by known primitives
-//!   ([`KnownState`]). Scale-dependent parameters calibrate themselves from a warm-up.
+//!   ([`KnownState`]) and by the segments it closed itself ([`SegmentState::Seen`]).
+//!   Scale-dependent parameters calibrate themselves from a warm-up.
 //! - [`WindowChangeDetector`]: a simple baseline that flags peaks of the standardised mean shift
 //!   between two adjacent windows.
 //!
@@ -35,6 +36,9 @@ pub enum SegmentState {
     Window(usize),
     /// A known state set by the caller (its identifier).
     Known(u64),
+    /// A segment the segmenter closed earlier and kept as a state (its serial number, counted from
+    /// 0 since the segmenter was made); see `KlConfig::seen_states`.
+    Seen(u64),
     /// No model state (baseline detectors, which do not assign states).
     Unassigned,
 }
@@ -73,7 +77,8 @@ pub trait Segmenter {
     fn push(&mut self, frame: &[f64], out: &mut Vec<SegmentBoundary>) -> Result<()>;
 
     /// Ends the stream: appends every boundary still pending, then resets the stream (the next push is
-    /// frame 0 of a new stream). Calibration and known states are kept.
+    /// frame 0 of a new stream). Calibration and known states (for [`KlSegmenter`], seen states
+    /// too) are kept.
     fn flush(&mut self, out: &mut Vec<SegmentBoundary>);
 }
 

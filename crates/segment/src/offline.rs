@@ -73,7 +73,8 @@ pub fn path_cost(p: &OfflineProblem, first: SegmentState, switches: &[(usize, Se
     let index = |s: SegmentState| match s {
         SegmentState::Window(f) => Some(f),
         SegmentState::Known(id) => p.known.iter().position(|k| k.id == id).map(|k| n + k),
-        SegmentState::Unassigned => None,
+        // The off-line problem has a fixed state set: no states seen along the way.
+        SegmentState::Seen(_) | SegmentState::Unassigned => None,
     };
     let Some(mut state) = index(first) else { return f64::INFINITY };
     let mut cost = 0.0;

@@ -134,6 +134,8 @@ fn forward_only_decoder_with_known_states_equals_the_exhaustive_program() {
         history: 1000.0,
         commit: 1000.0,
         retrospective: false,
+        // The exhaustive program has a fixed state set.
+        seen_states: 0,
         ..KlConfig::default()
     };
     let mut seg = KlSegmenter::with_calibration(3, config, fixed_calibration(3, 0.6, 3.0)).unwrap();
@@ -357,12 +359,14 @@ fn state_does_not_grow_with_the_stream() {
 fn flush_ends_the_stream_and_keeps_the_calibration() {
     let rate = 30.0;
     let (frames, _) = switching_stream(rate, 3, 3, &[0, 1, 2, 0], (3.0, 4.0), 21);
-    let mut seg = KlSegmenter::new(3, KlConfig::at_rate(rate)).unwrap();
+    // Without seen states, which a second epoch keeps (see below).
+    let config = KlConfig { seen_states: 0, ..KlConfig::at_rate(rate) };
+    let mut seg = KlSegmenter::new(3, config.clone()).unwrap();
     let first = segment_all(&mut seg, &frames).unwrap();
     assert_eq!(seg.frames(), 0);
     let cal = seg.calibration().unwrap().clone();
     let second = segment_all(&mut seg, &frames).unwrap();
-    let mut fresh = KlSegmenter::with_calibration(3, KlConfig::at_rate(rate), cal).unwrap();
+    let mut fresh = KlSegmenter::with_calibration(3, config, cal).unwrap();
     let third = segment_all(&mut fresh, &frames).unwrap();
     assert_eq!(second, third, "a second epoch is a fresh stream with the same calibration");
     assert_eq!(first.iter().map(|b| b.frame).collect::<Vec<_>>(), second.iter().map(|b| b.frame).collect::<Vec<_>>());
@@ -462,14 +466,19 @@ proptest::proptest! {
 /// longer than the window, shorter than the verification block, so each window sees one posture),
 /// and two fast modes in between. Returns frames and the true changes of motion.
 fn slow_cycle_stream(rate: f64, seed: u64) -> (Vec<Vec<f64>>, Vec<usize>) {
+    // (cyclic?, seconds, offset of the fast mode)
+    let plan = [(true, 9.6, 0.0), (false, 5.0, 3.0), (true, 7.2, 0.0), (false, 5.0, -3.0), (true, 9.6, 0.0)];
+    planned_stream(rate, seed, &plan)
+}
+
+/// Slow cycles and fast modes in the order of `plan`: (cyclic?, seconds, offset of the fast mode).
+fn planned_stream(rate: f64, seed: u64, plan: &[(bool, f64, f64)]) -> (Vec<Vec<f64>>, Vec<usize>) {
     let mut rng = ChaCha8Rng::seed_from_u64(seed);
     let noise = Normal::new(0.0, 0.05).unwrap();
     let dim = 4;
     let postures: Vec<Vec<f64>> = (0..3).map(|_| (0..dim).map(|_| rng.random_range(-2.0..2.0)).collect()).collect();
     let mut frames = Vec::new();
     let mut truth = Vec::new();
-    // (cyclic?, seconds, offset of the fast mode)
-    let plan = [(true, 9.6, 0.0), (false, 5.0, 3.0), (true, 7.2, 0.0), (false, 5.0, -3.0), (true, 9.6, 0.0)];
     let tau = std::f64::consts::TAU;
     for (i, &(cyclic, seconds, offset)) in plan.iter().enumerate() {
         if i > 0 {
@@ -508,8 +517,9 @@ fn verification_drops_the_phases_of_a_slow_cycle_and_keeps_changes_of_motion() {
         let mut s = KlSegmenter::new(4, config).unwrap();
         segment_all(&mut s, &frames).unwrap()
     };
-    let plain = run(KlConfig { verify_block: 0.0, ..KlConfig::at_rate(rate) });
-    let verified = run(KlConfig::at_rate(rate));
+    // Without seen states, so that both decoders have the same states to choose from.
+    let plain = run(KlConfig { verify_block: 0.0, seen_states: 0, ..KlConfig::at_rate(rate) });
+    let verified = run(KlConfig { seen_states: 0, ..KlConfig::at_rate(rate) });
     let frames_of = |b: &[SegmentBoundary]| b.iter().map(|x| x.frame).collect::<Vec<_>>();
     let tol = rate as usize;
     let (hit_plain, n, m_plain) = f1_within(&truth, &frames_of(&plain), tol);
@@ -551,4 +561,86 @@ fn a_calibration_without_the_verification_kernel_leaves_switches_unverified() {
     assert!(KlSegmenter::with_calibration(4, KlConfig::at_rate(rate), bad).is_err());
     assert!(KlSegmenter::new(4, KlConfig { verify_block: 20.0, ..KlConfig::at_rate(rate) }).is_err());
     assert!(KlSegmenter::new(4, KlConfig { verify_threshold: -1.0, ..KlConfig::at_rate(rate) }).is_err());
+}
+
+#[test]
+fn a_motion_seen_before_is_entered_whole() {
+    // A slow cycle (three postures, 2.4 s) comes back between two fast modes. Once a segment of each
+    // has closed, its recurrences are decoded in the state made from it.
+    let rate = 30.0;
+    let (a, b, c): ((bool, f64, f64), _, _) = ((true, 4.8, 0.0), (false, 3.0, 3.0), (false, 3.0, -3.0));
+    let plan = [a, b, a, c, a, b, a, c, a];
+    let motion_at = |truth: &[usize], frame: usize| {
+        let (cyclic, _, offset) = plan[truth.iter().filter(|&&t| t <= frame).count()];
+        (cyclic, offset.to_bits())
+    };
+    for seed in 0..4 {
+        let (frames, truth) = planned_stream(rate, seed, &plan);
+        let config = KlConfig::at_rate(rate);
+        let mut seg = KlSegmenter::new(4, config.clone()).unwrap();
+        let found = segment_all(&mut seg, &frames).unwrap();
+        let (hit, n, m) = f1_within(&truth, &found.iter().map(|x| x.frame).collect::<Vec<_>>(), rate as usize);
+        assert!(hit == n && m <= n + 1, "seed {seed}: truth {truth:?}, found {found:?}");
+        // The segments kept, in order: closed out of a window state, 1.5-8 s long.
+        let mut kept = Vec::new();
+        let mut start = 0;
+        for x in &found {
+            let len = (x.frame - start) as f64 / rate;
+            if matches!(x.previous, SegmentState::Window(_))
+                && (config.seen_min_length..=config.seen_max_length).contains(&len)
+            {
+                kept.push((start, x.frame));
+            }
+            start = x.frame;
+        }
+        let mut entered = 0;
+        for x in &found {
+            if let SegmentState::Seen(id) = x.next {
+                let (s, e) = kept[id as usize];
+                assert!(s < x.frame, "seed {seed}: a state seen before it closed");
+                let after = (x.frame + rate as usize).min(frames.len() - 1);
+                assert_eq!(
+                    motion_at(&truth, after),
+                    motion_at(&truth, (s + e) / 2),
+                    "seed {seed}: {x:?} from {s}..{e}"
+                );
+                entered += 1;
+            }
+        }
+        assert!(entered >= 5, "seed {seed}: {entered} recurrences decoded in seen states: {found:?}");
+        assert_eq!(seg.seen_count(), kept.len().min(config.seen_states));
+        // Without seen states, nothing is decoded in one.
+        let mut plain = KlSegmenter::new(4, KlConfig { seen_states: 0, ..config }).unwrap();
+        let found = segment_all(&mut plain, &frames).unwrap();
+        assert!(found.iter().all(|x| matches!(x.next, SegmentState::Window(_))));
+        assert_eq!(plain.seen_count(), 0);
+    }
+}
+
+#[test]
+fn seen_states_are_capped_and_kept_across_streams_and_known_state_changes() {
+    let rate = 30.0;
+    // Six modes in turn: with room for three seen states, every segment is new when it closes.
+    let order: Vec<usize> = (0..40).map(|i| i % 6).collect();
+    let (frames, _) = switching_stream(rate, 3, 6, &order, (2.0, 3.0), 5);
+    let config = KlConfig { seen_states: 3, ..KlConfig::at_rate(rate) };
+    let mut seg = KlSegmenter::new(3, config).unwrap();
+    let mut out = Vec::new();
+    let mut sizes = Vec::new();
+    for (i, f) in frames.iter().enumerate() {
+        seg.push(f, &mut out).unwrap();
+        if i == frames.len() / 2 || i == frames.len() - 1 {
+            sizes.push(seg.memory_bytes());
+        }
+    }
+    assert_eq!(seg.seen_count(), 3);
+    assert_eq!(sizes[0], sizes[1], "{sizes:?}");
+    // A new stream and new known states leave the seen states in place.
+    seg.flush(&mut out);
+    seg.set_known_states(vec![KnownState::new(7, frames[..90].to_vec())]).unwrap();
+    assert_eq!(seg.seen_count(), 3);
+    assert!(
+        KlSegmenter::new(3, KlConfig { seen_min_length: 3.0, seen_max_length: 2.0, ..KlConfig::at_rate(rate) })
+            .is_err()
+    );
 }
