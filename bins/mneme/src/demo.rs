@@ -298,7 +298,12 @@ on-line segmentation (Kohlmorgen-Lemm, default parameters, calibrated on the fir
             f1.join(", "),
             s.mean_delay.unwrap_or(f64::NAN),
             (stream.len() as f64 / stream.rate) / secs.max(1e-9),
-            if scaffold { format!("; {recognised} segments entered the right known clip") } else { String::new() }
+            if scaffold {
+                format!("; {recognised} segments entered the right known clip")
+            } else {
+                let seen = found.iter().filter(|b| matches!(b.next, SegmentState::Seen(_))).count();
+                format!("; {seen} segments entered one seen earlier in the stream")
+            }
         );
     }
     Ok(())
