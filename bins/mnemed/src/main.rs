@@ -8,7 +8,8 @@
 //! Threads: the ingest thread (main) receives frames, checks them (version, size, finite values,
 //! time order, duplicate and missing sequence numbers), counts every rejection by reason, and hands
 //! good frames to the learner thread through a bounded queue; it never waits for learning unless the
-//! queue policy is `block`. The learner thread runs the same pose pipeline as `mneme replay`,
+//! queue policy is `block`. It runs at real-time priority (`ingest_rt_priority`, when permitted)
+//! while it leaves its core idle most of the time (see `RealtimeGuard`). The learner thread runs the same pose pipeline as `mneme replay`,
 //! publishes learner events and writes snapshots (periodically, on request and at shutdown). A gap
 //! in time longer than `gap` seconds closes the open segment. SIGINT/SIGTERM: stop ingest, learn
 //! what is queued, close the open segment, write a snapshot, exit 0. On start the newest valid
@@ -88,6 +89,13 @@ struct Settings {
     /// Nice value of the learner and generator threads (0-19): higher lets the ingest thread and
     /// the rig's publisher take the CPU from them at once when both cores are busy.
     learner_nice: i32,
+    /// Real-time priority of the ingest thread (`SCHED_FIFO`, 1-99; 0: normal scheduling). No
+    /// thread of normal priority (the learner, the rig's publisher, other programs) then takes its
+    /// core while it waits for a frame; on the test VM this took the 240 Hz marker p99 from 33 µs to
+    /// 12-18 µs. Needs `CAP_SYS_NICE` or an `RLIMIT_RTPRIO` of at least this; without, ingest runs
+    /// at normal priority (logged). The thread drops to normal priority while it is busy most of
+    /// the time (a 1 kHz stream, which it spins for throughout): see `RealtimeGuard`.
+    ingest_rt_priority: i32,
     /// Learner parameters for an empty memory (`rate` is taken from above).
     learner: LearnerConfig,
 }
@@ -107,6 +115,7 @@ impl Default for Settings {
             poll_us: 200,
             spin_us: 1000,
             learner_nice: 10,
+            ingest_rt_priority: 10,
             learner: LearnerConfig::default(),
         }
     }
@@ -117,7 +126,7 @@ impl Default for Settings {
 #[command(name = "mnemed", version, about)]
 struct Args {
     /// TOML settings (keys: prefix, memory_dir, rate, snapshot_every, keep_snapshots, queue, policy,
-    /// gap, status_every, poll_us, spin_us, learner_nice, and a [learner] table).
+    /// gap, status_every, poll_us, spin_us, learner_nice, ingest_rt_priority, and a [learner] table).
     #[arg(long)]
     config: Option<PathBuf>,
     /// Service prefix.
@@ -150,6 +159,9 @@ struct Args {
     /// Busy-poll from this long before the next frame is due until this long after (µs; 0: never).
     #[arg(long)]
     spin_us: Option<u64>,
+    /// Real-time (SCHED_FIFO) priority of the ingest thread, 1-99 (0: normal scheduling).
+    #[arg(long)]
+    ingest_rt_priority: Option<i32>,
     /// Log filter.
     #[arg(long, default_value = "info", env = "MNEME_LOG")]
     log: String,
@@ -285,6 +297,9 @@ fn settings(args: &Args) -> Result<Settings> {
     if let Some(v) = args.spin_us {
         s.spin_us = v;
     }
+    if let Some(v) = args.ingest_rt_priority {
+        s.ingest_rt_priority = v;
+    }
     let positive = |v: f64| v.is_finite() && v > 0.0;
     if !positive(s.rate)
         || !positive(s.gap)
@@ -293,9 +308,10 @@ fn settings(args: &Args) -> Result<Settings> {
         || s.poll_us > 100_000
         || s.spin_us > 100_000
         || !(0..=19).contains(&s.learner_nice)
+        || !(0..=99).contains(&s.ingest_rt_priority)
     {
         bail!(
-            "settings: rate and gap must be positive, the queue non-empty, poll_us in 1..=100000, spin_us in 0..=100000 and learner_nice in 0..=19"
+            "settings: rate and gap must be positive, the queue non-empty, poll_us in 1..=100000, spin_us in 0..=100000, learner_nice in 0..=19 and ingest_rt_priority in 0..=99"
         );
     }
     Ok(s)
@@ -313,6 +329,88 @@ fn lower_priority(nice: i32) {
     }
     #[cfg(not(target_os = "linux"))]
     let _ = nice;
+}
+
+/// Keeps the ingest thread at real-time priority while it leaves its core idle most of the time,
+/// and at normal priority while it does not. A `SCHED_FIFO` thread that never blocks is stopped by
+/// the kernel's real-time throttling (by default for 50 ms of every second, once it has run 950
+/// ms): at 1 kHz, where the loop spins throughout, that stalled ingest for 50 ms each second (p99
+/// 29 ms in a trial). So the loop's busy fraction is measured over periods of [`Self::PERIOD`]:
+/// above [`Self::HIGH`] the thread drops to normal priority, after a period below [`Self::LOW`] it
+/// takes real-time priority again. It is never busy at real-time priority for more than
+/// `HIGH x PERIOD` at a stretch beyond a period.
+struct RealtimeGuard {
+    /// `SCHED_FIFO` priority; 0 when off or refused.
+    priority: i32,
+    /// Whether the thread runs at real-time priority now.
+    realtime: bool,
+    period_start: Instant,
+    /// Time the loop slept (waited, not spinning) in the current period.
+    slept: Duration,
+    /// Time spent at real-time priority, for the final log line.
+    realtime_total: Duration,
+}
+
+impl RealtimeGuard {
+    const PERIOD: Duration = Duration::from_millis(100);
+    const HIGH: f64 = 0.6;
+    const LOW: f64 = 0.4;
+
+    /// A guard that starts at real-time priority `priority` (0: never).
+    fn new(priority: i32, now: Instant) -> Self {
+        Self { priority, realtime: priority > 0, period_start: now, slept: Duration::ZERO, realtime_total: Duration::ZERO }
+    }
+
+    /// The loop slept for `d`.
+    fn slept(&mut self, d: Duration) {
+        self.slept += d;
+    }
+
+    /// Closes the period if it is over: `Some(true)` to take real-time priority, `Some(false)` to
+    /// drop it, `None` to stay as is.
+    fn tick(&mut self, now: Instant) -> Option<bool> {
+        let elapsed = now.saturating_duration_since(self.period_start);
+        if self.priority == 0 || elapsed < Self::PERIOD {
+            return None;
+        }
+        let busy = 1.0 - (self.slept.as_secs_f64() / elapsed.as_secs_f64()).min(1.0);
+        if self.realtime {
+            self.realtime_total += elapsed;
+        }
+        self.period_start = now;
+        self.slept = Duration::ZERO;
+        let want = if self.realtime { busy <= Self::HIGH } else { busy < Self::LOW };
+        (want != self.realtime).then(|| {
+            self.realtime = want;
+            want
+        })
+    }
+
+    /// Real-time priority was refused: stay at normal priority from now on.
+    fn disable(&mut self) {
+        self.priority = 0;
+        self.realtime = false;
+    }
+}
+
+/// Puts the calling thread under `SCHED_FIFO` at `priority` (threads it starts later get normal
+/// scheduling), or back under normal scheduling when `priority` is 0.
+fn set_realtime(priority: i32) -> std::io::Result<()> {
+    #[cfg(target_os = "linux")]
+    {
+        let policy = if priority > 0 { libc::SCHED_FIFO | libc::SCHED_RESET_ON_FORK } else { libc::SCHED_OTHER };
+        let param = libc::sched_param { sched_priority: priority };
+        // SAFETY: `param` is a valid sched_param that outlives the call; `0` names the calling thread.
+        if unsafe { libc::sched_setscheduler(0, policy, &param) } != 0 {
+            return Err(std::io::Error::last_os_error());
+        }
+        Ok(())
+    }
+    #[cfg(not(target_os = "linux"))]
+    {
+        let _ = priority;
+        Err(std::io::Error::new(std::io::ErrorKind::Unsupported, "real-time priority is implemented for Linux only"))
+    }
 }
 
 /// When the ingest loop busy-polls rather than sleeps: from `width` before the next frame is due
@@ -932,8 +1030,34 @@ fn run(args: Args) -> Result<()> {
     let mut window = SpinWindow::new(Duration::from_micros(s.spin_us));
     // Frames found while spinning and after sleeping (logged at the end: how well the window fits).
     let (mut found_spinning, mut found_sleeping) = (0u64, 0u64);
+    // Real-time priority from here on: every other thread has been started, at normal priority.
+    let mut realtime = RealtimeGuard::new(s.ingest_rt_priority, Instant::now());
+    if s.ingest_rt_priority > 0 {
+        match set_realtime(s.ingest_rt_priority) {
+            Ok(()) => tracing::info!("ingest at real-time priority {} (SCHED_FIFO)", s.ingest_rt_priority),
+            Err(e) => {
+                tracing::info!(
+                    "ingest at normal priority: real-time priority {} refused ({e}; it needs CAP_SYS_NICE or RLIMIT_RTPRIO)",
+                    s.ingest_rt_priority
+                );
+                realtime.disable();
+            }
+        }
+    }
     loop {
-        let plan = window.plan(Instant::now());
+        let now = Instant::now();
+        if let Some(want) = realtime.tick(now) {
+            let priority = if want { s.ingest_rt_priority } else { 0 };
+            match set_realtime(priority) {
+                Ok(()) => tracing::debug!("ingest at {} priority", if want { "real-time" } else { "normal" }),
+                Err(e) => {
+                    tracing::warn!("ingest priority {priority} refused ({e}); normal priority from now on");
+                    let _ = set_realtime(0);
+                    realtime.disable();
+                }
+            }
+        }
+        let plan = window.plan(now);
         let spinning = matches!(plan, IngestWait::Spin(_));
         match plan {
             IngestWait::Spin(until) => {
@@ -946,7 +1070,10 @@ fn run(args: Args) -> Result<()> {
             }
             // Until the spin window opens, polling meanwhile: a sleep ends on time (a high-resolution
             // timer), where the wake-up event's timeout would round up to a scheduler tick (4 ms).
-            IngestWait::Sleep(Some(open)) => std::thread::sleep(open.min(poll)),
+            IngestWait::Sleep(Some(open)) => {
+                std::thread::sleep(open.min(poll));
+                realtime.slept(now.elapsed());
+            }
             // No frame due: until a publisher wakes us (`<prefix>/wake`) or, for publishers that do
             // not notify, a poll period (at least a tick) has passed; a signal is handled below.
             IngestWait::Sleep(None) => {
@@ -956,6 +1083,7 @@ fn run(args: Args) -> Result<()> {
                     tracing::warn!("waiting for input failed ({e:?}); polling instead");
                     std::thread::sleep(poll);
                 }
+                realtime.slept(now.elapsed());
             }
         }
         let before = counters.received.load(Ordering::Relaxed);
@@ -1070,7 +1198,10 @@ fn run(args: Args) -> Result<()> {
     }
     let st = status(&counters, &queue, started, &latency);
     tracing::info!("stopped: {} received, {} learned, {} snapshots", st.received, st.learned, st.snapshots);
-    tracing::info!("ingest: {found_spinning} frames found while spinning, {found_sleeping} after sleeping");
+    tracing::info!(
+        "ingest: {found_spinning} frames found while spinning, {found_sleeping} after sleeping; {:.1} s at real-time priority",
+        realtime.realtime_total.as_secs_f64()
+    );
     Ok(())
 }
 
@@ -1174,6 +1305,48 @@ mod tests {
         let mut never = SpinWindow::new(Duration::ZERO);
         never.arrived(t0, 0);
         assert_eq!(never.plan(t0), IngestWait::Sleep(None), "spin_us = 0 never spins");
+    }
+
+    #[test]
+    fn the_ingest_thread_is_real_time_only_while_it_leaves_its_core_idle() {
+        let t0 = Instant::now();
+        let ms = Duration::from_millis;
+        // A 240 Hz stream: the loop sleeps about three quarters of each period.
+        let mut g = RealtimeGuard::new(10, t0);
+        assert!(g.realtime);
+        g.slept(ms(50));
+        assert_eq!(g.tick(t0 + ms(60)), None, "a period is not over before 100 ms");
+        g.slept(ms(25));
+        assert_eq!(g.tick(t0 + ms(100)), None, "25 % busy: stays real-time");
+        // A 1 kHz stream: spinning throughout drops to normal priority after one period...
+        assert_eq!(g.tick(t0 + ms(200)), Some(false), "busy throughout: normal priority");
+        assert!(!g.realtime);
+        // ...and stays there while it goes on, or is half busy (hysteresis).
+        assert_eq!(g.tick(t0 + ms(300)), None);
+        g.slept(ms(50));
+        assert_eq!(g.tick(t0 + ms(400)), None, "50 % busy: not idle enough to go back");
+        // The stream slows down: real-time again.
+        g.slept(ms(70));
+        assert_eq!(g.tick(t0 + ms(500)), Some(true));
+        assert_eq!(g.realtime_total, ms(200), "real-time for the first two periods");
+        // Just under the upper threshold stays; just over it drops.
+        g.slept(ms(41));
+        assert_eq!(g.tick(t0 + ms(600)), None, "59 % busy");
+        g.slept(ms(39));
+        assert_eq!(g.tick(t0 + ms(700)), Some(false), "61 % busy");
+        // A clock that does not move, or sleep longer than the period, never yields NaN or a change.
+        assert_eq!(g.tick(t0 + ms(700)), None);
+        g.slept(ms(500));
+        assert_eq!(g.tick(t0 + ms(800)), Some(true), "all asleep: idle");
+        // Off, or refused: never real-time.
+        let mut off = RealtimeGuard::new(0, t0);
+        assert!(!off.realtime);
+        off.slept(ms(100));
+        assert_eq!(off.tick(t0 + ms(200)), None);
+        g.disable();
+        g.slept(ms(100));
+        assert_eq!(g.tick(t0 + ms(1000)), None);
+        assert!(!g.realtime);
     }
 
     #[test]
