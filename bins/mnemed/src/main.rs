@@ -358,7 +358,13 @@ impl RealtimeGuard {
 
     /// A guard that starts at real-time priority `priority` (0: never).
     fn new(priority: i32, now: Instant) -> Self {
-        Self { priority, realtime: priority > 0, period_start: now, slept: Duration::ZERO, realtime_total: Duration::ZERO }
+        Self {
+            priority,
+            realtime: priority > 0,
+            period_start: now,
+            slept: Duration::ZERO,
+            realtime_total: Duration::ZERO,
+        }
     }
 
     /// The loop slept for `d`.
