@@ -9,11 +9,12 @@
 //! time order, duplicate and missing sequence numbers), counts every rejection by reason, and hands
 //! good frames to the learner thread through a bounded queue; it never waits for learning unless the
 //! queue policy is `block`. It runs at real-time priority (`ingest_rt_priority`, when permitted)
-//! while it leaves its core idle most of the time (see `RealtimeGuard`). The learner thread runs the same pose pipeline as `mneme replay`,
-//! publishes learner events and writes snapshots (periodically, on request and at shutdown). A gap
-//! in time longer than `gap` seconds closes the open segment. SIGINT/SIGTERM: stop ingest, learn
-//! what is queued, close the open segment, write a snapshot, exit 0. On start the newest valid
-//! snapshot in the memory directory is restored (or an empty memory made at `rate`).
+//! while it leaves its core idle most of the time (see `RealtimeGuard`). The learner thread runs
+//! the same pose pipeline as `mneme replay`, publishes learner events and writes snapshots
+//! (periodically, on request and at shutdown). A gap in time longer than `gap` seconds closes the
+//! open segment. SIGINT/SIGTERM: stop ingest, learn what is queued, close the open segment, write a
+//! snapshot, exit 0. On start the newest valid snapshot in the memory directory is restored (or an
+//! empty memory made at `rate`).
 //!
 //! Queries (`<prefix>/query`: a primitive, the tree, the graph) are answered by the learner thread
 //! from its memory between frames, as compact JSON. Generate requests (`<prefix>/generate`) are handed to the learner thread, which gives a copy of
@@ -337,8 +338,8 @@ fn lower_priority(nice: i32) {
 /// ms): at 1 kHz, where the loop spins throughout, that stalled ingest for 50 ms each second (p99
 /// 29 ms in a trial). So the loop's busy fraction is measured over periods of [`Self::PERIOD`]:
 /// above [`Self::HIGH`] the thread drops to normal priority, after a period below [`Self::LOW`] it
-/// takes real-time priority again. It is never busy at real-time priority for more than
-/// `HIGH x PERIOD` at a stretch beyond a period.
+/// takes real-time priority again. A loop that turns busy stays at real-time priority for at most
+/// one more period.
 struct RealtimeGuard {
     /// `SCHED_FIFO` priority; 0 when off or refused.
     priority: i32,
