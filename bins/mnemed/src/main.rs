@@ -1077,10 +1077,7 @@ fn run(args: Args) -> Result<()> {
             }
             // Until the spin window opens, polling meanwhile: a sleep ends on time (a high-resolution
             // timer), where the wake-up event's timeout would round up to a scheduler tick (4 ms).
-            IngestWait::Sleep(Some(open)) => {
-                std::thread::sleep(open.min(poll));
-                realtime.slept(now.elapsed());
-            }
+            IngestWait::Sleep(Some(open)) => std::thread::sleep(open.min(poll)),
             // No frame due: until a publisher wakes us (`<prefix>/wake`) or, for publishers that do
             // not notify, a poll period (at least a tick) has passed; a signal is handled below.
             IngestWait::Sleep(None) => {
@@ -1090,8 +1087,10 @@ fn run(args: Args) -> Result<()> {
                     tracing::warn!("waiting for input failed ({e:?}); polling instead");
                     std::thread::sleep(poll);
                 }
-                realtime.slept(now.elapsed());
             }
+        }
+        if !spinning {
+            realtime.slept(now.elapsed());
         }
         let before = counters.received.load(Ordering::Relaxed);
         while let Some(sample) = subscriber.receive().map_err(mneme_bus::BusError::ipc)? {
