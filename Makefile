@@ -13,8 +13,12 @@ demo:
 
 test: rust-test py-test
 
+# The tests are built with --release: their dependencies (and our libraries and binaries) are then
+# the same artifacts as the release binaries and the wheel below, compiled once instead of twice
+# (crates/workspace-hack keeps their features equal). The test harnesses themselves (`bench`
+# profile under --release) keep debug assertions and overflow checks.
 rust-test:
-	$(CARGO) test --workspace
+	CARGO_PROFILE_BENCH_DEBUG_ASSERTIONS=true CARGO_PROFILE_BENCH_OVERFLOW_CHECKS=true $(CARGO) test --workspace --release
 
 $(VENV)/.installed: requirements-test.txt
 	$(PYTHON) -m venv $(VENV)
@@ -38,6 +42,7 @@ py-test: $(VENV)/.installed chromium wheel
 lint:
 	$(CARGO) fmt --all --check
 	$(CARGO) clippy --workspace --all-targets -- -D warnings
+	$(PYTHON) scripts/check_feature_unification.py
 
 bench:
 	$(CARGO) bench --workspace
