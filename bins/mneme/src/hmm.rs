@@ -194,6 +194,7 @@ fn fit(args: FitArgs) -> Result<()> {
     let prior = if args.hmmlearn_priors { GaussianPrior::hmmlearn() } else { GaussianPrior::default() };
     // Every repeat starts from the same model; training is deterministic, so all end the same.
     let start = model.clone();
+    warm_thread_pool();
     let mut per_fit = Vec::with_capacity(args.repeats.max(1));
     let mut report = None;
     for _ in 0..args.repeats.max(1) {
@@ -232,6 +233,13 @@ fn fit(args: FitArgs) -> Result<()> {
     Ok(())
 }
 
+/// Starts the thread pool before anything is timed (one empty task on each of its threads), as a
+/// Python session has its BLAS threads from `import numpy` on: the timings are of the work, not of
+/// spawning threads in a fresh process.
+fn warm_thread_pool() {
+    rayon::broadcast(|_| ());
+}
+
 fn score(args: ScoreArgs) -> Result<()> {
     let model: GaussianHmm = serde_json::from_str(
         &std::fs::read_to_string(&args.model).with_context(|| format!("reading {}", args.model.display()))?,
@@ -241,6 +249,7 @@ fn score(args: ScoreArgs) -> Result<()> {
     let lengths = lengths_or_all(&args.data.lengths, data.len() / dim);
     let seqs = Sequences::new(&data, dim, &lengths)?;
     let repeats = args.repeats.max(1);
+    warm_thread_pool();
     // Each call timed on its own: the mean over the repeats and the best one.
     let mut ll = 0.0;
     let mut score_times = Vec::with_capacity(repeats);
