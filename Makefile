@@ -15,8 +15,9 @@ test: rust-test py-test
 
 # The tests are built with --release: their dependencies (and our libraries and binaries) are then
 # the same artifacts as the release binaries and the wheel below, compiled once instead of twice
-# (crates/workspace-hack keeps their features equal). The test harnesses themselves (`bench`
-# profile under --release) keep debug assertions and overflow checks.
+# (crates/workspace-hack keeps their features equal). The test targets (each crate's unit tests
+# and the integration tests, which --release builds in the `bench` profile) keep debug assertions
+# and overflow checks; the libraries the integration tests link are the release ones.
 rust-test:
 	CARGO_PROFILE_BENCH_DEBUG_ASSERTIONS=true CARGO_PROFILE_BENCH_OVERFLOW_CHECKS=true $(CARGO) test --workspace --release
 
