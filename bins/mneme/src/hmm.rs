@@ -282,6 +282,7 @@ fn score(args: ScoreArgs) -> Result<()> {
                 "frames": seqs.frames(), "log_likelihood": ll, "viterbi_logprob": decoded.0, "viterbi_path": decoded.1,
                 "score_seconds": score_s, "decode_seconds": decode_s,
                 "score_best_seconds": best(&score_times), "decode_best_seconds": best(&decode_times),
+                "score_repeat_seconds": score_times, "decode_repeat_seconds": decode_times,
             }),
         )?;
     }

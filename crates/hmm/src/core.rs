@@ -2109,40 +2109,75 @@ fn viterbi_dense_any<const AVX2: bool>(
 ) -> f64 {
     debug_assert!(viterbi_blocks_apply(chain) && block > 0);
     let k = chain.k;
-    let logs = chain.logs();
-    let w = k.div_ceil(4) * 4;
     path.clear();
     if t_len == 0 {
         return 0.0;
     }
     let Lattice { log_alpha: rows, log_beta: emissions, w: lt, back, .. } = lattice;
-    // ln a_ij in rows padded with −∞ (padding states are never chosen).
-    lt.clear();
-    lt.resize(k * w, f64::NEG_INFINITY);
-    for i in 0..k {
-        lt[i * w..i * w + k].copy_from_slice(&logs.log_trans[i * k..(i + 1) * k]);
-    }
-    // δ of the previous and the current frame, and the back-pointers (every entry of frames
-    // 1.. is written before it is read).
-    rows.clear();
-    rows.resize(2 * w, f64::NEG_INFINITY);
-    back.resize(t_len * k, 0);
     emissions.resize(block.min(t_len) * k, 0.0);
-    let (mut prev, mut next) = rows.split_at_mut(w);
+    let mut state = ViterbiDense::new(chain, t_len, rows, lt, back);
     let mut start = 0;
     while start < t_len {
         let n = block.min(t_len - start);
         let logb = &mut emissions[..n * k];
         fill(start, logb);
+        state.frames::<AVX2>(start, logb);
+        start += n;
+    }
+    state.finish(path)
+}
+
+/// The state of [`viterbi_dense_any`] between blocks of frames: ln a_ij in rows padded with −∞
+/// (padding states are never chosen), δ of the previous and the current frame, and the
+/// back-pointers (every entry of frames 1.. is written before it is read).
+struct ViterbiDense<'a> {
+    chain: &'a Chain,
+    w: usize,
+    lt: &'a [f64],
+    prev: &'a mut [f64],
+    next: &'a mut [f64],
+    back: &'a mut [u8],
+}
+
+impl<'a> ViterbiDense<'a> {
+    fn new(
+        chain: &'a Chain,
+        t_len: usize,
+        rows: &'a mut Vec<f64>,
+        lt: &'a mut Vec<f64>,
+        back: &'a mut Vec<u8>,
+    ) -> Self {
+        let k = chain.k;
+        let logs = chain.logs();
+        let w = k.div_ceil(4) * 4;
+        lt.clear();
+        lt.resize(k * w, f64::NEG_INFINITY);
+        for i in 0..k {
+            lt[i * w..i * w + k].copy_from_slice(&logs.log_trans[i * k..(i + 1) * k]);
+        }
+        rows.clear();
+        rows.resize(2 * w, f64::NEG_INFINITY);
+        back.resize(t_len * k, 0);
+        let (prev, next) = rows.split_at_mut(w);
+        Self { chain, w, lt, prev, next, back }
+    }
+
+    /// Frames `start..` (as many as `logb` holds rows of K log emissions), in order.
+    #[inline(always)]
+    fn frames<const AVX2: bool>(&mut self, start: usize, logb: &[f64]) {
+        let (k, w) = (self.chain.k, self.w);
+        let logs = self.chain.logs();
+        let lt = self.lt;
         for (r, e) in logb.chunks_exact(k).enumerate() {
             let t = start + r;
             if t == 0 {
-                for (j, d) in prev[..k].iter_mut().enumerate() {
+                for (j, d) in self.prev[..k].iter_mut().enumerate() {
                     *d = logs.log_start[j] + e[j];
                 }
                 continue;
             }
-            let bp = &mut back[t * k..(t + 1) * k];
+            let bp = &mut self.back[t * k..(t + 1) * k];
+            let (prev, next) = (&*self.prev, &mut *self.next);
             #[cfg(target_arch = "x86_64")]
             let vectorised = AVX2 && w <= 16;
             #[cfg(not(target_arch = "x86_64"))]
@@ -2171,20 +2206,123 @@ fn viterbi_dense_any<const AVX2: bool>(
             for (d, &x) in next[..k].iter_mut().zip(e) {
                 *d += x;
             }
-            std::mem::swap(&mut prev, &mut next);
+            std::mem::swap(&mut self.prev, &mut self.next);
         }
-        start += n;
     }
-    let last = &prev[..k];
-    let mut state = argmax(last);
-    let score = last[state];
-    path.resize(t_len, 0);
-    path[t_len - 1] = state;
-    for t in (1..t_len).rev() {
-        state = back[t * k + state] as usize;
-        path[t - 1] = state;
+
+    /// The path (following the back-pointers from the best last state) and its score.
+    fn finish(self, path: &mut Vec<usize>) -> f64 {
+        let k = self.chain.k;
+        let t_len = self.back.len() / k;
+        let last = &self.prev[..k];
+        let mut state = argmax(last);
+        let score = last[state];
+        path.resize(t_len, 0);
+        path[t_len - 1] = state;
+        for t in (1..t_len).rev() {
+            state = self.back[t * k + state] as usize;
+            path[t - 1] = state;
+        }
+        score
     }
-    score
+}
+
+/// [`viterbi_dense_blocks`] with a second thread of the pool making the log emissions of blocks
+/// from the back of the sequence while this one decodes from the front: `produce(b, out)` writes
+/// the rows of block b (frames `b·block..`, as many as `out` holds) and may run on either thread.
+/// The decoding thread makes each block it reaches that the helper has not finished (in the
+/// lattice's block buffer, as [`viterbi_dense_blocks`] does), and uses the helper's blocks (kept in `tail`,
+/// resized here) once they are ready. It never waits for the helper in the middle of the
+/// sequence: a helper that is slow to wake, or that the system takes off its core, only takes less
+/// of the work; the join at the end waits for at most the block it is making. Same values, path
+/// and score as [`viterbi_dense_blocks`] with the same blocks.
+pub(crate) fn viterbi_dense_pipelined(
+    chain: &Chain,
+    t_len: usize,
+    block: usize,
+    lattice: &mut Lattice,
+    path: &mut Vec<usize>,
+    tail: &mut Vec<f64>,
+    produce: &(dyn Fn(usize, &mut [f64]) + Sync),
+) -> f64 {
+    use std::sync::Mutex;
+    use std::sync::atomic::{AtomicBool, Ordering};
+    debug_assert!(viterbi_blocks_apply(chain) && block > 0);
+    let k = chain.k;
+    path.clear();
+    if t_len == 0 {
+        return 0.0;
+    }
+    let n_blocks = t_len.div_ceil(block);
+    grow_zeroed(tail, t_len * k);
+    let blocks: Vec<Mutex<&mut [f64]>> = tail[..t_len * k].chunks_mut(block * k).map(Mutex::new).collect();
+    let ready: Vec<AtomicBool> = (0..n_blocks).map(|_| AtomicBool::new(false)).collect();
+    // The blocks not yet claimed: `front..back` (the decoder takes from the front, the helper
+    // from the back).
+    let unclaimed = Mutex::new((0usize, n_blocks));
+    let Lattice { log_alpha: rows, log_beta: scratch, w: lt, back, .. } = lattice;
+    scratch.resize(block.min(t_len) * k, 0.0);
+    let mut state = ViterbiDense::new(chain, t_len, rows, lt, back);
+    let decode = |state: &mut ViterbiDense, scratch: &mut [f64]| {
+        for b in 0..n_blocks {
+            let start = b * block;
+            let n = block.min(t_len - start) * k;
+            let mine = {
+                let mut u = unclaimed.lock().unwrap_or_else(|e| e.into_inner());
+                if u.0 == b && b < u.1 {
+                    u.0 += 1;
+                    true
+                } else {
+                    false
+                }
+            };
+            // The helper's block, if it is done (its maker holds the lock until then).
+            let done = !mine && ready[b].load(Ordering::Acquire);
+            if done && let Ok(rows) = blocks[b].try_lock() {
+                decode_block(state, start, &rows);
+                continue;
+            }
+            produce(b, &mut scratch[..n]);
+            decode_block(state, start, &scratch[..n]);
+        }
+    };
+    let helper = || {
+        loop {
+            let b = {
+                let mut u = unclaimed.lock().unwrap_or_else(|e| e.into_inner());
+                if u.0 >= u.1 {
+                    return;
+                }
+                u.1 -= 1;
+                u.1
+            };
+            let mut rows = blocks[b].lock().unwrap_or_else(|e| e.into_inner());
+            produce(b, &mut rows);
+            drop(rows);
+            ready[b].store(true, Ordering::Release);
+        }
+    };
+    // From outside the pool (the CLI's or Python's thread) the join runs on the pool and this
+    // thread waits. Decoding here and handing only the helper to the pool would put three busy
+    // threads on two cores (this one, the helper and a pool thread spinning for work), and the
+    // system then takes the helper off its core for whole time slices (4-20 ms stalls of a
+    // 1 ms decode, measured on the benchmark VM); the pool alone has as many threads as cores.
+    rayon::join(|| decode(&mut state, scratch), helper);
+    state.finish(path)
+}
+
+/// [`ViterbiDense::frames`], compiled for AVX2 when present.
+fn decode_block(state: &mut ViterbiDense, start: usize, logb: &[f64]) {
+    #[cfg(target_arch = "x86_64")]
+    if std::arch::is_x86_feature_detected!("avx2") {
+        #[target_feature(enable = "avx2")]
+        fn avx2(state: &mut ViterbiDense, start: usize, logb: &[f64]) {
+            state.frames::<true>(start, logb)
+        }
+        // SAFETY: AVX2 is present (checked just above).
+        return unsafe { avx2(state, start, logb) };
+    }
+    state.frames::<false>(start, logb)
 }
 
 /// One frame of [`viterbi_dense_any`] for chains of `4·NB` padded states in AVX2 intrinsics:
@@ -2538,6 +2676,7 @@ mod tests {
         // ties are common (the lower state must win, as in the reference), impossible frames in
         // others.
         let mut rng = ChaCha8Rng::seed_from_u64(13);
+        let one_thread = rayon::ThreadPoolBuilder::new().num_threads(1).build().expect("a pool of one thread");
         for case in 0..120 {
             let k = [2, 3, 4, 5, 8, 10, 13][case % 7];
             let c = chain(k, false, &mut rng);
@@ -2565,6 +2704,20 @@ mod tests {
                     out.copy_from_slice(&logb[start * k..start * k + out.len()]);
                 });
                 assert_eq!((sb.to_bits(), &pb), (s.to_bits(), &p), "case {case}, blocks of {block}");
+                // With the emissions made on the pool (from outside it, from a worker, and on a
+                // pool of one thread): the same, bit for bit.
+                let produce = |b: usize, out: &mut [f64]| {
+                    out.copy_from_slice(&logb[b * block * k..b * block * k + out.len()]);
+                };
+                let mut tail = Vec::new();
+                let mut run = || {
+                    let mut pp = Vec::new();
+                    let sp = viterbi_dense_pipelined(&c, t_len, block, &mut lattice, &mut pp, &mut tail, &produce);
+                    (sp.to_bits(), pp)
+                };
+                assert_eq!(run(), (s.to_bits(), p.clone()), "case {case}, pipelined blocks of {block}");
+                assert_eq!(rayon::scope(|_| run()), (s.to_bits(), p.clone()), "case {case}, from a worker");
+                assert_eq!(one_thread.install(&mut run), (s.to_bits(), p.clone()), "case {case}, one thread");
             }
         }
         // More states than a byte-sized back-pointer holds: `viterbi` takes them state by state.

@@ -22,7 +22,7 @@ use serde::{Deserialize, Serialize};
 
 use crate::core::{
     Chain, ForwardState, LogProduct, argmax, emission_factors, forward_backward, forward_log_likelihood, forward_step,
-    grow_zeroed, scaled_stride, viterbi, viterbi_blocks_apply, viterbi_dense_blocks,
+    grow_zeroed, scaled_stride, viterbi, viterbi_blocks_apply, viterbi_dense_blocks, viterbi_dense_pipelined,
 };
 use crate::data::Sequences;
 use crate::error::{HmmError, Result};
@@ -65,6 +65,10 @@ const PARALLEL_ROWS: usize = 32 * ROW_BLOCK;
 /// Frames per block when scoring and decoding: the prepared block (2 x D values per frame for
 /// diagonal models) stays in the level-2 cache between its writing and the product that reads it.
 const SCORE_BLOCK: usize = 256;
+/// Decoding a sequence at least this long (on a pool of more than one thread) makes its emissions
+/// on the pool while the recursion runs ([`viterbi_dense_pipelined`]); shorter ones a block at a
+/// time on the calling thread.
+const PIPELINE_ROWS: usize = 4 * SCORE_BLOCK;
 /// Training keeps a prepared copy of the whole data up to this size (bytes), so that short fits,
 /// whose iterations cost microseconds, prepare it once; larger data is prepared block by block
 /// in each iteration (see [`GaussianHmm::with_prepared`]), which measured as fast on case A of
@@ -691,9 +695,20 @@ impl GaussianHmm {
             for i in 0..seqs.len() {
                 let x = seqs.get(i);
                 let rows = x.len() / self.dim;
-                if viterbi_blocks_apply(chain) && rows < PARALLEL_ROWS {
+                let d = self.dim;
+                if viterbi_blocks_apply(chain) && rows >= PIPELINE_ROWS && rayon::current_num_threads() > 1 {
+                    // Emissions a block at a time on the thread pool, decoded as they come.
+                    let produce = |b: usize, out: &mut [f64]| {
+                        let (first, n) = (b * SCORE_BLOCK, out.len() / self.n_states);
+                        BLOCK_SCRATCH.with(|z| {
+                            let z = &mut z.borrow_mut();
+                            self.prepare_into(&x[first * d..(first + n) * d], center, z);
+                            self.log_emissions_into(z, terms, center, out);
+                        })
+                    };
+                    total += viterbi_dense_pipelined(chain, rows, SCORE_BLOCK, lattice, &mut path, logb, &produce);
+                } else if viterbi_blocks_apply(chain) && rows < PARALLEL_ROWS {
                     // Emissions a block at a time, each decoded while it is in cache.
-                    let d = self.dim;
                     total += viterbi_dense_blocks(chain, rows, SCORE_BLOCK, lattice, &mut path, |start, out| {
                         let n = out.len() / self.n_states;
                         self.prepare_into(&x[start * d..(start + n) * d], center, z);

@@ -230,6 +230,33 @@ fn long_sequences_score_and_decode_as_the_unblocked_emissions_say() {
     assert!((lp - want).abs() <= 1e-9 * want.abs(), "Viterbi {lp} vs the path's {want}");
 }
 
+#[test]
+fn decoding_on_the_pool_follows_the_same_path_as_on_one_thread() {
+    // Sequences of 4 000, 1 100 and 900 frames: on a pool of two threads the emissions of the
+    // first two are made on both while the recursion runs (from 1 024 frames), on one thread a
+    // block at a time; paths and scores must be the same bit for bit, from outside the pool and
+    // from one of its threads.
+    let mut m = GaussianHmm::new(4, 3, Covariance::Diagonal, Topology::Ergodic).unwrap();
+    m.set_means(&[-3.0, 0.0, 1.0, 0.0, 3.0, -1.0, 3.0, 3.0, 0.0, 0.5, -2.0, 2.0]).unwrap();
+    m.set_covars(&[1.0, 0.5, 0.8, 0.6, 1.2, 0.4, 0.9, 0.9, 0.7, 2.0, 1.5, 1.0]).unwrap();
+    let (x, _) = m.sample(6_000, 9).unwrap();
+    let seqs = Sequences::new(&x, 3, &[4_000, 1_100, 900]).unwrap();
+    let two = rayon::ThreadPoolBuilder::new().num_threads(2).build().unwrap();
+    let one = rayon::ThreadPoolBuilder::new().num_threads(1).build().unwrap();
+    let (lp1, p1) = one.install(|| m.decode(&seqs)).unwrap();
+    let (lp2, p2) = two.install(|| m.decode(&seqs)).unwrap();
+    let (lp3, p3) = m.decode(&seqs).unwrap();
+    assert_eq!((lp2.to_bits(), &p2), (lp1.to_bits(), &p1));
+    assert_eq!((lp3.to_bits(), &p3), (lp1.to_bits(), &p1));
+    let mut want = 0.0;
+    let mut at = 0;
+    for len in [4_000, 1_100, 900] {
+        want += m.path_log_probability(&x[at * 3..(at + len) * 3], &p1[at..at + len]).unwrap();
+        at += len;
+    }
+    assert!((lp1 - want).abs() <= 1e-9 * want.abs(), "Viterbi {lp1} vs the paths' {want}");
+}
+
 /// Plain log-space forward (the textbook recursion), as an independent reference.
 fn reference_log_likelihood(m: &GaussianHmm, x: &[f64]) -> f64 {
     let logb = m.log_emissions(x).unwrap();
