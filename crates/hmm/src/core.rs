@@ -2230,12 +2230,13 @@ impl<'a> ViterbiDense<'a> {
 /// [`viterbi_dense_blocks`] with a second thread of the pool making the log emissions of blocks
 /// from the back of the sequence while this one decodes from the front: `produce(b, out)` writes
 /// the rows of block b (frames `b·block..`, as many as `out` holds) and may run on either thread.
-/// The decoding thread makes each block it reaches that the helper has not finished (in the
-/// lattice's block buffer, as [`viterbi_dense_blocks`] does), and uses the helper's blocks (kept in `tail`,
-/// resized here) once they are ready. It never waits for the helper in the middle of the
-/// sequence: a helper that is slow to wake, or that the system takes off its core, only takes less
-/// of the work; the join at the end waits for at most the block it is making. Same values, path
-/// and score as [`viterbi_dense_blocks`] with the same blocks.
+/// The calling thread makes each block it reaches that the helper has not finished (in the
+/// lattice's block buffer, as [`viterbi_dense_blocks`] does) and uses the helper's blocks (kept in
+/// `tail`, resized here) once they are ready. It never waits for the helper: a helper that has not
+/// started when the decoding is done is called off ([`HelperSession`]), and one that is running is
+/// waited for only until it finishes the block in hand. So a pool whose threads are asleep (a
+/// Python session between calls) or busy costs nothing but the offer. Same values, path and score
+/// as [`viterbi_dense_blocks`] with the same blocks.
 pub(crate) fn viterbi_dense_pipelined(
     chain: &Chain,
     t_len: usize,
@@ -2255,60 +2256,135 @@ pub(crate) fn viterbi_dense_pipelined(
     }
     let n_blocks = t_len.div_ceil(block);
     grow_zeroed(tail, t_len * k);
-    let blocks: Vec<Mutex<&mut [f64]>> = tail[..t_len * k].chunks_mut(block * k).map(Mutex::new).collect();
-    let ready: Vec<AtomicBool> = (0..n_blocks).map(|_| AtomicBool::new(false)).collect();
-    // The blocks not yet claimed: `front..back` (the decoder takes from the front, the helper
-    // from the back).
-    let unclaimed = Mutex::new((0usize, n_blocks));
+    let work = TailWork {
+        blocks: tail[..t_len * k].chunks_mut(block * k).map(Mutex::new).collect(),
+        ready: (0..n_blocks).map(|_| AtomicBool::new(false)).collect(),
+        unclaimed: Mutex::new((0, n_blocks)),
+        produce,
+    };
     let Lattice { log_alpha: rows, log_beta: scratch, w: lt, back, .. } = lattice;
     scratch.resize(block.min(t_len) * k, 0.0);
     let mut state = ViterbiDense::new(chain, t_len, rows, lt, back);
-    let decode = |state: &mut ViterbiDense, scratch: &mut [f64]| {
-        for b in 0..n_blocks {
-            let start = b * block;
-            let n = block.min(t_len - start) * k;
-            let mine = {
-                let mut u = unclaimed.lock().unwrap_or_else(|e| e.into_inner());
-                if u.0 == b && b < u.1 {
-                    u.0 += 1;
-                    true
-                } else {
-                    false
-                }
-            };
-            // The helper's block, if it is done (its maker holds the lock until then).
-            let done = !mine && ready[b].load(Ordering::Acquire);
-            if done && let Ok(rows) = blocks[b].try_lock() {
-                decode_block(state, start, &rows);
-                continue;
+    let session = HelperSession::offer(&work);
+    for b in 0..n_blocks {
+        let start = b * block;
+        let n = block.min(t_len - start) * k;
+        let mine = {
+            let mut u = work.unclaimed.lock().unwrap_or_else(|e| e.into_inner());
+            let mine = u.0 == b && b < u.1;
+            if mine {
+                u.0 += 1;
             }
-            produce(b, &mut scratch[..n]);
-            decode_block(state, start, &scratch[..n]);
+            mine
+        };
+        // The helper's block, if it is done (its maker holds the lock until then).
+        if !mine
+            && work.ready[b].load(Ordering::Acquire)
+            && let Ok(rows) = work.blocks[b].try_lock()
+        {
+            decode_block(&mut state, start, &rows);
+            continue;
         }
-    };
-    let helper = || {
+        produce(b, &mut scratch[..n]);
+        decode_block(&mut state, start, &scratch[..n]);
+    }
+    drop(session);
+    state.finish(path)
+}
+
+/// What the helper of [`viterbi_dense_pipelined`] shares with the decoding thread: the blocks it
+/// makes (each behind a lock held while it is made), which are done, and the blocks nobody has
+/// claimed yet, `front..back` (the decoder takes from the front, the helper from the back).
+struct TailWork<'a> {
+    blocks: Vec<std::sync::Mutex<&'a mut [f64]>>,
+    ready: Vec<std::sync::atomic::AtomicBool>,
+    unclaimed: std::sync::Mutex<(usize, usize)>,
+    produce: &'a (dyn Fn(usize, &mut [f64]) + Sync),
+}
+
+impl TailWork<'_> {
+    /// Makes blocks from the back until none is left unclaimed.
+    fn help(&self) {
         loop {
             let b = {
-                let mut u = unclaimed.lock().unwrap_or_else(|e| e.into_inner());
+                let mut u = self.unclaimed.lock().unwrap_or_else(|e| e.into_inner());
                 if u.0 >= u.1 {
                     return;
                 }
                 u.1 -= 1;
                 u.1
             };
-            let mut rows = blocks[b].lock().unwrap_or_else(|e| e.into_inner());
-            produce(b, &mut rows);
+            let mut rows = self.blocks[b].lock().unwrap_or_else(|e| e.into_inner());
+            (self.produce)(b, &mut rows);
             drop(rows);
-            ready[b].store(true, Ordering::Release);
+            self.ready[b].store(true, std::sync::atomic::Ordering::Release);
         }
-    };
-    // From outside the pool (the CLI's or Python's thread) the join runs on the pool and this
-    // thread waits. Decoding here and handing only the helper to the pool would put three busy
-    // threads on two cores (this one, the helper and a pool thread spinning for work), and the
-    // system then takes the helper off its core for whole time slices (4-20 ms stalls of a
-    // 1 ms decode, measured on the benchmark VM); the pool alone has as many threads as cores.
-    rayon::join(|| decode(&mut state, scratch), helper);
-    state.finish(path)
+    }
+}
+
+/// The offer of [`TailWork::help`] to the thread pool, as a task that the decoding thread can
+/// call off. A scoped join would make the caller wait until a pool thread had taken the task,
+/// and waking one costs up to milliseconds on a virtual machine, more than the whole decoding
+/// (measured: from Python, whose calls leave the pool asleep, a join made decoding slower than on
+/// one thread). The task holds only a pointer to the work: it registers under the lock while the
+/// session is open, and dropping the session closes it and waits for a registered task to leave.
+struct HelperSession {
+    shared: std::sync::Arc<HelperState>,
+}
+
+/// Whether the session is open and how many tasks are inside it.
+#[derive(Default)]
+struct HelperState {
+    inside: std::sync::Mutex<(bool, usize)>,
+    left: std::sync::Condvar,
+}
+
+/// A pointer to the [`TailWork`] of a session, sent to the pool's task.
+struct WorkPointer(*const ());
+
+// SAFETY: the pointee (`TailWork`) is `Sync`, and the task dereferences the pointer only while the
+// session is open and it is registered (see `HelperSession::offer`).
+unsafe impl Send for WorkPointer {}
+
+impl HelperSession {
+    fn offer(work: &TailWork) -> Self {
+        let shared = std::sync::Arc::new(HelperState::default());
+        shared.inside.lock().unwrap_or_else(|e| e.into_inner()).0 = true;
+        let task_state = shared.clone();
+        let pointer = WorkPointer(work as *const TailWork as *const ());
+        rayon::spawn(move || {
+            let pointer = pointer;
+            {
+                let mut inside = task_state.inside.lock().unwrap_or_else(|e| e.into_inner());
+                if !inside.0 {
+                    return;
+                }
+                inside.1 += 1;
+            }
+            // SAFETY: the session was open when this task registered, and its owner neither
+            // returns from `viterbi_dense_pipelined` nor unwinds past it (dropping the session
+            // waits) until the task has left, so the work it points to is alive. A panic inside
+            // is caught here: the blocks it did not finish are made by the decoding thread.
+            let work = unsafe { &*(pointer.0 as *const TailWork) };
+            let _ = std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| work.help()));
+            let mut inside = task_state.inside.lock().unwrap_or_else(|e| e.into_inner());
+            inside.1 -= 1;
+            task_state.left.notify_all();
+        });
+        Self { shared }
+    }
+}
+
+impl Drop for HelperSession {
+    /// Closes the session (a task that has not started will not touch the work) and waits for a
+    /// task inside to leave.
+    fn drop(&mut self) {
+        let mut inside = self.shared.inside.lock().unwrap_or_else(|e| e.into_inner());
+        inside.0 = false;
+        while inside.1 > 0 {
+            inside = self.shared.left.wait(inside).unwrap_or_else(|e| e.into_inner());
+        }
+    }
 }
 
 /// [`ViterbiDense::frames`], compiled for AVX2 when present.

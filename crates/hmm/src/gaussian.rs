@@ -65,9 +65,9 @@ const PARALLEL_ROWS: usize = 32 * ROW_BLOCK;
 /// Frames per block when scoring and decoding: the prepared block (2 x D values per frame for
 /// diagonal models) stays in the level-2 cache between its writing and the product that reads it.
 const SCORE_BLOCK: usize = 256;
-/// Decoding a sequence at least this long (on a pool of more than one thread) makes its emissions
-/// on the pool while the recursion runs ([`viterbi_dense_pipelined`]); shorter ones a block at a
-/// time on the calling thread.
+/// Decoding a sequence at least this long (on a pool of more than one thread) offers the emissions
+/// of its back blocks to a second thread while the recursion runs ([`viterbi_dense_pipelined`]);
+/// shorter ones are decoded a block at a time on the calling thread alone.
 const PIPELINE_ROWS: usize = 4 * SCORE_BLOCK;
 /// Training keeps a prepared copy of the whole data up to this size (bytes), so that short fits,
 /// whose iterations cost microseconds, prepare it once; larger data is prepared block by block
@@ -697,7 +697,8 @@ impl GaussianHmm {
                 let rows = x.len() / self.dim;
                 let d = self.dim;
                 if viterbi_blocks_apply(chain) && rows >= PIPELINE_ROWS && rayon::current_num_threads() > 1 {
-                    // Emissions a block at a time on the thread pool, decoded as they come.
+                    // Emissions a block at a time, those of the back made on a second thread of
+                    // the pool while this one decodes from the front.
                     let produce = |b: usize, out: &mut [f64]| {
                         let (first, n) = (b * SCORE_BLOCK, out.len() / self.n_states);
                         BLOCK_SCRATCH.with(|z| {
