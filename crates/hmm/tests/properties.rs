@@ -234,8 +234,8 @@ fn long_sequences_score_and_decode_as_the_unblocked_emissions_say() {
 fn decoding_on_the_pool_follows_the_same_path_as_on_one_thread() {
     // Sequences of 4 000, 1 100 and 900 frames: on a pool of two threads the emissions of the
     // first two are made on both while the recursion runs (from 1 024 frames), on one thread a
-    // block at a time; paths and scores must be the same bit for bit, from outside the pool and
-    // from one of its threads.
+    // block at a time; paths and scores must be the same bit for bit, from outside the pool, from
+    // one of its threads, and with no thread free to help.
     let mut m = GaussianHmm::new(4, 3, Covariance::Diagonal, Topology::Ergodic).unwrap();
     m.set_means(&[-3.0, 0.0, 1.0, 0.0, 3.0, -1.0, 3.0, 3.0, 0.0, 0.5, -2.0, 2.0]).unwrap();
     m.set_covars(&[1.0, 0.5, 0.8, 0.6, 1.2, 0.4, 0.9, 0.9, 0.7, 2.0, 1.5, 1.0]).unwrap();
@@ -248,6 +248,15 @@ fn decoding_on_the_pool_follows_the_same_path_as_on_one_thread() {
     let (lp3, p3) = m.decode(&seqs).unwrap();
     assert_eq!((lp2.to_bits(), &p2), (lp1.to_bits(), &p1));
     assert_eq!((lp3.to_bits(), &p3), (lp1.to_bits(), &p1));
+    // Both threads of the pool busy (one blocked until the decoding is done, the other decoding):
+    // the helper never starts, and decoding must not wait for it.
+    let (release, blocked) = std::sync::mpsc::channel::<()>();
+    two.spawn(move || {
+        let _ = blocked.recv();
+    });
+    let (lp4, p4) = two.install(|| m.decode(&seqs)).unwrap();
+    release.send(()).unwrap();
+    assert_eq!((lp4.to_bits(), &p4), (lp1.to_bits(), &p1));
     let mut want = 0.0;
     let mut at = 0;
     for len in [4_000, 1_100, 900] {
