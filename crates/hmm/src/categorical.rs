@@ -9,7 +9,7 @@ use crate::core::{Chain, ForwardState, Lattice, forward_backward, forward_log_li
 use crate::data::SymbolSequences;
 use crate::error::{HmmError, Result};
 use crate::markov::{Topology, check_startprob, check_stochastic, check_transmat, draw, update_chain};
-use crate::train::{FitReport, InitStrategy, TrainConfig, e_step};
+use crate::train::{FitReport, InitStrategy, TrainConfig, e_step, in_pool};
 
 /// Version of the serialised form written by this build.
 pub const FORMAT_VERSION: u32 = 1;
@@ -203,8 +203,13 @@ impl CategoricalHmm {
     pub fn fit(&mut self, seqs: &SymbolSequences, config: &TrainConfig, emission_prior: f64) -> Result<FitReport> {
         self.check(seqs)?;
         config.validate()?;
-        let (k, m) = (self.n_states, self.n_symbols);
         self.initialize(seqs, config);
+        in_pool(config.parallel, || self.iterate(seqs, config, emission_prior))
+    }
+
+    /// The EM iterations of [`Self::fit`] from the current parameters.
+    fn iterate(&mut self, seqs: &SymbolSequences, config: &TrainConfig, emission_prior: f64) -> Result<FitReport> {
+        let (k, m) = (self.n_states, self.n_symbols);
         let mut report = FitReport::new();
         loop {
             let chain = Chain::new(&self.startprob, &self.transmat);

@@ -28,7 +28,7 @@ use crate::data::Sequences;
 use crate::error::{HmmError, Result};
 use crate::kmeans::kmeans;
 use crate::markov::{Topology, check_startprob, check_stochastic, check_transmat, draw, update_chain};
-use crate::train::{FitReport, FitScratch, InitStrategy, LatticePool, TrainConfig, forward_backward_all};
+use crate::train::{FitReport, FitScratch, InitStrategy, LatticePool, TrainConfig, forward_backward_all, in_pool};
 use rayon::prelude::*;
 
 /// Clears the upper halves of the vector registers after a faer product.
@@ -772,98 +772,100 @@ impl GaussianHmm {
         // depend on the number of threads), forward-backward in parallel over sequences.
         let full = self.covariance == Covariance::Full;
         FitScratch::with(|scratch| {
-            let FitScratch { z, logb, gamma, emit, shift, pool, .. } = scratch;
-            let n = seqs.frames();
-            // The data the products read, a block of ROW_BLOCK frames at a time: the prepared
-            // copy of the whole data when it is small (prepared once), otherwise the data itself,
-            // each block prepared as it is read (see `with_prepared`).
-            let width = if full { d } else { 2 * d };
-            let whole = n * width * 8 <= prepared_whole_bytes();
-            let (x, stride) = if whole {
-                self.prepare_all(seqs.all(), &center, z, config.parallel);
-                (&z[..], width)
-            } else {
-                (seqs.all(), d)
-            };
-            let st = scaled_stride(&self.chain());
-            // (Every value is written before it is read: the emissions and the posteriors of each
-            // iteration fill them whole.)
-            for (v, len) in [(&mut *logb, n * k), (&mut *gamma, n * k), (&mut *emit, n * st), (&mut *shift, n)] {
-                grow_zeroed(v, len);
-            }
-            let pool = pool.get_or_insert_with(LatticePool::new);
-            let mut report = FitReport::new();
-            // Per-iteration buffers, kept across iterations: the emission terms, the statistics
-            // of each block of frames and their sum.
-            let mut terms = None;
-            let mut parts = vec![GaussianStats::default(); n.div_ceil(ROW_BLOCK)];
-            let mut acc = GaussianStats::default();
-            loop {
-                let chain = self.chain();
-                let previous = terms.take();
-                let terms = terms.insert(self.terms_reusing(&center, previous)?);
-                let prepared = |rows: &[f64], f: &mut dyn FnMut(&[f64])| {
-                    if whole { f(rows) } else { self.with_prepared(rows, &center, f) }
+            in_pool(config.parallel, || {
+                let FitScratch { z, logb, gamma, emit, shift, pool, .. } = scratch;
+                let n = seqs.frames();
+                // The data the products read, a block of ROW_BLOCK frames at a time: the prepared
+                // copy of the whole data when it is small (prepared once), otherwise the data itself,
+                // each block prepared as it is read (see `with_prepared`).
+                let width = if full { d } else { 2 * d };
+                let whole = n * width * 8 <= prepared_whole_bytes();
+                let (x, stride) = if whole {
+                    self.prepare_all(seqs.all(), &center, z, config.parallel);
+                    (&z[..], width)
+                } else {
+                    (seqs.all(), d)
                 };
-                // Log emissions, then (unless the chain goes straight to the banded pass)
-                // the scaled pass's emission factors while the block is in cache.
-                type Block<'a> = (((&'a mut [f64], &'a [f64]), &'a mut [f64]), &'a mut [f64]);
-                let factors = !chain.banded_pass();
-                let emissions = |(((out, rows), e), m): Block| {
-                    prepared(rows, &mut |z| self.log_emissions_into(z, terms, &center, out));
-                    if factors {
-                        emission_factors(out, k, st, e, m);
+                let st = scaled_stride(&self.chain());
+                // (Every value is written before it is read: the emissions and the posteriors of each
+                // iteration fill them whole.)
+                for (v, len) in [(&mut *logb, n * k), (&mut *gamma, n * k), (&mut *emit, n * st), (&mut *shift, n)] {
+                    grow_zeroed(v, len);
+                }
+                let pool = pool.get_or_insert_with(LatticePool::new);
+                let mut report = FitReport::new();
+                // Per-iteration buffers, kept across iterations: the emission terms, the statistics
+                // of each block of frames and their sum.
+                let mut terms = None;
+                let mut parts = vec![GaussianStats::default(); n.div_ceil(ROW_BLOCK)];
+                let mut acc = GaussianStats::default();
+                loop {
+                    let chain = self.chain();
+                    let previous = terms.take();
+                    let terms = terms.insert(self.terms_reusing(&center, previous)?);
+                    let prepared = |rows: &[f64], f: &mut dyn FnMut(&[f64])| {
+                        if whole { f(rows) } else { self.with_prepared(rows, &center, f) }
+                    };
+                    // Log emissions, then (unless the chain goes straight to the banded pass)
+                    // the scaled pass's emission factors while the block is in cache.
+                    type Block<'a> = (((&'a mut [f64], &'a [f64]), &'a mut [f64]), &'a mut [f64]);
+                    let factors = !chain.banded_pass();
+                    let emissions = |(((out, rows), e), m): Block| {
+                        prepared(rows, &mut |z| self.log_emissions_into(z, terms, &center, out));
+                        if factors {
+                            emission_factors(out, k, st, e, m);
+                        }
+                    };
+                    // (Threads only for more than one block: waking them costs more than a short sequence.)
+                    let parallel = config.parallel && n > ROW_BLOCK;
+                    if parallel {
+                        logb.par_chunks_mut(ROW_BLOCK * k)
+                            .zip(x.par_chunks(ROW_BLOCK * stride))
+                            .zip(emit.par_chunks_mut(ROW_BLOCK * st))
+                            .zip(shift.par_chunks_mut(ROW_BLOCK))
+                            .for_each(emissions);
+                    } else {
+                        logb.chunks_mut(ROW_BLOCK * k)
+                            .zip(x.chunks(ROW_BLOCK * stride))
+                            .zip(emit.chunks_mut(ROW_BLOCK * st))
+                            .zip(shift.chunks_mut(ROW_BLOCK))
+                            .for_each(emissions);
                     }
-                };
-                // (Threads only for more than one block: waking them costs more than a short sequence.)
-                let parallel = config.parallel && n > ROW_BLOCK;
-                if parallel {
-                    logb.par_chunks_mut(ROW_BLOCK * k)
-                        .zip(x.par_chunks(ROW_BLOCK * stride))
-                        .zip(emit.par_chunks_mut(ROW_BLOCK * st))
-                        .zip(shift.par_chunks_mut(ROW_BLOCK))
-                        .for_each(emissions);
-                } else {
-                    logb.chunks_mut(ROW_BLOCK * k)
-                        .zip(x.chunks(ROW_BLOCK * stride))
-                        .zip(emit.chunks_mut(ROW_BLOCK * st))
-                        .zip(shift.chunks_mut(ROW_BLOCK))
-                        .for_each(emissions);
-                }
-                let stats =
-                    forward_backward_all(&chain, seqs.bounds(), logb, emit, shift, gamma, config.parallel, pool)?;
-                let block_stats = |((rows, g), out): ((&[f64], &[f64]), &mut GaussianStats)| {
-                    prepared(rows, &mut |z| gaussian_stats(z, g, k, d, full, out))
-                };
-                if parallel {
-                    x.par_chunks(ROW_BLOCK * stride)
-                        .zip(gamma.par_chunks(ROW_BLOCK * k))
-                        .zip(parts.par_iter_mut())
-                        .for_each(block_stats);
-                } else {
-                    x.chunks(ROW_BLOCK * stride)
-                        .zip(gamma.chunks(ROW_BLOCK * k))
-                        .zip(parts.iter_mut())
-                        .for_each(block_stats);
-                }
-                // Summed in block order (one block: its statistics as they are).
-                let total = if parts.len() == 1 {
-                    &parts[0]
-                } else {
-                    acc.reset(k, d, full);
-                    for s in &parts {
-                        acc.add(s);
+                    let stats =
+                        forward_backward_all(&chain, seqs.bounds(), logb, emit, shift, gamma, config.parallel, pool)?;
+                    let block_stats = |((rows, g), out): ((&[f64], &[f64]), &mut GaussianStats)| {
+                        prepared(rows, &mut |z| gaussian_stats(z, g, k, d, full, out))
+                    };
+                    if parallel {
+                        x.par_chunks(ROW_BLOCK * stride)
+                            .zip(gamma.par_chunks(ROW_BLOCK * k))
+                            .zip(parts.par_iter_mut())
+                            .for_each(block_stats);
+                    } else {
+                        x.chunks(ROW_BLOCK * stride)
+                            .zip(gamma.chunks(ROW_BLOCK * k))
+                            .zip(parts.iter_mut())
+                            .for_each(block_stats);
                     }
-                    &acc
-                };
-                update_chain(&mut self.startprob, &mut self.transmat, &stats.start, &stats.trans, config);
-                self.m_step_emissions(total, &center, prior, &floor, config)?;
-                self.cache = std::sync::OnceLock::new();
-                if report.record(stats.log_likelihood, config) {
-                    break;
+                    // Summed in block order (one block: its statistics as they are).
+                    let total = if parts.len() == 1 {
+                        &parts[0]
+                    } else {
+                        acc.reset(k, d, full);
+                        for s in &parts {
+                            acc.add(s);
+                        }
+                        &acc
+                    };
+                    update_chain(&mut self.startprob, &mut self.transmat, &stats.start, &stats.trans, config);
+                    self.m_step_emissions(total, &center, prior, &floor, config)?;
+                    self.cache = std::sync::OnceLock::new();
+                    if report.record(stats.log_likelihood, config) {
+                        break;
+                    }
                 }
-            }
-            Ok(report)
+                Ok(report)
+            })
         })
     }
 

@@ -318,6 +318,15 @@ impl FitScratch {
     }
 }
 
+/// Runs `f` (a fit's iterations) on a thread of the pool when `parallel` and the caller is not
+/// one, so that the parallel phases of every iteration start from a pool thread. From outside the
+/// pool each phase would hand its work to the pool and sleep until woken, several times per
+/// iteration; on the benchmark VM that cost 5 % of case A's iterations and 15-20 % of case B's
+/// first fit (`benches/README.md`). The caller's buffers go along by reference.
+pub(crate) fn in_pool<R: Send>(parallel: bool, f: impl FnOnce() -> R + Send) -> R {
+    if parallel && rayon::current_thread_index().is_none() { rayon::scope(|_| f()) } else { f() }
+}
+
 /// What the transition half of the M-step needs, summed over sequences in order.
 pub(crate) struct ChainStats {
     pub log_likelihood: f64,
