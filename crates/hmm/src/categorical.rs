@@ -204,7 +204,8 @@ impl CategoricalHmm {
         self.check(seqs)?;
         config.validate()?;
         self.initialize(seqs, config);
-        in_pool(config.parallel, || self.iterate(seqs, config, emission_prior))
+        // (On the pool only when the E-step will use it: several sequences.)
+        in_pool(config.parallel && seqs.len() > 1, || self.iterate(seqs, config, emission_prior))
     }
 
     /// The EM iterations of [`Self::fit`] from the current parameters.

@@ -771,8 +771,10 @@ impl GaussianHmm {
         // fixed blocks of frames (in parallel, summed in block order, so the result does not
         // depend on the number of threads), forward-backward in parallel over sequences.
         let full = self.covariance == Covariance::Full;
+        // (On the pool only when some phase will use it: several sequences or blocks of frames.)
+        let pooled = config.parallel && (seqs.len() > 1 || seqs.frames() > ROW_BLOCK);
         FitScratch::with(|scratch| {
-            in_pool(config.parallel, || {
+            in_pool(pooled, || {
                 let FitScratch { z, logb, gamma, emit, shift, pool, .. } = scratch;
                 let n = seqs.frames();
                 // The data the products read, a block of ROW_BLOCK frames at a time: the prepared
