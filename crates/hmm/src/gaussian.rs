@@ -773,6 +773,8 @@ impl GaussianHmm {
         let full = self.covariance == Covariance::Full;
         // (On the pool only when some phase will use it: several sequences or blocks of frames.)
         let pooled = config.parallel && (seqs.len() > 1 || seqs.frames() > ROW_BLOCK);
+        // (Read here, on the caller's thread, where tests override it.)
+        let whole_limit = prepared_whole_bytes();
         FitScratch::with(|scratch| {
             in_pool(pooled, || {
                 let FitScratch { z, logb, gamma, emit, shift, pool, .. } = scratch;
@@ -781,7 +783,7 @@ impl GaussianHmm {
                 // copy of the whole data when it is small (prepared once), otherwise the data itself,
                 // each block prepared as it is read (see `with_prepared`).
                 let width = if full { d } else { 2 * d };
-                let whole = n * width * 8 <= prepared_whole_bytes();
+                let whole = n * width * 8 <= whole_limit;
                 let (x, stride) = if whole {
                     self.prepare_all(seqs.all(), &center, z, config.parallel);
                     (&z[..], width)
