@@ -2748,13 +2748,14 @@ mod tests {
 
     #[test]
     fn vectorised_viterbi_follows_the_same_path() {
-        // Dense chains of several sizes; emissions rounded to whole nats in some cases so that
+        // Dense chains of 2-20 states (past 16 the frames take the lane kernel instead of the
+        // AVX2 one); emissions rounded to whole nats in some cases so that
         // ties are common (the lower state must win, as in the reference), impossible frames in
         // others.
         let mut rng = ChaCha8Rng::seed_from_u64(13);
         let one_thread = rayon::ThreadPoolBuilder::new().num_threads(1).build().expect("a pool of one thread");
         for case in 0..120 {
-            let k = [2, 3, 4, 5, 8, 10, 13][case % 7];
+            let k = [2, 3, 4, 5, 8, 10, 13, 20][case % 8];
             let c = chain(k, false, &mut rng);
             assert!(c.dense);
             let t_len = [1, 2, 50, 400][case % 4];
