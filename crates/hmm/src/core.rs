@@ -941,7 +941,9 @@ pub(crate) struct ScaledLattice {
     shift: Vec<f64>,
     /// The forward pass's buffers.
     fwd: ForwardBuffers,
-    /// Backward values normalised to sum 1 per frame, their normalisers, and w_t = e_{t+1} ⊙ β_{t+1}.
+    /// Backward values normalised to sum 1 per frame, their normalisers, and one row of
+    /// w_t = e_{t+1} ⊙ β_{t+1} for the general kernel. (w is not kept per frame: the last step
+    /// remakes it from the factors and β, which is cheaper than writing and reading it back.)
     beta: Vec<f64>,
     beta_norm: Vec<f64>,
     w: Vec<f64>,
@@ -1291,6 +1293,7 @@ struct ScaledBackward<'a> {
     stride: usize,
     beta: &'a mut [f64],
     beta_norm: &'a mut [f64],
+    /// One row of w_t = e_{t+1} ⊙ β_{t+1} (the general kernel's scratch).
     w: &'a mut [f64],
     /// Bound on every backward value's relative error from the flushing (see above).
     error: f64,
@@ -1311,7 +1314,7 @@ impl ScaledBackward<'_> {
         let (head, tail) = self.beta.split_at_mut((t + 1) * st);
         let next = &tail[..k];
         let e = &self.emit[(t + 1) * st..(t + 1) * st + k];
-        let w = &mut self.w[t * st..t * st + k];
+        let w = &mut self.w[..k];
         for ((w, &e), &b) in w.iter_mut().zip(e).zip(next) {
             *w = e * b;
         }
@@ -1351,8 +1354,6 @@ impl ScaledBackward<'_> {
         for c in 0..S {
             w[c] = e[c] * next[c];
         }
-        let w_row: &mut [f64; S] = (&mut self.w[t * S..(t + 1) * S]).try_into().expect("padded row");
-        *w_row = w;
         let e_max = e.iter().fold(0.0f64, |m, &v| m.max(v));
         // (Sums times MIX_SCALE, see `step`.)
         let u = mix_fixed::<S>(&w[..k], &self.chain.adj().trans_t_pad);
@@ -1466,10 +1467,9 @@ fn forward_backward_scaled(
     let t_len = logb.len() / k;
     let st = scaled_stride(chain);
     let ScaledLattice { fwd: buffers, beta, beta_norm, w, .. } = lattice;
-    for v in [&mut *beta, &mut *w] {
-        grow_zeroed(v, t_len * st);
-    }
+    grow_zeroed(beta, t_len * st);
     grow_zeroed(beta_norm, t_len);
+    grow_zeroed(w, st);
     let mut fwd = ScaledForward::new(chain, logb, emit, shift, st, false, buffers);
     let mut bwd = ScaledBackward { chain, emit, stride: st, beta, beta_norm, w, error: 0.0 };
     let ok = match if chain.mix_dense() && k <= 32 { st } else { 0 } {
@@ -1508,7 +1508,7 @@ fn forward_backward_scaled(
     // Posteriors and transition counts, in fixed blocks of
     // frames (in parallel when allowed; summed in block order either way, so the result does not
     // depend on it).
-    let (alpha, beta, w, beta_norm) = (&*alpha, &*beta, &*w, &*beta_norm);
+    let (alpha, beta, emit, beta_norm) = (&*alpha, &*beta, &*emit, &*beta_norm);
     let want_xi = xi_sum.is_some();
     let parts: Vec<Option<Vec<f64>>> = if split && t_len >= SPLIT_FRAMES {
         gamma
@@ -1516,7 +1516,7 @@ fn forward_backward_scaled(
             .enumerate()
             .map(|(b, g)| {
                 let t0 = b * COMBINE_FRAMES;
-                combine_block_dispatch(chain, st, t0, t_len, alpha, beta, w, beta_norm, g, want_xi)
+                combine_block_dispatch(chain, st, t0, t_len, alpha, beta, emit, beta_norm, g, want_xi)
             })
             .collect()
     } else {
@@ -1524,7 +1524,7 @@ fn forward_backward_scaled(
         let mut parts = Vec::with_capacity(t_len.div_ceil(COMBINE_FRAMES));
         for (b, g) in gamma.chunks_mut(COMBINE_FRAMES * k).enumerate() {
             let t0 = b * COMBINE_FRAMES;
-            parts.push(combine_block(chain, st, t0, t_len, alpha, beta, w, beta_norm, g, want_xi));
+            parts.push(combine_block(chain, st, t0, t_len, alpha, beta, emit, beta_norm, g, want_xi));
         }
         parts
     };
@@ -1554,7 +1554,7 @@ fn combine_block_dispatch(
     t_len: usize,
     alpha: &[f64],
     beta: &[f64],
-    w: &[f64],
+    emit: &[f64],
     beta_norm: &[f64],
     gamma: &mut [f64],
     want_xi: bool,
@@ -1570,17 +1570,17 @@ fn combine_block_dispatch(
             t_len: usize,
             alpha: &[f64],
             beta: &[f64],
-            w: &[f64],
+            emit: &[f64],
             beta_norm: &[f64],
             gamma: &mut [f64],
             want_xi: bool,
         ) -> Option<Vec<f64>> {
-            combine_block(chain, st, t0, t_len, alpha, beta, w, beta_norm, gamma, want_xi)
+            combine_block(chain, st, t0, t_len, alpha, beta, emit, beta_norm, gamma, want_xi)
         }
         // SAFETY: AVX2 is present (checked just above).
-        return unsafe { avx2(chain, st, t0, t_len, alpha, beta, w, beta_norm, gamma, want_xi) };
+        return unsafe { avx2(chain, st, t0, t_len, alpha, beta, emit, beta_norm, gamma, want_xi) };
     }
-    combine_block(chain, st, t0, t_len, alpha, beta, w, beta_norm, gamma, want_xi)
+    combine_block(chain, st, t0, t_len, alpha, beta, emit, beta_norm, gamma, want_xi)
 }
 
 /// Posteriors of the frames from `t0` (as many as `gamma` holds) and their transition counts
@@ -1594,7 +1594,7 @@ fn combine_block(
     t_len: usize,
     alpha: &[f64],
     beta: &[f64],
-    w: &[f64],
+    emit: &[f64],
     beta_norm: &[f64],
     gamma: &mut [f64],
     want_xi: bool,
@@ -1629,7 +1629,15 @@ fn combine_block(
     }
     let mut xi = vec![0.0; if want_xi { k * k } else { 0 }];
     if want_xi && n_xi > 0 {
-        let w = &w[t0 * st..(t0 + n_xi) * st];
+        // w_t = e_{t+1} ⊙ β_{t+1}, as the backward pass made it.
+        let mut w = vec![0.0; n_xi * st];
+        for (i, w_t) in w.chunks_exact_mut(st).enumerate() {
+            let u = (t0 + i + 1) * st;
+            for ((w, &e), &b) in w_t[..k].iter_mut().zip(&emit[u..u + k]).zip(&beta[u..u + k]) {
+                *w = e * b;
+            }
+        }
+        let w = &w[..];
         if chain.mix_dense() {
             // Σ_t ξ_t(i, j) = a_ij Σ_t α'_t(i) w_t(j): one K x K product over the block's frames.
             let a = MatRef::from_row_major_slice_with_stride(&alpha_xi, n_xi, k, st);
