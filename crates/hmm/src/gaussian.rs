@@ -69,11 +69,12 @@ const SCORE_BLOCK: usize = 256;
 /// of its back blocks to a second thread while the recursion runs ([`viterbi_dense_pipelined`]);
 /// shorter ones are decoded a block at a time on the calling thread alone.
 const PIPELINE_ROWS: usize = 4 * SCORE_BLOCK;
-/// Training keeps a prepared copy of the whole data up to this size (bytes), so that short fits,
-/// whose iterations cost microseconds, prepare it once; larger data is prepared block by block
-/// in each iteration (see [`GaussianHmm::with_prepared`]), which measured as fast on case A of
-/// issue 3 (12 000 x 43 frames) and needs 2x the data's size less memory.
-const PREPARED_WHOLE_BYTES: usize = 4 << 20;
+/// Training keeps a prepared copy of the whole data up to this size (bytes; for diagonal models
+/// twice the data's), prepared once per fit; larger data is prepared block by block in each
+/// iteration (see [`GaussianHmm::with_prepared`]), which needs no memory beyond the data. Reading
+/// the copy is faster than preparing every block twice per iteration: on case A of issue 3
+/// (12 000 x 43 frames, an 8 MB copy) 1.96 against 2.18 ms per iteration (`benches/README.md`).
+const PREPARED_WHOLE_BYTES: usize = 32 << 20;
 
 /// [`PREPARED_WHOLE_BYTES`], which tests can override on their thread to run either path.
 fn prepared_whole_bytes() -> usize {
