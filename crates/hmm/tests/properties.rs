@@ -266,6 +266,50 @@ fn decoding_on_the_pool_follows_the_same_path_as_on_one_thread() {
     assert!((lp1 - want).abs() <= 1e-9 * want.abs(), "Viterbi {lp1} vs the paths' {want}");
 }
 
+#[test]
+fn training_on_one_long_sequence_is_the_same_on_two_threads_as_on_one() {
+    // 5 000 frames: on a pool of two threads the forward and backward recursions run one on each
+    // thread and the posteriors are made on both; on one thread, or without `parallel`, the
+    // recursions run one after the other or interleaved in one loop. The fits must be the same bit
+    // for bit, for the fixed-width kernels (4 and 10 states) and the general one (40 states), and
+    // with no thread free to help.
+    let raw = [0.3, -0.7, 0.9, 0.1, -0.2, 0.5, -0.9, 0.4, 0.8, -0.1, 0.6];
+    let two = rayon::ThreadPoolBuilder::new().num_threads(2).build().unwrap();
+    let one = rayon::ThreadPoolBuilder::new().num_threads(1).build().unwrap();
+    for k in [4, 10, 40] {
+        let truth = model_from(k, 3, Topology::Ergodic, &raw);
+        let (x, _) = truth.sample(5_000, 4).unwrap();
+        let seqs = Sequences::single(&x, 3).unwrap();
+        let fit = |parallel| {
+            let mut m = GaussianHmm::new(k, 3, Covariance::Diagonal, Topology::Ergodic).unwrap();
+            let config = TrainConfig {
+                max_iter: 3,
+                tolerance: Tolerance::Absolute(f64::NEG_INFINITY),
+                parallel,
+                seed: 5,
+                ..TrainConfig::default()
+            };
+            let r = m.fit(&seqs, &config, &GaussianPrior::default()).unwrap();
+            (m, r)
+        };
+        let (a, ra) = one.install(|| fit(false));
+        for (pool, name) in [(&two, "two threads"), (&one, "one thread")] {
+            let (b, rb) = pool.install(|| fit(true));
+            assert_eq!(a, b, "{k} states, {name}: bitwise identical parameters");
+            assert_eq!(ra, rb, "{k} states, {name}");
+        }
+        let (c, rc) = fit(true);
+        assert_eq!((&a, &ra), (&c, &rc), "{k} states, from outside the pool");
+        let (release, blocked) = std::sync::mpsc::channel::<()>();
+        two.spawn(move || {
+            let _ = blocked.recv();
+        });
+        let (d, rd) = two.install(|| fit(true));
+        release.send(()).unwrap();
+        assert_eq!((&a, &ra), (&d, &rd), "{k} states, the pool's other thread busy");
+    }
+}
+
 /// Plain log-space forward (the textbook recursion), as an independent reference.
 fn reference_log_likelihood(m: &GaussianHmm, x: &[f64]) -> f64 {
     let logb = m.log_emissions(x).unwrap();
