@@ -1,7 +1,9 @@
 #![allow(clippy::needless_range_loop)]
 //! Property tests of the inference kernels and Baum-Welch.
 
-use mneme_hmm::{Covariance, GaussianHmm, GaussianPrior, ParamSet, Sequences, Tolerance, Topology, TrainConfig};
+use mneme_hmm::{
+    Covariance, FitReport, GaussianHmm, GaussianPrior, ParamSet, Sequences, Tolerance, Topology, TrainConfig,
+};
 use proptest::prelude::*;
 
 /// A random but valid model with `k` states over `d` dims, from proptest-drawn numbers.
@@ -12,6 +14,26 @@ fn model_from(k: usize, d: usize, topology: Topology, raw: &[f64]) -> GaussianHm
     m.set_means(&means).unwrap();
     m.set_covars(&covars).unwrap();
     m
+}
+
+/// A diagonal model of `k` states fitted to `seqs` for exactly `iterations` iterations (seed 5).
+fn fit_iterations(
+    k: usize,
+    topology: Topology,
+    seqs: &Sequences,
+    iterations: usize,
+    parallel: bool,
+) -> (GaussianHmm, FitReport) {
+    let mut m = GaussianHmm::new(k, seqs.dim(), Covariance::Diagonal, topology).unwrap();
+    let config = TrainConfig {
+        max_iter: iterations,
+        tolerance: Tolerance::Absolute(f64::NEG_INFINITY),
+        parallel,
+        seed: 5,
+        ..TrainConfig::default()
+    };
+    let r = m.fit(seqs, &config, &GaussianPrior::default()).unwrap();
+    (m, r)
 }
 
 fn no_prior() -> GaussianPrior {
@@ -155,18 +177,7 @@ fn training_on_many_sequences_counts_each_once_on_any_number_of_threads() {
             x.extend(truth.sample(len, i as u64).unwrap().0);
         }
         let seqs = Sequences::new(&x, 3, &lengths).unwrap();
-        let fit = |iterations, parallel| {
-            let mut m = GaussianHmm::new(4, 3, Covariance::Diagonal, topology).unwrap();
-            let config = TrainConfig {
-                max_iter: iterations,
-                tolerance: Tolerance::Absolute(f64::NEG_INFINITY),
-                parallel,
-                seed: 5,
-                ..TrainConfig::default()
-            };
-            let r = m.fit(&seqs, &config, &GaussianPrior::default()).unwrap();
-            (m, r)
-        };
+        let fit = |iterations, parallel| fit_iterations(4, topology, &seqs, iterations, parallel);
         let (a, ra) = fit(4, true);
         let (b, rb) = fit(4, false);
         assert_eq!(a, b, "{topology:?}: bitwise identical parameters");
@@ -280,18 +291,7 @@ fn training_on_one_long_sequence_is_the_same_on_two_threads_as_on_one() {
         let truth = model_from(k, 3, Topology::Ergodic, &raw);
         let (x, _) = truth.sample(5_000, 4).unwrap();
         let seqs = Sequences::single(&x, 3).unwrap();
-        let fit = |parallel| {
-            let mut m = GaussianHmm::new(k, 3, Covariance::Diagonal, Topology::Ergodic).unwrap();
-            let config = TrainConfig {
-                max_iter: 3,
-                tolerance: Tolerance::Absolute(f64::NEG_INFINITY),
-                parallel,
-                seed: 5,
-                ..TrainConfig::default()
-            };
-            let r = m.fit(&seqs, &config, &GaussianPrior::default()).unwrap();
-            (m, r)
-        };
+        let fit = |parallel| fit_iterations(k, Topology::Ergodic, &seqs, 3, parallel);
         let (a, ra) = one.install(|| fit(false));
         for (pool, name) in [(&two, "two threads"), (&one, "one thread")] {
             let (b, rb) = pool.install(|| fit(true));
