@@ -72,8 +72,10 @@ const PIPELINE_ROWS: usize = 4 * SCORE_BLOCK;
 /// Training keeps a prepared copy of the whole data up to this size (bytes; for diagonal models
 /// twice the data's), prepared once per fit; larger data is prepared block by block in each
 /// iteration (see [`GaussianHmm::with_prepared`]), which needs no memory beyond the data. Reading
-/// the copy is faster than preparing every block twice per iteration: on case A of issue 3
-/// (12 000 x 43 frames, an 8 MB copy) 1.96 against 2.18 ms per iteration (`benches/README.md`).
+/// the copy is faster than preparing every block twice per iteration, at least when the machine
+/// is slow: on case A of issue 3 (12 000 x 43 frames, an 8 MB copy) 1.92-2.01 against
+/// 2.17-2.20 ms per iteration (best of 20 fits), and no faster in its quicker phase
+/// (`benches/README.md`).
 const PREPARED_WHOLE_BYTES: usize = 32 << 20;
 
 /// [`PREPARED_WHOLE_BYTES`], which tests can override on their thread to run either path.
