@@ -2117,10 +2117,6 @@ fn viterbi_dense_any<const AVX2: bool>(
 ) -> f64 {
     debug_assert!(viterbi_blocks_apply(chain) && block > 0);
     let k = chain.k;
-    path.clear();
-    if t_len == 0 {
-        return 0.0;
-    }
     let Lattice { log_alpha: rows, log_beta: emissions, w: lt, back, .. } = lattice;
     emissions.resize(block.min(t_len) * k, 0.0);
     let mut state = ViterbiDense::new(chain, t_len, rows, lt, back);
@@ -2218,10 +2214,15 @@ impl<'a> ViterbiDense<'a> {
         }
     }
 
-    /// The path (following the back-pointers from the best last state) and its score.
+    /// The path (following the back-pointers from the best last state) and its score; an empty
+    /// path and 0 for an empty sequence.
     fn finish(self, path: &mut Vec<usize>) -> f64 {
         let k = self.chain.k;
         let t_len = self.back.len() / k;
+        path.clear();
+        if t_len == 0 {
+            return 0.0;
+        }
         let last = &self.prev[..k];
         let mut state = argmax(last);
         let score = last[state];
@@ -2258,10 +2259,6 @@ pub(crate) fn viterbi_dense_pipelined(
     use std::sync::atomic::{AtomicBool, Ordering};
     debug_assert!(viterbi_blocks_apply(chain) && block > 0);
     let k = chain.k;
-    path.clear();
-    if t_len == 0 {
-        return 0.0;
-    }
     let n_blocks = t_len.div_ceil(block);
     grow_zeroed(tail, t_len * k);
     let work = TailWork {
@@ -2805,6 +2802,18 @@ mod tests {
                 assert_eq!(one_thread.install(&mut run), (s.to_bits(), p.clone()), "case {case}, one thread");
             }
         }
+        // An empty sequence, on a lattice that held a longer one: an empty path scoring 0.
+        let c = chain(4, false, &mut rng);
+        let mut lattice = Lattice::default();
+        let mut path = Vec::new();
+        viterbi_dense_blocks(&c, 50, 7, &mut lattice, &mut path, |_, out| out.fill(-1.0));
+        assert_eq!(path.len(), 50);
+        let score = viterbi_dense_blocks(&c, 0, 7, &mut lattice, &mut path, |_, _| unreachable!("no frames"));
+        assert_eq!((score, path.len()), (0.0, 0));
+        path.push(3);
+        let no_frames = |_: usize, _: &mut [f64]| unreachable!("no frames");
+        let score = viterbi_dense_pipelined(&c, 0, 7, &mut lattice, &mut path, &mut Vec::new(), &no_frames);
+        assert_eq!((score, path.len()), (0.0, 0));
         // More states than a byte-sized back-pointer holds: `viterbi` takes them state by state.
         let c = chain(300, false, &mut rng);
         let logb: Vec<f64> = (0..40 * 300)
