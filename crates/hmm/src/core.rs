@@ -79,6 +79,9 @@ pub(crate) struct ChainAdjacency {
     /// multiplied by [`MIX_SCALE`].
     pub trans_pad: Vec<f64>,
     pub trans_t_pad: Vec<f64>,
+    /// One padded row: 0 for the K states, +∞ for the padding, which added to a row of the
+    /// fixed-width kernels lets its smallest value be taken over whole vectors ([`lane_min`]).
+    pub pad_inf: Vec<f64>,
     /// For each state j: (i, a_ij) for every nonzero a_ij.
     pub preds: Vec<Vec<(usize, f64)>>,
     /// For each state i: (j, a_ij) for every nonzero a_ij.
@@ -128,6 +131,7 @@ impl Chain {
             ChainAdjacency {
                 trans_pad: pad_rows(k, |i, j| trans[i * k + j] * MIX_SCALE),
                 trans_t_pad: pad_rows(k, |i, j| trans[j * k + i] * MIX_SCALE),
+                pad_inf: (0..padded_width(k)).map(|c| if c < k { 0.0 } else { f64::INFINITY }).collect(),
                 preds,
                 succs,
             }
@@ -298,6 +302,37 @@ fn tree_sum<const S: usize>(v: &[f64; S]) -> f64 {
         }
     }
     (lanes[0] + lanes[2]) + (lanes[1] + lanes[3])
+}
+
+/// The smallest of the K values of a padded row (`pad` from [`ChainAdjacency::pad_inf`]), four
+/// lanes at a time: the scalar fold costs an extraction per value, on every frame. Ignores NaN,
+/// as the folds it replaces do.
+#[inline(always)]
+fn lane_min<const S: usize>(v: &[f64; S], pad: &[f64]) -> f64 {
+    let mut lanes = [f64::INFINITY; 4];
+    for c in (0..S).step_by(4) {
+        for l in 0..4 {
+            let x = v[c + l] + pad[c + l];
+            lanes[l] = if x < lanes[l] { x } else { lanes[l] };
+        }
+    }
+    let (a, b) =
+        (if lanes[2] < lanes[0] { lanes[2] } else { lanes[0] }, if lanes[3] < lanes[1] { lanes[3] } else { lanes[1] });
+    if b < a { b } else { a }
+}
+
+/// The largest of S non-negative values (at least 0), four lanes at a time (see [`lane_min`]).
+#[inline(always)]
+fn lane_max<const S: usize>(v: &[f64; S]) -> f64 {
+    let mut lanes = [0.0f64; 4];
+    for c in (0..S).step_by(4) {
+        for l in 0..4 {
+            lanes[l] = if v[c + l] > lanes[l] { v[c + l] } else { lanes[l] };
+        }
+    }
+    let (a, b) =
+        (if lanes[2] > lanes[0] { lanes[2] } else { lanes[0] }, if lanes[3] > lanes[1] { lanes[3] } else { lanes[1] });
+    if b > a { b } else { a }
 }
 
 /// Mantissa (in [1, 2)) and unbiased exponent of a double, read from its bits: exact for a
@@ -1243,7 +1278,9 @@ impl<'a> ScaledForward<'a> {
         if t > 0 {
             self.reach.step(chain);
         }
-        let fed_min = min_reachable(&pred[..k], &self.reach) * MIX_UNSCALE;
+        let fed =
+            if self.reach.all { lane_min(&pred, &chain.adj().pad_inf) } else { min_reachable(&pred[..k], &self.reach) };
+        let fed_min = fed * MIX_UNSCALE;
         let inv = 1.0 / scaled_sum;
         let a_row: &mut [f64; S] = (&mut self.alpha[t * S..(t + 1) * S]).try_into().expect("padded row");
         for c in 0..S {
@@ -1354,10 +1391,10 @@ impl ScaledBackward<'_> {
         for c in 0..S {
             w[c] = e[c] * next[c];
         }
-        let e_max = e.iter().fold(0.0f64, |m, &v| m.max(v));
+        let e_max = lane_max(e);
         // (Sums times MIX_SCALE, see `step`.)
         let u = mix_fixed::<S>(&w[..k], &self.chain.adj().trans_t_pad);
-        let u_min = u[..k].iter().fold(f64::INFINITY, |m, &v| if v < m { v } else { m }) * MIX_UNSCALE;
+        let u_min = lane_min(&u, &self.chain.adj().pad_inf) * MIX_UNSCALE;
         self.error += k as f64 * LOST * e_max / u_min;
         let norm = tree_sum(&u);
         let inv = if norm > 0.0 { 1.0 / norm } else { 0.0 };
