@@ -1234,6 +1234,8 @@ impl<'a> ScaledForward<'a> {
             e_row = self.local;
         }
         let inv = 1.0 / scaled_sum;
+        // (The padding is zeroed for the posteriors' fixed-width kernel.)
+        self.alpha[t * st + k..(t + 1) * st].fill(0.0);
         let a_row = &mut self.alpha[t * st..t * st + k];
         for ((a, &e), &p) in a_row.iter_mut().zip(e_row).zip(self.pred.iter()) {
             let v = e * p * inv;
@@ -1356,6 +1358,7 @@ impl ScaledBackward<'_> {
             *w = e * b;
         }
         let e_max = e.iter().fold(0.0f64, |m, &v| m.max(v));
+        head[t * st + k..(t + 1) * st].fill(0.0);
         let b_t = &mut head[t * st..t * st + k];
         // The sums times MIX_SCALE, as the padded matrix gives them (see `ScaledForward::step`).
         if chain.mix_dense() {
@@ -1636,6 +1639,15 @@ fn combine_block(
     gamma: &mut [f64],
     want_xi: bool,
 ) -> Option<Vec<f64>> {
+    match st {
+        4 => return combine_block_fixed::<4>(chain, t0, t_len, alpha, beta, emit, beta_norm, gamma, want_xi),
+        8 => return combine_block_fixed::<8>(chain, t0, t_len, alpha, beta, emit, beta_norm, gamma, want_xi),
+        12 => return combine_block_fixed::<12>(chain, t0, t_len, alpha, beta, emit, beta_norm, gamma, want_xi),
+        16 => return combine_block_fixed::<16>(chain, t0, t_len, alpha, beta, emit, beta_norm, gamma, want_xi),
+        24 => return combine_block_fixed::<24>(chain, t0, t_len, alpha, beta, emit, beta_norm, gamma, want_xi),
+        32 => return combine_block_fixed::<32>(chain, t0, t_len, alpha, beta, emit, beta_norm, gamma, want_xi),
+        _ => {}
+    }
     let k = chain.k;
     let n = gamma.len() / k;
     // Frames of this block that have a successor, and their forward values scaled for ξ.
@@ -1674,31 +1686,106 @@ fn combine_block(
                 *w = e * b;
             }
         }
-        let w = &w[..];
-        if chain.mix_dense() {
-            // Σ_t ξ_t(i, j) = a_ij Σ_t α'_t(i) w_t(j): one K x K product over the block's frames.
-            let a = MatRef::from_row_major_slice_with_stride(&alpha_xi, n_xi, k, st);
-            let wm = MatRef::from_row_major_slice_with_stride(w, n_xi, k, st);
-            matmul(MatMut::from_row_major_slice_mut(&mut xi, k, k), Accum::Replace, a.transpose(), wm, 1.0, Par::Seq);
-            crate::gaussian::clear_upper_simd_state();
-            for (x, &a) in xi.iter_mut().zip(&chain.trans) {
-                *x *= a;
-            }
-        } else {
-            for i in 0..n_xi {
-                let a_t = &alpha_xi[i * st..i * st + k];
-                let w_t = &w[i * st..i * st + k];
-                for s in 0..k {
-                    let ai = a_t[s];
-                    if ai == 0.0 {
-                        continue;
-                    }
-                    for &(j, a) in &chain.adj().succs[s] {
-                        xi[s * k + j] += ai * a * w_t[j];
-                    }
+        xi_products(chain, st, n_xi, &alpha_xi, &w, &mut xi);
+    }
+    Some(xi)
+}
+
+/// Σ_t ξ_t(i, j) = a_ij Σ_t α'_t(i) w_t(j) over `n_xi` frames whose scaled forward values α'
+/// and backward weights w are rows of `st` values, into `xi` (K x K).
+fn xi_products(chain: &Chain, st: usize, n_xi: usize, alpha_xi: &[f64], w: &[f64], xi: &mut [f64]) {
+    let k = chain.k;
+    if chain.mix_dense() {
+        // One K x K product over the block's frames.
+        let a = MatRef::from_row_major_slice_with_stride(alpha_xi, n_xi, k, st);
+        let wm = MatRef::from_row_major_slice_with_stride(w, n_xi, k, st);
+        matmul(MatMut::from_row_major_slice_mut(xi, k, k), Accum::Replace, a.transpose(), wm, 1.0, Par::Seq);
+        crate::gaussian::clear_upper_simd_state();
+        for (x, &a) in xi.iter_mut().zip(&chain.trans) {
+            *x *= a;
+        }
+    } else {
+        for i in 0..n_xi {
+            let a_t = &alpha_xi[i * st..i * st + k];
+            let w_t = &w[i * st..i * st + k];
+            for s in 0..k {
+                let ai = a_t[s];
+                if ai == 0.0 {
+                    continue;
+                }
+                for &(j, a) in &chain.adj().succs[s] {
+                    xi[s * k + j] += ai * a * w_t[j];
                 }
             }
         }
+    }
+}
+
+/// [`combine_block`] for rows of the fixed-width kernels (stride S, padding zero): each frame's
+/// products and sum over whole vectors, and the rows of ξ's factors made whole and appended
+/// (no zeroing of scratch, no per-state loops). Posterior rows are stored S wide where the
+/// block has room (the overlap is the next frame's row, written after), K wide at its end.
+#[allow(clippy::too_many_arguments)]
+#[inline(always)]
+fn combine_block_fixed<const S: usize>(
+    chain: &Chain,
+    t0: usize,
+    t_len: usize,
+    alpha: &[f64],
+    beta: &[f64],
+    emit: &[f64],
+    beta_norm: &[f64],
+    gamma: &mut [f64],
+    want_xi: bool,
+) -> Option<Vec<f64>> {
+    let k = chain.k;
+    let n = gamma.len() / k;
+    let n_xi = n.min(t_len - 1 - t0.min(t_len - 1));
+    let row = |m: &[f64], t: usize| -> [f64; S] { m[t * S..(t + 1) * S].try_into().expect("padded row") };
+    let mut alpha_xi = Vec::with_capacity(if want_xi { n_xi * S } else { 0 });
+    for i in 0..n {
+        let t = t0 + i;
+        let (a_t, b_t) = (row(alpha, t), row(beta, t));
+        let mut g = [0.0f64; S];
+        for c in 0..S {
+            g[c] = a_t[c] * b_t[c];
+        }
+        let s = tree_sum(&g);
+        if !(s > SAFE_SUM && s.is_finite()) {
+            return None;
+        }
+        let inv = 1.0 / s;
+        for v in g.iter_mut() {
+            *v *= inv;
+        }
+        if i * k + S <= gamma.len() {
+            gamma[i * k..i * k + S].copy_from_slice(&g);
+        } else {
+            gamma[i * k..(i + 1) * k].copy_from_slice(&g[..k]);
+        }
+        if want_xi && i < n_xi {
+            // Σ_ij α_t(i) a_ij w_t(j) = Σ_i α_t(i) β_t(i) · norm_t.
+            let scale = inv / beta_norm[t];
+            let mut x = [0.0f64; S];
+            for c in 0..S {
+                x[c] = a_t[c] * scale;
+            }
+            alpha_xi.extend_from_slice(&x);
+        }
+    }
+    let mut xi = vec![0.0; if want_xi { k * k } else { 0 }];
+    if want_xi && n_xi > 0 {
+        // w_t = e_{t+1} ⊙ β_{t+1}, as the backward pass made it.
+        let mut w = Vec::with_capacity(n_xi * S);
+        for i in 0..n_xi {
+            let (e, b) = (row(emit, t0 + i + 1), row(beta, t0 + i + 1));
+            let mut w_t = [0.0f64; S];
+            for c in 0..S {
+                w_t[c] = e[c] * b[c];
+            }
+            w.extend_from_slice(&w_t);
+        }
+        xi_products(chain, S, n_xi, &alpha_xi, &w, &mut xi);
     }
     Some(xi)
 }
