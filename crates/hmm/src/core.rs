@@ -1847,10 +1847,18 @@ fn exp_kernel<const FMA: bool>(x: f64) -> f64 {
     let kf = madd(xc, std::f64::consts::LOG2_E, SHIFTER);
     let n = kf - SHIFTER;
     let r = madd(-n, LN2_LO, madd(-n, LN2_HI, xc));
-    let mut p = C[13];
-    for &c in C[..13].iter().rev() {
-        p = madd(p, r, c);
-    }
+    // Estrin's scheme: four dependent steps instead of Horner's thirteen, so that the loop is
+    // bound by the multiply-adds' throughput rather than by one chain's latency.
+    let r2 = r * r;
+    let r4 = r2 * r2;
+    let r8 = r4 * r4;
+    let q: [f64; 7] = std::array::from_fn(|i| madd(C[2 * i + 1], r, C[2 * i]));
+    let s0 = madd(q[1], r2, q[0]);
+    let s1 = madd(q[3], r2, q[2]);
+    let s2 = madd(q[5], r2, q[4]);
+    let u0 = madd(s1, r4, s0);
+    let u1 = madd(q[6], r4, s2);
+    let p = madd(u1, r8, u0);
     let e = (kf.to_bits() as i64 - SHIFTER.to_bits() as i64 + 1023) << 52;
     let y = p * f64::from_bits(e as u64);
     if x > EXP_CUTOFF { y } else { 0.0 }
