@@ -2650,8 +2650,12 @@ mod tests {
     }
 
     fn scaled(chain: &Chain, logb: &[f64]) -> Option<(f64, Vec<f64>, Vec<f64>)> {
+        scaled_in(chain, logb, &mut Lattice::default())
+    }
+
+    /// [`scaled`] on a given lattice (which may hold an earlier pass).
+    fn scaled_in(chain: &Chain, logb: &[f64], lattice: &mut Lattice) -> Option<(f64, Vec<f64>, Vec<f64>)> {
         let k = chain.k;
-        let mut lattice = Lattice::default();
         let mut gamma = vec![0.0; logb.len()];
         let mut xi = vec![0.0; k * k];
         let (st, t_len) = (scaled_stride(chain), logb.len() / k);
@@ -2998,6 +3002,50 @@ mod tests {
         }
         // The test must exercise both outcomes.
         assert!(answered > 100 && declined > 0, "answered {answered}, declined {declined}");
+    }
+
+    #[test]
+    fn rows_redone_by_the_general_step_keep_their_padding_zero() {
+        // The fixed-width posteriors read whole padded rows. A lattice that held a chain of 12
+        // states has no padding in its rows of 12; one of 10 or 9 states then has the same
+        // stride, and a frame its forward pass redoes on the slow path goes through the general
+        // step, which must zero the padding itself. Here the first frame is redone: the chain
+        // starts in state 0, and the data favours the last state, not reachable yet, by 680 nats.
+        // The results must be those of a fresh lattice, bit for bit.
+        let mut rng = ChaCha8Rng::seed_from_u64(11);
+        let mut reused = Lattice::default();
+        let mut redone = 0;
+        for case in 0..60 {
+            let k = [12, 10, 9][case % 3];
+            let mut trans: Vec<f64> = (0..k * k)
+                .map(|i| if i % (k + 1) == 0 { 1.0 } else { 10f64.powf(-rng.random_range(0.0..10.0)) })
+                .collect();
+            for row in trans.chunks_exact_mut(k) {
+                let s: f64 = row.iter().sum();
+                row.iter_mut().for_each(|v| *v /= s);
+            }
+            let mut start = vec![0.0; k];
+            start[0] = 1.0;
+            let c = Chain::new(&start, &trans);
+            let mut logb = walk(k, rng.random_range(100..300), 3.0, &mut rng);
+            logb[k - 1] = logb[0] + 680.0;
+            // (Whatever an earlier pass left: every value of the rows is nonzero.)
+            reused.scaled.fwd.alpha.iter_mut().for_each(|v| *v = 1.0);
+            reused.scaled.beta.iter_mut().for_each(|v| *v = 1.0);
+            let again = scaled_in(&c, &logb, &mut reused);
+            assert_eq!(again, scaled(&c, &logb), "case {case}");
+            assert!(again.is_some(), "case {case}: the scaled pass gave up");
+            redone += usize::from(k < 12 && !reused.scaled.fwd.patches.is_empty());
+            let rows = logb.len() / k;
+            for (t, (a, b)) in reused.scaled.fwd.alpha[..rows * 12]
+                .chunks_exact(12)
+                .zip(reused.scaled.beta.chunks_exact(12))
+                .enumerate()
+            {
+                assert!(a[k..].iter().chain(&b[k..]).all(|&v| v == 0.0), "case {case}, frame {t}: padding not zero");
+            }
+        }
+        assert_eq!(redone, 40, "the first frame of every chain of 10 or 9 states is redone");
     }
 
     #[test]
