@@ -1548,7 +1548,7 @@ fn forward_backward_scaled(
     // Posteriors and transition counts, in fixed blocks of
     // frames (in parallel when allowed; summed in block order either way, so the result does not
     // depend on it).
-    let (alpha, beta, emit, beta_norm) = (&*alpha, &*beta, &*emit, &*beta_norm);
+    let rows = PassRows { chain, st, t_len, alpha, beta, emit, beta_norm };
     let want_xi = xi_sum.is_some();
     let parts: Vec<Option<Vec<f64>>> = if split && t_len >= SPLIT_FRAMES {
         gamma
@@ -1556,7 +1556,7 @@ fn forward_backward_scaled(
             .enumerate()
             .map(|(b, g)| {
                 let t0 = b * COMBINE_FRAMES;
-                combine_block_dispatch(chain, st, t0, t_len, alpha, beta, emit, beta_norm, g, want_xi)
+                combine_block_dispatch(&rows, t0, g, want_xi)
             })
             .collect()
     } else {
@@ -1564,7 +1564,7 @@ fn forward_backward_scaled(
         let mut parts = Vec::with_capacity(t_len.div_ceil(COMBINE_FRAMES));
         for (b, g) in gamma.chunks_mut(COMBINE_FRAMES * k).enumerate() {
             let t0 = b * COMBINE_FRAMES;
-            parts.push(combine_block(chain, st, t0, t_len, alpha, beta, emit, beta_norm, g, want_xi));
+            parts.push(combine_block(&rows, t0, g, want_xi));
         }
         parts
     };
@@ -1585,67 +1585,45 @@ fn forward_backward_scaled(
 /// Frames per block of the scaled pass's last step (posteriors and transition counts).
 const COMBINE_FRAMES: usize = 1024;
 
-/// [`combine_block`] compiled for AVX2 when present (for the worker threads).
-#[allow(clippy::too_many_arguments)]
-fn combine_block_dispatch(
-    chain: &Chain,
+/// What the scaled pass's last step reads: the chain, the rows' stride, the frame count, the
+/// forward and backward rows, the emission factors and the backward normalisers.
+#[derive(Clone, Copy)]
+struct PassRows<'a> {
+    chain: &'a Chain,
     st: usize,
-    t0: usize,
     t_len: usize,
-    alpha: &[f64],
-    beta: &[f64],
-    emit: &[f64],
-    beta_norm: &[f64],
-    gamma: &mut [f64],
-    want_xi: bool,
-) -> Option<Vec<f64>> {
+    alpha: &'a [f64],
+    beta: &'a [f64],
+    emit: &'a [f64],
+    beta_norm: &'a [f64],
+}
+
+/// [`combine_block`] compiled for AVX2 when present (for the worker threads).
+fn combine_block_dispatch(rows: &PassRows, t0: usize, gamma: &mut [f64], want_xi: bool) -> Option<Vec<f64>> {
     #[cfg(target_arch = "x86_64")]
     if std::arch::is_x86_feature_detected!("avx2") {
         #[target_feature(enable = "avx2")]
-        #[allow(clippy::too_many_arguments)]
-        unsafe fn avx2(
-            chain: &Chain,
-            st: usize,
-            t0: usize,
-            t_len: usize,
-            alpha: &[f64],
-            beta: &[f64],
-            emit: &[f64],
-            beta_norm: &[f64],
-            gamma: &mut [f64],
-            want_xi: bool,
-        ) -> Option<Vec<f64>> {
-            combine_block(chain, st, t0, t_len, alpha, beta, emit, beta_norm, gamma, want_xi)
+        unsafe fn avx2(rows: &PassRows, t0: usize, gamma: &mut [f64], want_xi: bool) -> Option<Vec<f64>> {
+            combine_block(rows, t0, gamma, want_xi)
         }
         // SAFETY: AVX2 is present (checked just above).
-        return unsafe { avx2(chain, st, t0, t_len, alpha, beta, emit, beta_norm, gamma, want_xi) };
+        return unsafe { avx2(rows, t0, gamma, want_xi) };
     }
-    combine_block(chain, st, t0, t_len, alpha, beta, emit, beta_norm, gamma, want_xi)
+    combine_block(rows, t0, gamma, want_xi)
 }
 
 /// Posteriors of the frames from `t0` (as many as `gamma` holds) and their transition counts
 /// Σ_t ξ_t(i, j) (K x K, if `want_xi`); `None` when a frame has no posterior mass.
-#[allow(clippy::too_many_arguments)]
 #[inline(always)]
-fn combine_block(
-    chain: &Chain,
-    st: usize,
-    t0: usize,
-    t_len: usize,
-    alpha: &[f64],
-    beta: &[f64],
-    emit: &[f64],
-    beta_norm: &[f64],
-    gamma: &mut [f64],
-    want_xi: bool,
-) -> Option<Vec<f64>> {
+fn combine_block(rows: &PassRows, t0: usize, gamma: &mut [f64], want_xi: bool) -> Option<Vec<f64>> {
+    let &PassRows { chain, st, t_len, alpha, beta, emit, beta_norm } = rows;
     match st {
-        4 => return combine_block_fixed::<4>(chain, t0, t_len, alpha, beta, emit, beta_norm, gamma, want_xi),
-        8 => return combine_block_fixed::<8>(chain, t0, t_len, alpha, beta, emit, beta_norm, gamma, want_xi),
-        12 => return combine_block_fixed::<12>(chain, t0, t_len, alpha, beta, emit, beta_norm, gamma, want_xi),
-        16 => return combine_block_fixed::<16>(chain, t0, t_len, alpha, beta, emit, beta_norm, gamma, want_xi),
-        24 => return combine_block_fixed::<24>(chain, t0, t_len, alpha, beta, emit, beta_norm, gamma, want_xi),
-        32 => return combine_block_fixed::<32>(chain, t0, t_len, alpha, beta, emit, beta_norm, gamma, want_xi),
+        4 => return combine_block_fixed::<4>(rows, t0, gamma, want_xi),
+        8 => return combine_block_fixed::<8>(rows, t0, gamma, want_xi),
+        12 => return combine_block_fixed::<12>(rows, t0, gamma, want_xi),
+        16 => return combine_block_fixed::<16>(rows, t0, gamma, want_xi),
+        24 => return combine_block_fixed::<24>(rows, t0, gamma, want_xi),
+        32 => return combine_block_fixed::<32>(rows, t0, gamma, want_xi),
         _ => {}
     }
     let k = chain.k;
@@ -1725,19 +1703,14 @@ fn xi_products(chain: &Chain, st: usize, n_xi: usize, alpha_xi: &[f64], w: &[f64
 /// products and sum over whole vectors, and the rows of ξ's factors made whole and appended
 /// (no zeroing of scratch, no per-state loops). Posterior rows are stored S wide where the
 /// block has room (the overlap is the next frame's row, written after), K wide at its end.
-#[allow(clippy::too_many_arguments)]
 #[inline(always)]
 fn combine_block_fixed<const S: usize>(
-    chain: &Chain,
+    rows: &PassRows,
     t0: usize,
-    t_len: usize,
-    alpha: &[f64],
-    beta: &[f64],
-    emit: &[f64],
-    beta_norm: &[f64],
     gamma: &mut [f64],
     want_xi: bool,
 ) -> Option<Vec<f64>> {
+    let &PassRows { chain, t_len, alpha, beta, emit, beta_norm, .. } = rows;
     let k = chain.k;
     let n = gamma.len() / k;
     let n_xi = n.min(t_len - 1 - t0.min(t_len - 1));
