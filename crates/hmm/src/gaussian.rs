@@ -1414,6 +1414,9 @@ pub(crate) struct GaussianStats {
     post: Vec<f64>,
     moments: Vec<f64>,
     obs_outer: Vec<f64>,
+    /// The diagonal product as faer writes it fastest, channel-major (K values per channel),
+    /// transposed into `moments` after each block.
+    product: Vec<f64>,
 }
 
 impl GaussianStats {
@@ -1481,10 +1484,19 @@ fn gaussian_stats(z: &[f64], gamma: &[f64], k: usize, d: usize, full: bool, s: &
             clear_upper_simd_state();
         }
     } else {
+        // (Written column-major, K values per channel: the product's output is then K rows of
+        // the microkernels' tall side instead of K columns split 4 + 4 + 2, 15 % faster for
+        // K = 10, D = 43; transposed after, a few hundred values.)
         let zm = MatRef::from_row_major_slice(z, t, 2 * d);
-        let out = MatMut::from_row_major_slice_mut(&mut s.moments, k, 2 * d);
+        s.product.resize(2 * d * k, 0.0);
+        let out = MatMut::from_column_major_slice_mut(&mut s.product, k, 2 * d);
         matmul(out, Accum::Replace, g.transpose(), zm, 1.0, Par::Seq);
         clear_upper_simd_state();
+        for (j, column) in s.product.chunks_exact(k).enumerate() {
+            for (st, &v) in column.iter().enumerate() {
+                s.moments[st * 2 * d + j] = v;
+            }
+        }
     }
 }
 
