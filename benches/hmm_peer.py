@@ -12,8 +12,13 @@ hmmlearn's M-step (`--hmmlearn-priors`) and run every iteration; the log-likelih
 are compared as a check that both did the same work. mneme's times are measured inside the
 process (no start-up or file I/O); hmmlearn's around `fit`/`decode`/`score`. Each fit runs
 REPEATS times from the same start on both sides; the table gives the first fit (mneme's pays for
-the first touch of its buffers, a fresh process's page faults) and the best of the repeats (the
-steady cost per iteration, as in a Python session or the daemon, and less exposed to noise).
+the first touch of its buffers, a fresh process's page faults) and the best of the repeats.
+A steady row follows: mneme's fits take 10-20 ms, so its first three fits all fall in a fresh
+process's first 60 ms, which run slower than later ones (seen as 2.8, 2.2, 2.1, 1.7, 1.7 ms per
+iteration for fits 1-5 of case A, twenty fits per process, 2026-12-22); mneme therefore runs
+MNEME_REPEATS fits and the steady row gives the median of the last STEADY of them (after about
+0.2 s of fitting), against the median of hmmlearn's REPEATS fits (0.8 s each, already steady).
+That is the cost per iteration as in a Python session or the daemon.
 (The stream has 11 852 frames, so case A's "T = 12000" is all of it.)
 
     make peers && cargo build --release -p mneme-cli && .venv-peers/bin/python benches/hmm_peer.py
@@ -58,6 +63,8 @@ def settle():
 
 
 REPEATS = 3
+MNEME_REPEATS = 20
+STEADY = 10
 
 
 def run_mneme(tmp, X, lengths, init, iterations, single_thread=False):
@@ -66,18 +73,23 @@ def run_mneme(tmp, X, lengths, init, iterations, single_thread=False):
     (tmp / "init.json").write_text(init)
     args = [str(MNEME), "hmm", "fit", "--input", str(tmp / "x.npy"), "--lengths", ",".join(map(str, lengths)),
             "--init-from", str(tmp / "init.json"), "--init-params", "", "--iterations", str(iterations), "--tol", "-1",
-            "--hmmlearn-priors", "--repeats", str(REPEATS), "--out", str(tmp / "model.json"),
+            "--hmmlearn-priors", "--repeats", str(MNEME_REPEATS), "--out", str(tmp / "model.json"),
             "--json", str(tmp / "report.json")]
     if single_thread:
         args.append("--single-thread")
     r = subprocess.run(args, capture_output=True, text=True)
     if r.returncode:
         raise SystemExit(f"mneme hmm fit failed: {r.stderr}")
-    return json.loads((tmp / "report.json").read_text())
+    rep = json.loads((tmp / "report.json").read_text())
+    fits = rep["repeat_seconds_per_iteration"]
+    rep["best_seconds_per_iteration"] = min(fits[:REPEATS])
+    rep["steady_seconds_per_iteration"] = float(np.median(fits[-STEADY:]))
+    return rep
 
 
 def hmmlearn_fit(X, lengths, k, startprob, transmat, means, covars, iterations):
-    """The fitted model and its time per iteration: of the first fit, and the best of REPEATS."""
+    """The fitted model and its time per iteration: of the first fit, the best and the median of
+    REPEATS."""
     times = []
     for _ in range(REPEATS):
         m = hmm.GaussianHMM(k, covariance_type="diag", n_iter=iterations, tol=-np.inf, init_params="", params="stmc")
@@ -85,7 +97,7 @@ def hmmlearn_fit(X, lengths, k, startprob, transmat, means, covars, iterations):
         t0 = time.perf_counter()
         m.fit(X, lengths)
         times.append((time.perf_counter() - t0) / iterations)
-    return m, times[0], min(times)
+    return m, times[0], min(times), float(np.median(times))
 
 
 def agree(a, b):
@@ -106,11 +118,13 @@ def main() -> None:
         trans = np.full((k, k), 0.1 / (k - 1)) + np.eye(k) * (0.9 - 0.1 / (k - 1))
         means = X[np.linspace(0, len(X) - 1, k).astype(int)]
         covars = np.tile(X.var(axis=0), (k, 1))
-        ref, t_ref, t_best = hmmlearn_fit(X, [len(X)], k, start, trans, means, covars, 10)
+        ref, t_ref, t_best, t_med = hmmlearn_fit(X, [len(X)], k, start, trans, means, covars, 10)
         rep = run_mneme(tmp, X, [len(X)], model_json(k, d, "Ergodic", start, trans, means, covars), 10)
         diff = agree(rep["history"], ref.monitor_.history)
         rows.append((f"A fit, K=10 ergodic, T={len(X)}, per iteration, first fit", t_ref, rep["seconds_per_iteration"], diff))
         rows.append((f"A fit, same, best of {REPEATS} fits", t_best, rep["best_seconds_per_iteration"], diff))
+        rows.append((f"A fit, same, steady (median, last {STEADY} of {MNEME_REPEATS} / of {REPEATS})", t_med,
+                     rep["steady_seconds_per_iteration"], diff))
 
         # C: Viterbi and scoring over T=12000 with the trained model.
         (tmp / "trained.json").write_text((tmp / "model.json").read_text())
@@ -150,21 +164,24 @@ def main() -> None:
         parts = np.array_split(np.arange(100), k)
         means = np.array([XB[:100][p].mean(axis=0) for p in parts])
         covars = np.tile(XB.var(axis=0), (k, 1))
-        ref, t_ref, t_best = hmmlearn_fit(XB, lengths, k, start, trans, means, covars, 20)
+        ref, t_ref, t_best, t_med = hmmlearn_fit(XB, lengths, k, start, trans, means, covars, 20)
         init = model_json(k, d, "LeftToRight", start, trans, means, covars)
         rep2 = run_mneme(tmp, XB, lengths, init, 20)
         rep1 = run_mneme(tmp, XB, lengths, init, 20, single_thread=True)
         diff2, diff1 = agree(rep2["history"], ref.monitor_.history), agree(rep1["history"], ref.monitor_.history)
         rows.append(("B fit, 60 x 100 frames, K=8 LR, per iteration (2 threads), first fit", t_ref, rep2["seconds_per_iteration"], diff2))
         rows.append((f"B fit, same, best of {REPEATS} fits", t_best, rep2["best_seconds_per_iteration"], diff2))
+        rows.append((f"B fit, same, steady (median, last {STEADY} of {MNEME_REPEATS} / of {REPEATS})", t_med,
+                     rep2["steady_seconds_per_iteration"], diff2))
         rows.append(("B fit, same, 1 thread, first fit", t_ref, rep1["seconds_per_iteration"], diff1))
         rows.append((f"B fit, same, 1 thread, best of {REPEATS} fits", t_best, rep1["best_seconds_per_iteration"], diff1))
+        rows.append((f"B fit, same, 1 thread, steady", t_med, rep1["steady_seconds_per_iteration"], diff1))
 
     print(f"machine: {platform.machine()}, {platform.python_implementation()} {platform.python_version()}, hmmlearn {hmmlearn.__version__}, numpy {np.__version__}")
     print(f"data: real features, D = {d}; identical initial parameters; every iteration run")
-    print(f"{'case':<66} {'hmmlearn':>10} {'mneme':>10} {'ratio':>8} {'rel. diff':>10}")
+    print(f"{'case':<70} {'hmmlearn':>10} {'mneme':>10} {'ratio':>8} {'rel. diff':>10}")
     for name, a, b, diff in rows:
-        print(f"{name:<66} {a * 1e3:>8.2f}ms {b * 1e3:>8.3f}ms {a / b:>7.1f}x {diff:>10.1e}")
+        print(f"{name:<70} {a * 1e3:>8.2f}ms {b * 1e3:>8.3f}ms {a / b:>7.1f}x {diff:>10.1e}")
     print(f"Viterbi paths identical on {100 * same_path:.2f} % of frames")
 
 
