@@ -1,7 +1,7 @@
 /* How far apart the machine's two vCPUs are: one cache line passed back and forth between a
  * thread pinned to CPU 0 and one pinned to CPU 1, 200 000 round trips, mean time per round trip.
  * On the 2-core AMD EPYC VM of benches/README.md (issue 3, sixteenth session), 2026-12-22:
- * 480-490 ns at one time (cores that share no cache) and 115-138 ns forty minutes later (the
+ * 480-490 ns at one time (cores that share no cache) and 115-138 ns half an hour later (the
  * host moves its vCPUs).
  *
  *     gcc -O2 -pthread benches/core_round_trip.c -o /tmp/core_round_trip && /tmp/core_round_trip
