@@ -35,6 +35,8 @@ use crate::banded::{BandScratch, BandedSequence, Diagonals};
 use faer::linalg::matmul::matmul;
 use faer::{Accum, MatMut, MatRef, Par};
 use rayon::prelude::*;
+use std::sync::Mutex;
+use std::sync::atomic::{AtomicBool, AtomicUsize, Ordering};
 
 /// Below this a probability-space sum may have lost mass to underflowed terms; redo it in log space.
 const SAFE_SUM: f64 = 1e-280;
@@ -1083,6 +1085,60 @@ fn emission_factors_any<const FMA: bool>(logb: &[f64], k: usize, stride: usize, 
     }
 }
 
+/// A lattice's values as one recursion writes them, readable by the other thread once final (see
+/// [`split_passes`]): a slice of cells, so that no `&mut` covers values another thread reads. The
+/// recursion that owns the rows is their only writer; another thread reads only rows published as
+/// final by [`SharedCombine`], which the owner never writes again in that pass.
+#[derive(Clone, Copy)]
+struct Rows<'a>(&'a [std::cell::UnsafeCell<f64>]);
+
+// SAFETY: shared between the two threads of one pass under the protocol above (each value is
+// written by one thread, and read by the other only after a release-acquire publication that
+// follows its last write).
+unsafe impl Sync for Rows<'_> {}
+unsafe impl Send for Rows<'_> {}
+
+impl<'a> Rows<'a> {
+    fn new(values: &'a mut [f64]) -> Self {
+        // SAFETY: `UnsafeCell<f64>` has the layout of `f64`; the exclusive borrow is given up for
+        // the cells' lifetime.
+        Self(unsafe { &*(values as *mut [f64] as *const [std::cell::UnsafeCell<f64>]) })
+    }
+
+    /// Values `range`, read.
+    ///
+    /// # Safety
+    /// Nobody writes them while the slice lives.
+    #[inline(always)]
+    unsafe fn get(&self, range: std::ops::Range<usize>) -> &'a [f64] {
+        let cells = &self.0[range];
+        // SAFETY: as the caller promises; same layout.
+        unsafe { &*(cells as *const [std::cell::UnsafeCell<f64>] as *const [f64]) }
+    }
+
+    /// Sets value `i`.
+    ///
+    /// # Safety
+    /// Nobody else reads or writes it meanwhile.
+    #[inline(always)]
+    unsafe fn set(&self, i: usize, value: f64) {
+        // SAFETY: as the caller promises.
+        unsafe { *self.0[i].get() = value }
+    }
+
+    /// Values `range`, written.
+    ///
+    /// # Safety
+    /// Nobody else reads or writes them while the slice lives.
+    #[inline(always)]
+    #[allow(clippy::mut_from_ref)]
+    unsafe fn get_mut(&self, range: std::ops::Range<usize>) -> &'a mut [f64] {
+        let cells = &self.0[range];
+        // SAFETY: as the caller promises; same layout.
+        unsafe { std::slice::from_raw_parts_mut(std::cell::UnsafeCell::raw_get(cells.as_ptr()), cells.len()) }
+    }
+}
+
 /// The scaled forward recursion, one frame per [`ScaledForward::step`]: normalised forward values,
 /// the log-likelihood as shifts plus the log of the product of frame normalisers.
 ///
@@ -1113,7 +1169,7 @@ struct ScaledForward<'a> {
     emit: &'a [f64],
     stride: usize,
     strict: bool,
-    alpha: &'a mut [f64],
+    alpha: Rows<'a>,
     shift: &'a mut [f64],
     drop_bound: &'a mut [f64],
     patches: &'a mut Vec<(usize, f64)>,
@@ -1156,7 +1212,7 @@ impl<'a> ScaledForward<'a> {
             emit,
             stride,
             strict,
-            alpha,
+            alpha: Rows::new(&mut alpha[..t_len * stride]),
             shift,
             drop_bound,
             patches,
@@ -1183,7 +1239,9 @@ impl<'a> ScaledForward<'a> {
             }
         } else {
             self.reach.step(chain);
-            let prev = &self.alpha[(t - 1) * st..(t - 1) * st + k];
+            // SAFETY (here and below): this pass is the only writer of its rows, and no other
+            // thread reads a row before it is published (see `Rows`).
+            let prev = unsafe { self.alpha.get((t - 1) * st..(t - 1) * st + k) };
             if chain.mix_dense() {
                 mix_rows(prev, &chain.adj().trans_pad, self.pred);
             } else {
@@ -1235,8 +1293,8 @@ impl<'a> ScaledForward<'a> {
         }
         let inv = 1.0 / scaled_sum;
         // (The padding is zeroed for the posteriors' fixed-width kernel.)
-        self.alpha[t * st + k..(t + 1) * st].fill(0.0);
-        let a_row = &mut self.alpha[t * st..t * st + k];
+        unsafe { self.alpha.get_mut(t * st + k..(t + 1) * st) }.fill(0.0);
+        let a_row = unsafe { self.alpha.get_mut(t * st..t * st + k) };
         for ((a, &e), &p) in a_row.iter_mut().zip(e_row).zip(self.pred.iter()) {
             let v = e * p * inv;
             *a = if v < LOST { 0.0 } else { v };
@@ -1265,7 +1323,8 @@ impl<'a> ScaledForward<'a> {
             }
             p
         } else {
-            mix_fixed::<S>(&self.alpha[(t - 1) * S..(t - 1) * S + k], &chain.adj().trans_pad)
+            // SAFETY: as in `step`.
+            mix_fixed::<S>(unsafe { self.alpha.get((t - 1) * S..(t - 1) * S + k) }, &chain.adj().trans_pad)
         };
         let e: &[f64; S] = self.emit[t * S..(t + 1) * S].try_into().expect("padded row");
         let mut prod = [0.0f64; S];
@@ -1284,7 +1343,8 @@ impl<'a> ScaledForward<'a> {
             if self.reach.all { lane_min(&pred, &chain.adj().pad_inf) } else { min_reachable(&pred[..k], &self.reach) };
         let fed_min = fed * MIX_UNSCALE;
         let inv = 1.0 / scaled_sum;
-        let a_row: &mut [f64; S] = (&mut self.alpha[t * S..(t + 1) * S]).try_into().expect("padded row");
+        // SAFETY: as in `step`.
+        let a_row: &mut [f64; S] = unsafe { self.alpha.get_mut(t * S..(t + 1) * S) }.try_into().expect("padded row");
         for c in 0..S {
             let v = prod[c] * inv;
             a_row[c] = if v < LOST { 0.0 } else { v };
@@ -1330,8 +1390,8 @@ struct ScaledBackward<'a> {
     chain: &'a Chain,
     emit: &'a [f64],
     stride: usize,
-    beta: &'a mut [f64],
-    beta_norm: &'a mut [f64],
+    beta: Rows<'a>,
+    beta_norm: Rows<'a>,
     /// One row of w_t = e_{t+1} ⊙ β_{t+1} (the general kernel's scratch).
     w: &'a mut [f64],
     /// Bound on every backward value's relative error from the flushing (see above).
@@ -1343,23 +1403,24 @@ impl ScaledBackward<'_> {
     fn step(&mut self, t: usize, t_len: usize) {
         let chain = self.chain;
         let (k, st) = (chain.k, self.stride);
+        // SAFETY (here and below): this pass is the only writer of its rows, and no other thread
+        // reads a row before it is published (see `Rows`).
         if t + 1 == t_len {
-            let (row, pad) = self.beta[t * st..(t + 1) * st].split_at_mut(k);
+            let (row, pad) = unsafe { self.beta.get_mut(t * st..(t + 1) * st) }.split_at_mut(k);
             row.fill(1.0 / k as f64);
             pad.fill(0.0);
-            self.beta_norm[t] = 1.0;
+            unsafe { self.beta_norm.set(t, 1.0) };
             return;
         }
-        let (head, tail) = self.beta.split_at_mut((t + 1) * st);
-        let next = &tail[..k];
+        let next = unsafe { self.beta.get((t + 1) * st..(t + 1) * st + k) };
         let e = &self.emit[(t + 1) * st..(t + 1) * st + k];
         let w = &mut self.w[..k];
         for ((w, &e), &b) in w.iter_mut().zip(e).zip(next) {
             *w = e * b;
         }
         let e_max = e.iter().fold(0.0f64, |m, &v| m.max(v));
-        head[t * st + k..(t + 1) * st].fill(0.0);
-        let b_t = &mut head[t * st..t * st + k];
+        unsafe { self.beta.get_mut(t * st + k..(t + 1) * st) }.fill(0.0);
+        let b_t = unsafe { self.beta.get_mut(t * st..t * st + k) };
         // The sums times MIX_SCALE, as the padded matrix gives them (see `ScaledForward::step`).
         if chain.mix_dense() {
             // β_t = Σ_j w_j A[:, j].
@@ -1378,7 +1439,7 @@ impl ScaledBackward<'_> {
             let v = *b * inv;
             *b = if v < LOST { 0.0 } else { v };
         }
-        self.beta_norm[t] = norm * MIX_UNSCALE;
+        unsafe { self.beta_norm.set(t, norm * MIX_UNSCALE) };
     }
 
     /// [`Self::step`] with whole rows padded to S = stride (see [`ScaledForward::step_fixed`]).
@@ -1388,7 +1449,8 @@ impl ScaledBackward<'_> {
             return self.step(t, t_len);
         }
         let k = self.chain.k;
-        let next: &[f64; S] = self.beta[(t + 1) * S..(t + 2) * S].try_into().expect("padded row");
+        // SAFETY (here and below): as in `step`.
+        let next: &[f64; S] = unsafe { self.beta.get((t + 1) * S..(t + 2) * S) }.try_into().expect("padded row");
         let e: &[f64; S] = self.emit[(t + 1) * S..(t + 2) * S].try_into().expect("padded row");
         let mut w = [0.0f64; S];
         for c in 0..S {
@@ -1401,33 +1463,143 @@ impl ScaledBackward<'_> {
         self.error += k as f64 * LOST * e_max / u_min;
         let norm = tree_sum(&u);
         let inv = if norm > 0.0 { 1.0 / norm } else { 0.0 };
-        let b_row: &mut [f64; S] = (&mut self.beta[t * S..(t + 1) * S]).try_into().expect("padded row");
+        let b_row: &mut [f64; S] = unsafe { self.beta.get_mut(t * S..(t + 1) * S) }.try_into().expect("padded row");
         for c in 0..S {
             let x = u[c] * inv;
             b_row[c] = if x < LOST { 0.0 } else { x };
         }
-        self.beta_norm[t] = norm * MIX_UNSCALE;
+        unsafe { self.beta_norm.set(t, norm * MIX_UNSCALE) };
     }
 }
 
 /// The forward recursion over all frames with the kernel for padded width S (0: the general
-/// one); false when it gave up.
+/// one), publishing its finished rows to `share` block by block; false when it gave up.
 #[inline(always)]
-fn forward_pass<const S: usize>(fwd: &mut ScaledForward, t_len: usize) -> bool {
+fn forward_pass<const S: usize>(fwd: &mut ScaledForward, t_len: usize, share: &SharedCombine<'_, '_>) -> bool {
     for t in 0..t_len {
         let ok = if S == 0 { fwd.step(t) } else { fwd.step_fixed::<S>(t) };
         if !ok {
+            share.forward_failed.store(true, Ordering::Release);
             return false;
         }
+        if (t + 1) % COMBINE_FRAMES == 0 {
+            share.forward_done.store(t + 1, Ordering::Release);
+        }
     }
+    share.forward_done.store(t_len, Ordering::Release);
     true
 }
 
 /// The backward recursion over all frames (see [`forward_pass`]).
 #[inline(always)]
-fn backward_pass<const S: usize>(bwd: &mut ScaledBackward, t_len: usize) {
+fn backward_pass<const S: usize>(bwd: &mut ScaledBackward, t_len: usize, share: &SharedCombine<'_, '_>) {
+    share.backward_started.store(true, Ordering::Release);
     for t in (0..t_len).rev() {
-        if S == 0 { bwd.step(t, t_len) } else { bwd.step_fixed::<S>(t, t_len) }
+        if S == 0 {
+            bwd.step(t, t_len)
+        } else {
+            bwd.step_fixed::<S>(t, t_len)
+        }
+        if t % COMBINE_FRAMES == 0 {
+            share.backward_from.store(t, Ordering::Release);
+        }
+    }
+}
+
+/// What a mutex holds, also when a thread panicked while holding it (the values are then
+/// discarded by the panic anyway).
+fn into_inner<T>(m: Mutex<T>) -> T {
+    m.into_inner().unwrap_or_else(|e| e.into_inner())
+}
+
+/// The posteriors' step shared between the two threads of [`split_passes`], in blocks of
+/// [`COMBINE_FRAMES`] as when it follows the recursions: whichever recursion finishes first
+/// starts on the blocks of frames whose rows are both final (the first blocks once
+/// the backward pass is done, the last ones once the forward pass is), then the other joins in;
+/// what neither took is done after the recursions. Every block is made by the same code from the
+/// same rows whoever takes it, so the results do not depend on it.
+struct SharedCombine<'a, 'g> {
+    chain: &'a Chain,
+    st: usize,
+    t_len: usize,
+    want_xi: bool,
+    emit: &'a [f64],
+    alpha: Rows<'a>,
+    beta: Rows<'a>,
+    beta_norm: Rows<'a>,
+    /// The forward rows of frames [0, this) are final.
+    forward_done: AtomicUsize,
+    forward_failed: AtomicBool,
+    /// The backward rows of frames [this, T) are final.
+    backward_from: AtomicUsize,
+    backward_started: AtomicBool,
+    /// Blocks nobody has taken yet: [front, back).
+    untaken: Mutex<(usize, usize)>,
+    gamma: Mutex<Vec<Option<&'g mut [f64]>>>,
+    /// Per block, once made: its transition counts (`None`: a frame without posterior mass).
+    parts: Mutex<Vec<Option<Option<Vec<f64>>>>>,
+}
+
+impl SharedCombine<'_, '_> {
+    /// Makes blocks from the front (the backward pass is done, the forward one is published as it
+    /// goes) or from the back (the other way round) until none is left; stops early if the rows
+    /// it would wait for never come (the forward pass gave up).
+    fn help(&self, from_front: bool) {
+        loop {
+            let b = {
+                let mut untaken = self.untaken.lock().unwrap_or_else(|e| e.into_inner());
+                if untaken.0 >= untaken.1 {
+                    return;
+                }
+                if from_front {
+                    untaken.0 += 1;
+                    untaken.0 - 1
+                } else {
+                    untaken.1 -= 1;
+                    untaken.1
+                }
+            };
+            let t0 = b * COMBINE_FRAMES;
+            let t1 = (t0 + COMBINE_FRAMES).min(self.t_len);
+            if from_front {
+                while self.forward_done.load(Ordering::Acquire) < t1 {
+                    if self.forward_failed.load(Ordering::Acquire) {
+                        return;
+                    }
+                    std::hint::spin_loop();
+                }
+            } else {
+                while self.backward_from.load(Ordering::Acquire) > t0 {
+                    std::hint::spin_loop();
+                }
+            }
+            let gamma = self.gamma.lock().unwrap_or_else(|e| e.into_inner())[b].take().expect("a block taken once");
+            let part = self.make(t0, t1, gamma);
+            self.parts.lock().unwrap_or_else(|e| e.into_inner())[b] = Some(part);
+        }
+    }
+
+    /// The posteriors of frames [t0, t1) into `gamma`, their transition counts returned.
+    fn make(&self, t0: usize, t1: usize, gamma: &mut [f64]) -> Option<Vec<f64>> {
+        let st = self.st;
+        let beta_end = (t1 + 1).min(self.t_len);
+        // SAFETY: the forward rows [t0, t1) and the backward rows [t0, beta_end) with their
+        // normalisers are final (published before this block was started on, or written by this
+        // thread), and neither pass writes them again.
+        let (alpha, beta, beta_norm) = unsafe {
+            (self.alpha.get(t0 * st..t1 * st), self.beta.get(t0 * st..beta_end * st), self.beta_norm.get(t0..t1))
+        };
+        let rows = PassRows {
+            chain: self.chain,
+            st,
+            t_len: self.t_len,
+            base: t0,
+            alpha,
+            beta,
+            emit: &self.emit[t0 * st..beta_end * st],
+            beta_norm,
+        };
+        combine_block_dispatch(&rows, t0, gamma, self.want_xi)
     }
 }
 
@@ -1447,24 +1619,53 @@ fn fused_passes<const S: usize>(fwd: &mut ScaledForward, bwd: &mut ScaledBackwar
     true
 }
 
-/// [`forward_pass`] and [`backward_pass`] on two threads, each compiled for AVX2 when present.
-fn split_passes<const S: usize>(fwd: &mut ScaledForward, bwd: &mut ScaledBackward, t_len: usize) -> bool {
+/// [`forward_pass`] and [`backward_pass`] on two threads, each compiled for AVX2 when present;
+/// each thread then helps with the posteriors (see [`SharedCombine`]). The forward thread helps
+/// only if the backward pass has started (on the other thread, then): otherwise the backward pass
+/// runs after it on this thread, and waiting for it would never end.
+fn split_passes<const S: usize>(
+    fwd: &mut ScaledForward,
+    bwd: &mut ScaledBackward,
+    t_len: usize,
+    share: &SharedCombine<'_, '_>,
+) -> bool {
+    let forward_then_help = |ok: bool| {
+        if ok && share.backward_started.load(Ordering::Acquire) {
+            share.help(false);
+        }
+        ok
+    };
     #[cfg(target_arch = "x86_64")]
     if std::arch::is_x86_feature_detected!("avx2") {
         #[target_feature(enable = "avx2")]
-        unsafe fn forward_avx2<const S: usize>(fwd: &mut ScaledForward, t_len: usize) -> bool {
-            forward_pass::<S>(fwd, t_len)
+        unsafe fn forward_avx2<const S: usize>(
+            fwd: &mut ScaledForward,
+            t_len: usize,
+            share: &SharedCombine<'_, '_>,
+        ) -> bool {
+            forward_pass::<S>(fwd, t_len, share)
         }
         #[target_feature(enable = "avx2")]
-        unsafe fn backward_avx2<const S: usize>(bwd: &mut ScaledBackward, t_len: usize) {
-            backward_pass::<S>(bwd, t_len)
+        unsafe fn backward_avx2<const S: usize>(bwd: &mut ScaledBackward, t_len: usize, share: &SharedCombine<'_, '_>) {
+            backward_pass::<S>(bwd, t_len, share)
         }
         // SAFETY: AVX2 is present (checked just above).
-        let (ok, ()) =
-            rayon::join(|| unsafe { forward_avx2::<S>(fwd, t_len) }, || unsafe { backward_avx2::<S>(bwd, t_len) });
+        let (ok, ()) = rayon::join(
+            || forward_then_help(unsafe { forward_avx2::<S>(fwd, t_len, share) }),
+            || {
+                unsafe { backward_avx2::<S>(bwd, t_len, share) };
+                share.help(true)
+            },
+        );
         return ok;
     }
-    let (ok, ()) = rayon::join(|| forward_pass::<S>(fwd, t_len), || backward_pass::<S>(bwd, t_len));
+    let (ok, ()) = rayon::join(
+        || forward_then_help(forward_pass::<S>(fwd, t_len, share)),
+        || {
+            backward_pass::<S>(bwd, t_len, share);
+            share.help(true)
+        },
+    );
     ok
 }
 
@@ -1475,9 +1676,12 @@ fn run_recursions<const S: usize>(
     fwd: &mut ScaledForward,
     bwd: &mut ScaledBackward,
     t_len: usize,
-    split: bool,
+    share: Option<&SharedCombine<'_, '_>>,
 ) -> bool {
-    if split && t_len >= SPLIT_FRAMES { split_passes::<S>(fwd, bwd, t_len) } else { fused_passes::<S>(fwd, bwd, t_len) }
+    match share {
+        Some(share) => split_passes::<S>(fwd, bwd, t_len, share),
+        None => fused_passes::<S>(fwd, bwd, t_len),
+    }
 }
 
 /// Row stride of the scaled lattice for a chain: the padded width for the fixed-width kernels, K
@@ -1510,29 +1714,55 @@ fn forward_backward_scaled(
     grow_zeroed(beta, t_len * st);
     grow_zeroed(beta_norm, t_len);
     grow_zeroed(w, st);
+    let want_xi = xi_sum.is_some();
+    let block = COMBINE_FRAMES;
+    let n_blocks = t_len.div_ceil(block);
     let mut fwd = ScaledForward::new(chain, logb, emit, shift, st, false, buffers);
-    let mut bwd = ScaledBackward { chain, emit, stride: st, beta, beta_norm, w, error: 0.0 };
+    let (beta_rows, norm_rows) = (Rows::new(&mut beta[..t_len * st]), Rows::new(&mut beta_norm[..t_len]));
+    let mut bwd = ScaledBackward { chain, emit, stride: st, beta: beta_rows, beta_norm: norm_rows, w, error: 0.0 };
+    // On two threads, the posteriors start as soon as one recursion is done (see `SharedCombine`).
+    let share = (split && t_len >= SPLIT_FRAMES).then(|| SharedCombine {
+        chain,
+        st,
+        t_len,
+        want_xi,
+        emit: fwd.emit,
+        alpha: fwd.alpha,
+        beta: beta_rows,
+        beta_norm: norm_rows,
+        forward_done: AtomicUsize::new(0),
+        forward_failed: AtomicBool::new(false),
+        backward_from: AtomicUsize::new(t_len),
+        backward_started: AtomicBool::new(false),
+        untaken: Mutex::new((0, n_blocks)),
+        gamma: Mutex::new(gamma.chunks_mut(block * k).map(Some).collect()),
+        parts: Mutex::new(vec![None; n_blocks]),
+    });
     let ok = match if chain.mix_dense() && k <= 32 { st } else { 0 } {
-        4 => run_recursions::<4>(&mut fwd, &mut bwd, t_len, split),
-        8 => run_recursions::<8>(&mut fwd, &mut bwd, t_len, split),
-        12 => run_recursions::<12>(&mut fwd, &mut bwd, t_len, split),
-        16 => run_recursions::<16>(&mut fwd, &mut bwd, t_len, split),
-        24 => run_recursions::<24>(&mut fwd, &mut bwd, t_len, split),
-        32 => run_recursions::<32>(&mut fwd, &mut bwd, t_len, split),
-        _ => run_recursions::<0>(&mut fwd, &mut bwd, t_len, split),
+        4 => run_recursions::<4>(&mut fwd, &mut bwd, t_len, share.as_ref()),
+        8 => run_recursions::<8>(&mut fwd, &mut bwd, t_len, share.as_ref()),
+        12 => run_recursions::<12>(&mut fwd, &mut bwd, t_len, share.as_ref()),
+        16 => run_recursions::<16>(&mut fwd, &mut bwd, t_len, share.as_ref()),
+        24 => run_recursions::<24>(&mut fwd, &mut bwd, t_len, share.as_ref()),
+        32 => run_recursions::<32>(&mut fwd, &mut bwd, t_len, share.as_ref()),
+        _ => run_recursions::<0>(&mut fwd, &mut bwd, t_len, share.as_ref()),
     };
     if !ok {
         return None;
     }
+    let shared = share.map(|share| (into_inner(share.gamma), into_inner(share.parts)));
     let ll = fwd.log_likelihood();
     let fwd_error = fwd.error_bound();
     let mut bwd_error = bwd.error;
     let ForwardBuffers { alpha, patches, patch_emit, .. } = buffers;
+    // (Blocks made during the recursions used the factors before any patch: made again below.)
+    let shared = if patches.is_empty() { shared } else { None };
     if !patches.is_empty() {
         // Frames the forward pass redid: the backward pass must see the same factors.
         for (p, &(t, _)) in patches.iter().enumerate() {
             emit[t * st..t * st + k].copy_from_slice(&patch_emit[p * k..(p + 1) * k]);
         }
+        let (beta, beta_norm) = (Rows::new(&mut beta[..t_len * st]), Rows::new(&mut beta_norm[..t_len]));
         let mut bwd = ScaledBackward { chain, emit, stride: st, beta, beta_norm, w, error: 0.0 };
         for t in (0..t_len).rev() {
             bwd.step(t, t_len);
@@ -1548,9 +1778,18 @@ fn forward_backward_scaled(
     // Posteriors and transition counts, in fixed blocks of
     // frames (in parallel when allowed; summed in block order either way, so the result does not
     // depend on it).
-    let rows = PassRows { chain, st, t_len, alpha, beta, emit, beta_norm };
-    let want_xi = xi_sum.is_some();
-    let parts: Vec<Option<Vec<f64>>> = if split && t_len >= SPLIT_FRAMES {
+    let rows = PassRows { chain, st, t_len, base: 0, alpha, beta, emit, beta_norm };
+    let parts: Vec<Option<Vec<f64>>> = if let Some((left, mut made)) = shared {
+        // The blocks neither thread took during the recursions.
+        let left: Vec<(usize, &mut [f64])> =
+            left.into_iter().enumerate().filter_map(|(b, g)| g.map(|g| (b, g))).collect();
+        let rest: Vec<(usize, Option<Vec<f64>>)> =
+            left.into_par_iter().map(|(b, g)| (b, combine_block_dispatch(&rows, b * block, g, want_xi))).collect();
+        for (b, part) in rest {
+            made[b] = Some(part);
+        }
+        made.into_iter().map(|part| part.expect("every block made")).collect()
+    } else if split && t_len >= SPLIT_FRAMES {
         gamma
             .par_chunks_mut(COMBINE_FRAMES * k)
             .enumerate()
@@ -1586,12 +1825,14 @@ fn forward_backward_scaled(
 const COMBINE_FRAMES: usize = 1024;
 
 /// What the scaled pass's last step reads: the chain, the rows' stride, the frame count, the
-/// forward and backward rows, the emission factors and the backward normalisers.
+/// forward and backward rows, the emission factors and the backward normalisers, each from frame
+/// `base` on (0 for the whole lattice).
 #[derive(Clone, Copy)]
 struct PassRows<'a> {
     chain: &'a Chain,
     st: usize,
     t_len: usize,
+    base: usize,
     alpha: &'a [f64],
     beta: &'a [f64],
     emit: &'a [f64],
@@ -1616,7 +1857,7 @@ fn combine_block_dispatch(rows: &PassRows, t0: usize, gamma: &mut [f64], want_xi
 /// Σ_t ξ_t(i, j) (K x K, if `want_xi`); `None` when a frame has no posterior mass.
 #[inline(always)]
 fn combine_block(rows: &PassRows, t0: usize, gamma: &mut [f64], want_xi: bool) -> Option<Vec<f64>> {
-    let &PassRows { chain, st, t_len, alpha, beta, emit, beta_norm } = rows;
+    let &PassRows { chain, st, t_len, base, alpha, beta, emit, beta_norm } = rows;
     match st {
         4 => return combine_block_fixed::<4>(rows, t0, gamma, want_xi),
         8 => return combine_block_fixed::<8>(rows, t0, gamma, want_xi),
@@ -1633,7 +1874,8 @@ fn combine_block(rows: &PassRows, t0: usize, gamma: &mut [f64], want_xi: bool) -
     let mut alpha_xi = vec![0.0; if want_xi { n_xi * st } else { 0 }];
     for (i, g_t) in gamma.chunks_exact_mut(k).enumerate() {
         let t = t0 + i;
-        let (a_t, b_t) = (&alpha[t * st..t * st + k], &beta[t * st..t * st + k]);
+        let r = t - base;
+        let (a_t, b_t) = (&alpha[r * st..r * st + k], &beta[r * st..r * st + k]);
         let mut s = 0.0;
         for ((g, &a), &b) in g_t.iter_mut().zip(a_t).zip(b_t) {
             *g = a * b;
@@ -1648,7 +1890,7 @@ fn combine_block(rows: &PassRows, t0: usize, gamma: &mut [f64], want_xi: bool) -
         }
         if want_xi && i < n_xi {
             // Σ_ij α_t(i) a_ij w_t(j) = Σ_i α_t(i) β_t(i) · norm_t.
-            let scale = inv / beta_norm[t];
+            let scale = inv / beta_norm[r];
             for (x, &a) in alpha_xi[i * st..i * st + k].iter_mut().zip(a_t) {
                 *x = a * scale;
             }
@@ -1659,7 +1901,7 @@ fn combine_block(rows: &PassRows, t0: usize, gamma: &mut [f64], want_xi: bool) -
         // w_t = e_{t+1} ⊙ β_{t+1}, as the backward pass made it.
         let mut w = vec![0.0; n_xi * st];
         for (i, w_t) in w.chunks_exact_mut(st).enumerate() {
-            let u = (t0 + i + 1) * st;
+            let u = (t0 + i + 1 - base) * st;
             for ((w, &e), &b) in w_t[..k].iter_mut().zip(&emit[u..u + k]).zip(&beta[u..u + k]) {
                 *w = e * b;
             }
@@ -1710,15 +1952,15 @@ fn combine_block_fixed<const S: usize>(
     gamma: &mut [f64],
     want_xi: bool,
 ) -> Option<Vec<f64>> {
-    let &PassRows { chain, t_len, alpha, beta, emit, beta_norm, .. } = rows;
+    let &PassRows { chain, t_len, base, alpha, beta, emit, beta_norm, .. } = rows;
     let k = chain.k;
     let n = gamma.len() / k;
     let n_xi = n.min(t_len - 1 - t0.min(t_len - 1));
     let row = |m: &[f64], t: usize| -> [f64; S] { m[t * S..(t + 1) * S].try_into().expect("padded row") };
     let mut alpha_xi = Vec::with_capacity(if want_xi { n_xi * S } else { 0 });
     for i in 0..n {
-        let t = t0 + i;
-        let (a_t, b_t) = (row(alpha, t), row(beta, t));
+        let r = t0 + i - base;
+        let (a_t, b_t) = (row(alpha, r), row(beta, r));
         let mut g = [0.0f64; S];
         for c in 0..S {
             g[c] = a_t[c] * b_t[c];
@@ -1738,7 +1980,7 @@ fn combine_block_fixed<const S: usize>(
         }
         if want_xi && i < n_xi {
             // Σ_ij α_t(i) a_ij w_t(j) = Σ_i α_t(i) β_t(i) · norm_t.
-            let scale = inv / beta_norm[t];
+            let scale = inv / beta_norm[r];
             let mut x = [0.0f64; S];
             for c in 0..S {
                 x[c] = a_t[c] * scale;
@@ -1751,7 +1993,7 @@ fn combine_block_fixed<const S: usize>(
         // w_t = e_{t+1} ⊙ β_{t+1}, as the backward pass made it.
         let mut w = Vec::with_capacity(n_xi * S);
         for i in 0..n_xi {
-            let (e, b) = (row(emit, t0 + i + 1), row(beta, t0 + i + 1));
+            let (e, b) = (row(emit, t0 + i + 1 - base), row(beta, t0 + i + 1 - base));
             let mut w_t = [0.0f64; S];
             for c in 0..S {
                 w_t[c] = e[c] * b[c];
@@ -2628,6 +2870,16 @@ mod tests {
 
     /// [`scaled`] on a given lattice (which may hold an earlier pass).
     fn scaled_in(chain: &Chain, logb: &[f64], lattice: &mut Lattice) -> Option<(f64, Vec<f64>, Vec<f64>)> {
+        scaled_split(chain, logb, lattice, false)
+    }
+
+    /// [`scaled_in`], on two threads when `split` (and the sequence long enough).
+    fn scaled_split(
+        chain: &Chain,
+        logb: &[f64],
+        lattice: &mut Lattice,
+        split: bool,
+    ) -> Option<(f64, Vec<f64>, Vec<f64>)> {
         let k = chain.k;
         let mut gamma = vec![0.0; logb.len()];
         let mut xi = vec![0.0; k * k];
@@ -2642,7 +2894,7 @@ mod tests {
             &mut lattice.scaled,
             &mut gamma,
             Some(&mut xi),
-            false,
+            split,
         )
         .map(|ll| (ll, gamma, xi))
     }
@@ -2975,6 +3227,49 @@ mod tests {
         }
         // The test must exercise both outcomes.
         assert!(answered > 100 && declined > 0, "answered {answered}, declined {declined}");
+    }
+
+    #[test]
+    fn posteriors_made_while_the_recursions_run_equal_those_made_after() {
+        // On two threads, the thread whose recursion finishes first starts on the posteriors of
+        // the blocks whose rows are final (`SharedCombine`). The results must be those of one
+        // thread, bit for bit: for the fixed-width kernels and the general one, for a sequence
+        // whose first frame the forward pass redoes (a patch: the blocks made during the
+        // recursions are then made again), and with the pool's other thread busy (the backward
+        // pass then runs after the forward one on the same thread).
+        let mut rng = ChaCha8Rng::seed_from_u64(5);
+        let two = rayon::ThreadPoolBuilder::new().num_threads(2).build().unwrap();
+        for (case, &(k, redo)) in [(10, false), (12, false), (10, true), (40, false), (9, true)].iter().enumerate() {
+            let c = chain(k, false, &mut rng);
+            let c = if redo {
+                let mut start = vec![0.0; k];
+                start[0] = 1.0;
+                Chain::new(&start, &c.trans)
+            } else {
+                c
+            };
+            let mut logb = walk(k, 5_000 + 37 * case, 3.0, &mut rng);
+            if redo {
+                logb[k - 1] = logb[0] + 680.0;
+            }
+            let one = scaled_split(&c, &logb, &mut Lattice::default(), false);
+            assert!(one.is_some(), "case {case}: the scaled pass gave up");
+            let mut lattice = Lattice::default();
+            for _ in 0..3 {
+                let shared = two.install(|| scaled_split(&c, &logb, &mut lattice, true));
+                assert_eq!(shared, one, "case {case}, two threads");
+            }
+            if redo && k < 12 {
+                assert!(!lattice.scaled.fwd.patches.is_empty(), "case {case}: the first frame is redone");
+            }
+            let (release, blocked) = std::sync::mpsc::channel::<()>();
+            two.spawn(move || {
+                let _ = blocked.recv();
+            });
+            let busy = two.install(|| scaled_split(&c, &logb, &mut Lattice::default(), true));
+            release.send(()).unwrap();
+            assert_eq!(busy, one, "case {case}, the other thread busy");
+        }
     }
 
     #[test]
