@@ -1512,6 +1512,11 @@ fn into_inner<T>(m: Mutex<T>) -> T {
     m.into_inner().unwrap_or_else(|e| e.into_inner())
 }
 
+/// [`into_inner`] for a lock held a moment.
+fn lock<T>(m: &Mutex<T>) -> std::sync::MutexGuard<'_, T> {
+    m.lock().unwrap_or_else(|e| e.into_inner())
+}
+
 /// The posteriors' step shared between the two threads of [`split_passes`], in blocks of
 /// [`COMBINE_FRAMES`] as when it follows the recursions: whichever recursion finishes first
 /// starts on the blocks of frames whose rows are both final (the first blocks once
@@ -1547,7 +1552,7 @@ impl SharedCombine<'_, '_> {
     fn help(&self, from_front: bool) {
         loop {
             let b = {
-                let mut untaken = self.untaken.lock().unwrap_or_else(|e| e.into_inner());
+                let mut untaken = lock(&self.untaken);
                 if untaken.0 >= untaken.1 {
                     return;
                 }
@@ -1573,9 +1578,9 @@ impl SharedCombine<'_, '_> {
                     std::hint::spin_loop();
                 }
             }
-            let gamma = self.gamma.lock().unwrap_or_else(|e| e.into_inner())[b].take().expect("a block taken once");
+            let gamma = lock(&self.gamma)[b].take().expect("a block taken once");
             let part = self.make(t0, t1, gamma);
-            self.parts.lock().unwrap_or_else(|e| e.into_inner())[b] = Some(part);
+            lock(&self.parts)[b] = Some(part);
         }
     }
 
@@ -1715,8 +1720,7 @@ fn forward_backward_scaled(
     grow_zeroed(beta_norm, t_len);
     grow_zeroed(w, st);
     let want_xi = xi_sum.is_some();
-    let block = COMBINE_FRAMES;
-    let n_blocks = t_len.div_ceil(block);
+    let n_blocks = t_len.div_ceil(COMBINE_FRAMES);
     let mut fwd = ScaledForward::new(chain, logb, emit, shift, st, false, buffers);
     let (beta_rows, norm_rows) = (Rows::new(&mut beta[..t_len * st]), Rows::new(&mut beta_norm[..t_len]));
     let mut bwd = ScaledBackward { chain, emit, stride: st, beta: beta_rows, beta_norm: norm_rows, w, error: 0.0 };
@@ -1735,7 +1739,7 @@ fn forward_backward_scaled(
         backward_from: AtomicUsize::new(t_len),
         backward_started: AtomicBool::new(false),
         untaken: Mutex::new((0, n_blocks)),
-        gamma: Mutex::new(gamma.chunks_mut(block * k).map(Some).collect()),
+        gamma: Mutex::new(gamma.chunks_mut(COMBINE_FRAMES * k).map(Some).collect()),
         parts: Mutex::new(vec![None; n_blocks]),
     });
     let ok = match if chain.mix_dense() && k <= 32 { st } else { 0 } {
@@ -1783,13 +1787,16 @@ fn forward_backward_scaled(
         // The blocks neither thread took during the recursions.
         let left: Vec<(usize, &mut [f64])> =
             left.into_iter().enumerate().filter_map(|(b, g)| g.map(|g| (b, g))).collect();
-        let rest: Vec<(usize, Option<Vec<f64>>)> =
-            left.into_par_iter().map(|(b, g)| (b, combine_block_dispatch(&rows, b * block, g, want_xi))).collect();
+        let rest: Vec<(usize, Option<Vec<f64>>)> = left
+            .into_par_iter()
+            .map(|(b, g)| (b, combine_block_dispatch(&rows, b * COMBINE_FRAMES, g, want_xi)))
+            .collect();
         for (b, part) in rest {
             made[b] = Some(part);
         }
         made.into_iter().map(|part| part.expect("every block made")).collect()
     } else if split && t_len >= SPLIT_FRAMES {
+        // (On two threads after a patch: every block again.)
         gamma
             .par_chunks_mut(COMBINE_FRAMES * k)
             .enumerate()
