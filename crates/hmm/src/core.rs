@@ -38,6 +38,9 @@ use rayon::prelude::*;
 use std::sync::Mutex;
 use std::sync::atomic::{AtomicBool, AtomicUsize, Ordering};
 
+#[cfg(target_arch = "x86_64")]
+mod fixed_avx2;
+
 /// Below this a probability-space sum may have lost mass to underflowed terms; redo it in log space.
 const SAFE_SUM: f64 = 1e-280;
 /// 2^600, the factor of the scaled passes' mixing matrices, and its inverse. A forward value (at
@@ -49,6 +52,12 @@ const SAFE_SUM: f64 = 1e-280;
 /// unscale them (exactly) wherever their size matters.
 const MIX_SCALE: f64 = f64::from_bits((1023 + 600) << 52);
 const MIX_UNSCALE: f64 = f64::from_bits((1023 - 600) << 52);
+/// 2^300, the factor of the matrices that mix a carried row (see [`Carry`]), and [`MIX_SCALE`]
+/// over it. A row is carried only while its sum is at least 2^300, so its products with these
+/// matrices are at least the mixing matrices' products with the normalised row: nothing
+/// underflows that would not have, and (at most K · 2^600 · 2^300) nothing overflows.
+const CARRY_SCALE: f64 = f64::from_bits((1023 + 300) << 52);
+const MIX_OVER_CARRY: f64 = f64::from_bits((1023 + 300) << 52);
 /// exp(x) for x below this is treated as 0 in fast paths (e^-700 ≈ 1e-304; also avoids libm's slow
 /// underflow path).
 const EXP_CUTOFF: f64 = -700.0;
@@ -81,6 +90,10 @@ pub(crate) struct ChainAdjacency {
     /// multiplied by [`MIX_SCALE`].
     pub trans_pad: Vec<f64>,
     pub trans_t_pad: Vec<f64>,
+    /// The same two times [`CARRY_SCALE`] instead, for the fixed-width kernels' carried rows
+    /// (see [`Carry`]).
+    pub trans_carry_pad: Vec<f64>,
+    pub trans_t_carry_pad: Vec<f64>,
     /// One padded row: 0 for the K states, +∞ for the padding, which added to a row of the
     /// fixed-width kernels lets its smallest value be taken over whole vectors ([`lane_min`]).
     pub pad_inf: Vec<f64>,
@@ -133,6 +146,8 @@ impl Chain {
             ChainAdjacency {
                 trans_pad: pad_rows(k, |i, j| trans[i * k + j] * MIX_SCALE),
                 trans_t_pad: pad_rows(k, |i, j| trans[j * k + i] * MIX_SCALE),
+                trans_carry_pad: pad_rows(k, |i, j| trans[i * k + j] * CARRY_SCALE),
+                trans_t_carry_pad: pad_rows(k, |i, j| trans[j * k + i] * CARRY_SCALE),
                 pad_inf: (0..padded_width(k)).map(|c| if c < k { 0.0 } else { f64::INFINITY }).collect(),
                 preds,
                 succs,
@@ -1139,6 +1154,41 @@ impl<'a> Rows<'a> {
     }
 }
 
+/// A fixed-width recursion's last row before normalisation, kept for the next frame. Mixing it
+/// and then scaling by `factor` (its normaliser's inverse times [`MIX_OVER_CARRY`]) gives the
+/// mixing sums of the stored normalised row up to rounding, but the normaliser's sum and division
+/// then run beside the next frame's mixing instead of before it: the chain of dependent
+/// operations from one frame to the next loses them. Carried only when the normalisation flushed
+/// nothing (then the stored row is the carried one times the inverse) and the sum was at least
+/// [`CARRY_SCALE`] (see there); otherwise the next frame mixes the stored row. The AVX2 kernels
+/// ([`fixed_avx2`]) do the same operations in the same order, so results agree bit for bit.
+struct Carry<const S: usize> {
+    row: [f64; S],
+    factor: f64,
+    valid: bool,
+}
+
+impl<const S: usize> Carry<S> {
+    fn none() -> Self {
+        Self { row: [0.0; S], factor: 0.0, valid: false }
+    }
+
+    /// Keeps `row` (with normaliser `sum` and its inverse `inv`) for the next frame, unless the
+    /// normalisation `flushed` a value.
+    #[inline(always)]
+    fn keep(&mut self, row: [f64; S], sum: f64, inv: f64, flushed: bool) {
+        self.row = row;
+        self.factor = inv * MIX_OVER_CARRY;
+        self.valid = carried(sum, flushed);
+    }
+}
+
+/// Whether a row normalised by `sum` is carried to the next frame (see [`Carry`]).
+#[inline(always)]
+fn carried(sum: f64, flushed: bool) -> bool {
+    sum >= CARRY_SCALE && !flushed
+}
+
 /// The scaled forward recursion, one frame per [`ScaledForward::step`]: normalised forward values,
 /// the log-likelihood as shifts plus the log of the product of frame normalisers.
 ///
@@ -1309,10 +1359,10 @@ impl<'a> ScaledForward<'a> {
     }
 
     /// [`Self::step`] for chains mixed with whole rows padded to S = stride (K ≤ 32, not strict):
-    /// whole-row vectors, a pairwise normaliser, no copies; a frame that needs the slow path goes
-    /// through [`Self::step`].
+    /// whole-row vectors, a pairwise normaliser, no copies, the previous row carried in `carry`
+    /// when it can be; a frame that needs the slow path goes through [`Self::step`].
     #[inline(always)]
-    fn step_fixed<const S: usize>(&mut self, t: usize) -> bool {
+    fn step_fixed<const S: usize>(&mut self, t: usize, carry: &mut Carry<S>) -> bool {
         let chain = self.chain;
         let k = chain.k;
         // Mixing sums times MIX_SCALE (see `step`).
@@ -1320,6 +1370,12 @@ impl<'a> ScaledForward<'a> {
             let mut p = [0.0f64; S];
             for (c, v) in p.iter_mut().enumerate().take(k) {
                 *v = chain.start_prob[c] * MIX_SCALE;
+            }
+            p
+        } else if carry.valid {
+            let mut p = mix_fixed::<S>(&carry.row[..k], &chain.adj().trans_carry_pad);
+            for v in p.iter_mut() {
+                *v *= carry.factor;
             }
             p
         } else {
@@ -1334,6 +1390,7 @@ impl<'a> ScaledForward<'a> {
         let scaled_sum = tree_sum(&prod);
         let sum = scaled_sum * MIX_UNSCALE;
         if sum.is_nan() || sum <= SAFE_SUM {
+            carry.valid = false;
             return self.step(t);
         }
         if t > 0 {
@@ -1345,10 +1402,14 @@ impl<'a> ScaledForward<'a> {
         let inv = 1.0 / scaled_sum;
         // SAFETY: as in `step`.
         let a_row: &mut [f64; S] = unsafe { self.alpha.get_mut(t * S..(t + 1) * S) }.try_into().expect("padded row");
+        let mut flushed = false;
         for c in 0..S {
             let v = prod[c] * inv;
-            a_row[c] = if v < LOST { 0.0 } else { v };
+            let lost = v < LOST;
+            a_row[c] = if lost { 0.0 } else { v };
+            flushed |= lost && v != 0.0;
         }
+        carry.keep(prod, scaled_sum, inv, flushed);
         self.finish(t, sum, fed_min)
     }
 
@@ -1444,40 +1505,109 @@ impl ScaledBackward<'_> {
 
     /// [`Self::step`] with whole rows padded to S = stride (see [`ScaledForward::step_fixed`]).
     #[inline(always)]
-    fn step_fixed<const S: usize>(&mut self, t: usize, t_len: usize) {
+    fn step_fixed<const S: usize>(&mut self, t: usize, t_len: usize, carry: &mut Carry<S>) {
         if t + 1 == t_len {
+            carry.valid = false;
             return self.step(t, t_len);
         }
         let k = self.chain.k;
-        // SAFETY (here and below): as in `step`.
-        let next: &[f64; S] = unsafe { self.beta.get((t + 1) * S..(t + 2) * S) }.try_into().expect("padded row");
         let e: &[f64; S] = self.emit[(t + 1) * S..(t + 2) * S].try_into().expect("padded row");
         let mut w = [0.0f64; S];
-        for c in 0..S {
-            w[c] = e[c] * next[c];
-        }
-        let e_max = lane_max(e);
         // (Sums times MIX_SCALE, see `step`.)
-        let u = mix_fixed::<S>(&w[..k], &self.chain.adj().trans_t_pad);
+        let u = if carry.valid {
+            for c in 0..S {
+                w[c] = e[c] * carry.row[c];
+            }
+            let mut u = mix_fixed::<S>(&w[..k], &self.chain.adj().trans_t_carry_pad);
+            for v in u.iter_mut() {
+                *v *= carry.factor;
+            }
+            u
+        } else {
+            // SAFETY (here and below): as in `step`.
+            let next: &[f64; S] = unsafe { self.beta.get((t + 1) * S..(t + 2) * S) }.try_into().expect("padded row");
+            for c in 0..S {
+                w[c] = e[c] * next[c];
+            }
+            mix_fixed::<S>(&w[..k], &self.chain.adj().trans_t_pad)
+        };
+        let e_max = lane_max(e);
         let u_min = lane_min(&u, &self.chain.adj().pad_inf) * MIX_UNSCALE;
         self.error += k as f64 * LOST * e_max / u_min;
         let norm = tree_sum(&u);
         let inv = if norm > 0.0 { 1.0 / norm } else { 0.0 };
         let b_row: &mut [f64; S] = unsafe { self.beta.get_mut(t * S..(t + 1) * S) }.try_into().expect("padded row");
+        let mut flushed = false;
         for c in 0..S {
             let x = u[c] * inv;
-            b_row[c] = if x < LOST { 0.0 } else { x };
+            let lost = x < LOST;
+            b_row[c] = if lost { 0.0 } else { x };
+            flushed |= lost && x != 0.0;
         }
+        carry.keep(u, norm, inv, flushed);
         unsafe { self.beta_norm.set(t, norm * MIX_UNSCALE) };
     }
 }
 
+/// Frame t of the forward recursion with the kernel for padded width S (0: the general one),
+/// on AVX2 when `AVX`.
+///
+/// # Safety
+/// `AVX` only on CPUs with AVX2.
+#[inline(always)]
+unsafe fn forward_frame<const S: usize, const AVX: bool>(
+    fwd: &mut ScaledForward,
+    t: usize,
+    carry: &mut Carry<S>,
+) -> bool {
+    if S == 0 {
+        return fwd.step(t);
+    }
+    #[cfg(target_arch = "x86_64")]
+    if AVX {
+        // SAFETY: the caller's guarantee.
+        return unsafe { fixed_avx2::forward_step::<S>(fwd, t, carry) };
+    }
+    fwd.step_fixed::<S>(t, carry)
+}
+
+/// Frame t of the backward recursion (see [`forward_frame`]).
+///
+/// # Safety
+/// `AVX` only on CPUs with AVX2.
+#[inline(always)]
+unsafe fn backward_frame<const S: usize, const AVX: bool>(
+    bwd: &mut ScaledBackward,
+    t: usize,
+    t_len: usize,
+    carry: &mut Carry<S>,
+) {
+    if S == 0 {
+        return bwd.step(t, t_len);
+    }
+    #[cfg(target_arch = "x86_64")]
+    if AVX {
+        // SAFETY: the caller's guarantee.
+        return unsafe { fixed_avx2::backward_step::<S>(bwd, t, t_len, carry) };
+    }
+    bwd.step_fixed::<S>(t, t_len, carry)
+}
+
 /// The forward recursion over all frames with the kernel for padded width S (0: the general
 /// one), publishing its finished rows to `share` block by block; false when it gave up.
+///
+/// # Safety
+/// `AVX` only on CPUs with AVX2.
 #[inline(always)]
-fn forward_pass<const S: usize>(fwd: &mut ScaledForward, t_len: usize, share: &SharedCombine<'_, '_>) -> bool {
+unsafe fn forward_pass<const S: usize, const AVX: bool>(
+    fwd: &mut ScaledForward,
+    t_len: usize,
+    share: &SharedCombine<'_, '_>,
+) -> bool {
+    let mut carry = Carry::<S>::none();
     for t in 0..t_len {
-        let ok = if S == 0 { fwd.step(t) } else { fwd.step_fixed::<S>(t) };
+        // SAFETY: the caller's guarantee.
+        let ok = unsafe { forward_frame::<S, AVX>(fwd, t, &mut carry) };
         if !ok {
             share.forward_failed.store(true, Ordering::Release);
             return false;
@@ -1491,15 +1621,20 @@ fn forward_pass<const S: usize>(fwd: &mut ScaledForward, t_len: usize, share: &S
 }
 
 /// The backward recursion over all frames (see [`forward_pass`]).
+///
+/// # Safety
+/// `AVX` only on CPUs with AVX2.
 #[inline(always)]
-fn backward_pass<const S: usize>(bwd: &mut ScaledBackward, t_len: usize, share: &SharedCombine<'_, '_>) {
+unsafe fn backward_pass<const S: usize, const AVX: bool>(
+    bwd: &mut ScaledBackward,
+    t_len: usize,
+    share: &SharedCombine<'_, '_>,
+) {
     share.backward_started.store(true, Ordering::Release);
+    let mut carry = Carry::<S>::none();
     for t in (0..t_len).rev() {
-        if S == 0 {
-            bwd.step(t, t_len)
-        } else {
-            bwd.step_fixed::<S>(t, t_len)
-        }
+        // SAFETY: the caller's guarantee.
+        unsafe { backward_frame::<S, AVX>(bwd, t, t_len, &mut carry) };
         if t % COMBINE_FRAMES == 0 {
             share.backward_from.store(t, Ordering::Release);
         }
@@ -1611,17 +1746,60 @@ impl SharedCombine<'_, '_> {
 /// Both recursions interleaved in one loop: forward frame i with backward frame T-1-i, two
 /// independent chains of dependent operations in flight. No closures here: they would not be
 /// compiled for the caller's target features.
+///
+/// # Safety
+/// `AVX` only on CPUs with AVX2.
 #[inline(always)]
-fn fused_passes<const S: usize>(fwd: &mut ScaledForward, bwd: &mut ScaledBackward, t_len: usize) -> bool {
+unsafe fn fused_passes<const S: usize, const AVX: bool>(
+    fwd: &mut ScaledForward,
+    bwd: &mut ScaledBackward,
+    t_len: usize,
+) -> bool {
+    let (mut fwd_carry, mut bwd_carry) = (Carry::<S>::none(), Carry::<S>::none());
     for i in 0..t_len {
-        let ok = if S == 0 { fwd.step(i) } else { fwd.step_fixed::<S>(i) };
-        if !ok {
+        // SAFETY (both): the caller's guarantee.
+        if !unsafe { forward_frame::<S, AVX>(fwd, i, &mut fwd_carry) } {
             return false;
         }
-        let t = t_len - 1 - i;
-        if S == 0 { bwd.step(t, t_len) } else { bwd.step_fixed::<S>(t, t_len) }
+        unsafe { backward_frame::<S, AVX>(bwd, t_len - 1 - i, t_len, &mut bwd_carry) };
     }
     true
+}
+
+#[cfg(test)]
+thread_local! {
+    /// Set by tests on their thread: the recursions it starts use the portable kernels, to be
+    /// compared with the AVX2 ones.
+    static PORTABLE_KERNELS: std::cell::Cell<bool> = const { std::cell::Cell::new(false) };
+}
+
+/// Whether the recursions run on AVX2: the CPU has it (and, in tests, the calling thread did not
+/// ask for the portable kernels).
+#[cfg(target_arch = "x86_64")]
+#[inline(always)]
+fn avx2_recursions() -> bool {
+    #[cfg(test)]
+    if PORTABLE_KERNELS.with(|p| p.get()) {
+        return false;
+    }
+    std::arch::is_x86_feature_detected!("avx2")
+}
+
+/// [`fused_passes`] with the AVX2 kernels when the CPU has AVX2.
+#[inline(always)]
+fn fused_passes_dispatch<const S: usize>(fwd: &mut ScaledForward, bwd: &mut ScaledBackward, t_len: usize) -> bool {
+    #[cfg(target_arch = "x86_64")]
+    if avx2_recursions() {
+        #[target_feature(enable = "avx2")]
+        unsafe fn fused_avx2<const S: usize>(fwd: &mut ScaledForward, bwd: &mut ScaledBackward, t_len: usize) -> bool {
+            // SAFETY: AVX2 is present (this function's callers check).
+            unsafe { fused_passes::<S, true>(fwd, bwd, t_len) }
+        }
+        // SAFETY: AVX2 is present (checked just above).
+        return unsafe { fused_avx2::<S>(fwd, bwd, t_len) };
+    }
+    // SAFETY: the portable kernels.
+    unsafe { fused_passes::<S, false>(fwd, bwd, t_len) }
 }
 
 /// [`forward_pass`] and [`backward_pass`] on two threads, each compiled for AVX2 when present;
@@ -1641,18 +1819,20 @@ fn split_passes<const S: usize>(
         ok
     };
     #[cfg(target_arch = "x86_64")]
-    if std::arch::is_x86_feature_detected!("avx2") {
+    if avx2_recursions() {
         #[target_feature(enable = "avx2")]
         unsafe fn forward_avx2<const S: usize>(
             fwd: &mut ScaledForward,
             t_len: usize,
             share: &SharedCombine<'_, '_>,
         ) -> bool {
-            forward_pass::<S>(fwd, t_len, share)
+            // SAFETY: AVX2 is present (the caller checks).
+            unsafe { forward_pass::<S, true>(fwd, t_len, share) }
         }
         #[target_feature(enable = "avx2")]
         unsafe fn backward_avx2<const S: usize>(bwd: &mut ScaledBackward, t_len: usize, share: &SharedCombine<'_, '_>) {
-            backward_pass::<S>(bwd, t_len, share)
+            // SAFETY: AVX2 is present (the caller checks).
+            unsafe { backward_pass::<S, true>(bwd, t_len, share) }
         }
         // SAFETY: AVX2 is present (checked just above).
         let (ok, ()) = rayon::join(
@@ -1664,10 +1844,11 @@ fn split_passes<const S: usize>(
         );
         return ok;
     }
+    // SAFETY (both): the portable kernels.
     let (ok, ()) = rayon::join(
-        || forward_then_help(forward_pass::<S>(fwd, t_len, share)),
+        || forward_then_help(unsafe { forward_pass::<S, false>(fwd, t_len, share) }),
         || {
-            backward_pass::<S>(bwd, t_len, share);
+            unsafe { backward_pass::<S, false>(bwd, t_len, share) };
             share.help(true)
         },
     );
@@ -1685,7 +1866,7 @@ fn run_recursions<const S: usize>(
 ) -> bool {
     match share {
         Some(share) => split_passes::<S>(fwd, bwd, t_len, share),
-        None => fused_passes::<S>(fwd, bwd, t_len),
+        None => fused_passes_dispatch::<S>(fwd, bwd, t_len),
     }
 }
 
@@ -3277,6 +3458,64 @@ mod tests {
             release.send(()).unwrap();
             assert_eq!(busy, one, "case {case}, the other thread busy");
         }
+    }
+
+    #[test]
+    fn avx2_recursions_equal_the_portable_ones() {
+        // The AVX2 frame steps (`fixed_avx2`) do the portable steps' operations in the same order:
+        // the results must agree bit for bit, for every padded width (K from 3 to 32), on one
+        // thread and two, for ergodic chains and sparse ones (zeros in the matrix), for data whose
+        // forward values are flushed now and then (the carried row is then dropped for a frame),
+        // and for a sequence whose first frame the forward pass redoes. (A backward value flushed
+        // makes the pass give up, see `ScaledBackward`, so only the forward flushes show.)
+        #[cfg(target_arch = "x86_64")]
+        if !std::arch::is_x86_feature_detected!("avx2") {
+            return;
+        }
+        let mut rng = ChaCha8Rng::seed_from_u64(21);
+        let two = rayon::ThreadPoolBuilder::new().num_threads(2).build().unwrap();
+        let mut compared = 0;
+        for (case, &k) in [3, 4, 5, 8, 9, 10, 12, 13, 16, 20, 24, 31, 32, 10, 12, 7].iter().enumerate() {
+            let mut c = chain(k, false, &mut rng);
+            if case >= 13 {
+                // Sparse: each state moves only to itself and the next two (cyclically).
+                let trans: Vec<f64> = (0..k * k)
+                    .map(|x| {
+                        let (i, j) = (x / k, x % k);
+                        if (j + k - i) % k < 3 { [0.9, 0.07, 0.03][(j + k - i) % k] } else { 0.0 }
+                    })
+                    .collect();
+                c = Chain::new(&c.start_prob, &trans);
+            }
+            let redo = case == 15;
+            if redo {
+                let mut start = vec![0.0; k];
+                start[0] = 1.0;
+                c = Chain::new(&start, &c.trans);
+            }
+            // Wide spreads put states 600 and more nats below the best one: their values are
+            // flushed now and then.
+            let spread = if case % 2 == 0 { 3.0 } else { 60.0 };
+            let mut logb = walk(k, 2_500 + 101 * case, spread, &mut rng);
+            if redo {
+                logb[k - 1] = logb[0] + 680.0;
+            }
+            for split in [false, true] {
+                // (On the pool's thread, which starts the recursions.)
+                let run = |portable: bool| {
+                    two.install(|| {
+                        PORTABLE_KERNELS.with(|p| p.set(portable));
+                        let r = scaled_split(&c, &logb, &mut Lattice::default(), split);
+                        PORTABLE_KERNELS.with(|p| p.set(false));
+                        r
+                    })
+                };
+                let (avx, port) = (run(false), run(true));
+                assert_eq!(avx, port, "case {case} (K = {k}), split {split}");
+                compared += usize::from(avx.is_some());
+            }
+        }
+        assert!(compared >= 24, "only {compared} passes finished");
     }
 
     #[test]
