@@ -2,13 +2,14 @@
 //! ([`ScaledForward::step_fixed`], [`ScaledBackward::step_fixed`]), written with intrinsics.
 //!
 //! The portable steps leave the vectorisation to the compiler, which for some widths and some
-//! surrounding code split the mixing sums' accumulators into single lanes, reassembled at every
-//! row (measured: the backward pass of a 10-state ergodic chain went from about 41 to 70 ns per
-//! frame when the carried row was added to it). Here every row is whole vectors, and the mixed
-//! row's values are broadcast from memory (a permute per value from a register costs more on
-//! these CPUs). The operations and their order are those of the portable steps (products and
-//! sums apart, no fused multiply-add; the same chains of accumulators, the same pairwise sums),
-//! so both give the same results bit for bit.
+//! surrounding code splits the mixing sums' accumulators into single lanes, reassembled at every
+//! row: with the carried row ([`Carry`]) added to the portable step, the backward pass of case A
+//! of issue 3 (10 states, ergodic) went from about 41 to 70-95 ns per frame. Here every row is
+//! whole vectors, and the mixed row's values are broadcast from memory (a permute per value from
+//! a register cost 40-60 % more per frame on the AMD EPYC these benchmarks run on). The
+//! operations and their order are those of the portable steps (products and sums apart, no fused
+//! multiply-add; the same chains of accumulators, the same pairwise sums), so both give the same
+//! results bit for bit (`avx2_recursions_equal_the_portable_ones`).
 
 // Every function here is unsafe because it needs AVX2 (they are inlined into the callers that
 // check for it, with the intrinsics); the other conditions of each are stated where they apply.
