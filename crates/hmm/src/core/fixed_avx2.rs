@@ -59,7 +59,8 @@ unsafe fn store<const S: usize>(row: &Row, p: *mut f64) {
 /// pairwise.
 ///
 /// # Safety
-/// `x` must point to k readable values, and `m` hold k rows of S values.
+/// AVX2 must be present, and `x` point to k readable values (k ≤ S and the matrix's size are
+/// checked).
 #[inline(always)]
 unsafe fn mix<const S: usize>(x: *const f64, m: &[f64], k: usize) -> Row {
     let chains = if S <= 8 {
@@ -69,7 +70,7 @@ unsafe fn mix<const S: usize>(x: *const f64, m: &[f64], k: usize) -> Row {
     } else {
         1
     };
-    debug_assert!(m.len() >= k * S);
+    assert!(k <= S && m.len() >= k * S);
     let mut acc = [[_mm256_setzero_pd(); MAX_VECTORS]; 4];
     let mut i = 0;
     while i + chains <= k {
@@ -206,7 +207,8 @@ unsafe fn keep<const S: usize>(carry: &mut Carry<S>, row: &Row, sum: f64, inv: f
 pub(super) unsafe fn forward_step<const S: usize>(fwd: &mut ScaledForward, t: usize, carry: &mut Carry<S>) -> bool {
     let chain = fwd.chain;
     let k = chain.k;
-    debug_assert!(S == fwd.stride && S == padded_width(k) && S.is_multiple_of(4) && S / 4 <= MAX_VECTORS);
+    const { assert!(S.is_multiple_of(4) && S / 4 <= MAX_VECTORS) };
+    debug_assert!(S == fwd.stride && S == padded_width(k));
     // Mixing sums times MIX_SCALE (see `ScaledForward::step`).
     let mut pred = if t == 0 {
         let mut p = [0.0f64; S];
@@ -216,10 +218,10 @@ pub(super) unsafe fn forward_step<const S: usize>(fwd: &mut ScaledForward, t: us
         // SAFETY: `p` holds S values.
         unsafe { load::<S>(p.as_ptr()) }
     } else if carry.valid {
-        // SAFETY: the carried row holds S ≥ k values, the matrix k rows of S.
+        // SAFETY: the carried row holds S values (`mix` checks k ≤ S).
         unsafe { mix::<S>(carry.row.as_ptr(), &chain.adj().trans_carry_pad, k) }
     } else {
-        // SAFETY: as in `ScaledForward::step`; the row holds S ≥ k values, the matrix k rows of S.
+        // SAFETY: as in `ScaledForward::step`; the row holds S values (`mix` checks k ≤ S).
         let prev = unsafe { fwd.alpha.get((t - 1) * S..t * S) };
         unsafe { mix::<S>(prev.as_ptr(), &chain.adj().trans_pad, k) }
     };
@@ -270,7 +272,8 @@ pub(super) unsafe fn backward_step<const S: usize>(
     }
     let chain = bwd.chain;
     let k = chain.k;
-    debug_assert!(S == bwd.stride && S == padded_width(k) && S.is_multiple_of(4) && S / 4 <= MAX_VECTORS);
+    const { assert!(S.is_multiple_of(4) && S / 4 <= MAX_VECTORS) };
+    debug_assert!(S == bwd.stride && S == padded_width(k));
     assert!(bwd.emit.len() >= (t + 2) * S);
     // SAFETY: the emission row holds S values (checked above).
     let e = unsafe { load::<S>(bwd.emit.as_ptr().add((t + 1) * S)) };
@@ -287,7 +290,7 @@ pub(super) unsafe fn backward_step<const S: usize>(
     unsafe { store::<S>(&w, w_row.as_mut_ptr()) };
     // (Sums times MIX_SCALE, see `ScaledBackward::step`.)
     let u = if carry.valid {
-        // SAFETY: `w_row` holds S ≥ k values, the matrix k rows of S.
+        // SAFETY: `w_row` holds S values (`mix` checks k ≤ S).
         let mut u = unsafe { mix::<S>(w_row.as_ptr(), &chain.adj().trans_t_carry_pad, k) };
         scale::<S>(&mut u, carry.factor);
         u
