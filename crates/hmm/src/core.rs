@@ -3493,8 +3493,9 @@ mod tests {
                 start[0] = 1.0;
                 c = Chain::new(&start, &c.trans);
             }
-            // Wide spreads put states 600 and more nats below the best one: their values are
-            // flushed now and then.
+            // Emissions falling 3 or 60 nats per squared distance from the walk's state: some
+            // forward values fall below `LOST` and are flushed (the test fails if the AVX2 step
+            // ignores its flushes).
             let spread = if case % 2 == 0 { 3.0 } else { 60.0 };
             let mut logb = walk(k, 2_500 + 101 * case, spread, &mut rng);
             if redo {
