@@ -57,7 +57,7 @@ const MIX_UNSCALE: f64 = f64::from_bits((1023 - 600) << 52);
 /// matrices are at least the mixing matrices' products with the normalised row: nothing
 /// underflows that would not have, and (at most K · 2^600 · 2^300) nothing overflows.
 const CARRY_SCALE: f64 = f64::from_bits((1023 + 300) << 52);
-const MIX_OVER_CARRY: f64 = f64::from_bits((1023 + 300) << 52);
+const MIX_OVER_CARRY: f64 = MIX_SCALE / CARRY_SCALE;
 /// exp(x) for x below this is treated as 0 in fast paths (e^-700 ≈ 1e-304; also avoids libm's slow
 /// underflow path).
 const EXP_CUTOFF: f64 = -700.0;

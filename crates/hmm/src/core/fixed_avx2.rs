@@ -210,7 +210,7 @@ pub(super) unsafe fn forward_step<const S: usize>(fwd: &mut ScaledForward, t: us
     const { assert!(S.is_multiple_of(4) && S / 4 <= MAX_VECTORS) };
     debug_assert!(S == fwd.stride && S == padded_width(k));
     // Mixing sums times MIX_SCALE (see `ScaledForward::step`).
-    let mut pred = if t == 0 {
+    let pred = if t == 0 {
         let mut p = [0.0f64; S];
         for (c, v) in p.iter_mut().enumerate().take(k) {
             *v = chain.start_prob[c] * MIX_SCALE;
@@ -219,15 +219,14 @@ pub(super) unsafe fn forward_step<const S: usize>(fwd: &mut ScaledForward, t: us
         unsafe { load::<S>(p.as_ptr()) }
     } else if carry.valid {
         // SAFETY: the carried row holds S values (`mix` checks k ≤ S).
-        unsafe { mix::<S>(carry.row.as_ptr(), &chain.adj().trans_carry_pad, k) }
+        let mut p = unsafe { mix::<S>(carry.row.as_ptr(), &chain.adj().trans_carry_pad, k) };
+        scale::<S>(&mut p, carry.factor);
+        p
     } else {
         // SAFETY: as in `ScaledForward::step`; the row holds S values (`mix` checks k ≤ S).
         let prev = unsafe { fwd.alpha.get((t - 1) * S..t * S) };
         unsafe { mix::<S>(prev.as_ptr(), &chain.adj().trans_pad, k) }
     };
-    if t > 0 && carry.valid {
-        scale::<S>(&mut pred, carry.factor);
-    }
     assert!(fwd.emit.len() >= (t + 1) * S);
     // SAFETY: the emission row holds S values (checked above).
     let e = unsafe { load::<S>(fwd.emit.as_ptr().add(t * S)) };
