@@ -1,10 +1,12 @@
 //! HMMs with one Gaussian per state, diagonal or full covariance.
 //!
-//! Emission log-densities are computed for a whole sequence at once as one matrix product (faer,
-//! SIMD-dispatched at run time): with `x̃ = x − c` for a centre `c` (the data mean during training,
-//! the mean of the state means otherwise, which keeps the expansion free of cancellation),
-//! `log N(x; μ, σ²) = κ − ½ Σ_d x̃_d²/σ_d² + Σ_d x̃_d μ̃_d/σ_d²`, i.e. `[x̃², x̃] · W + κ`. The M-step
-//! statistics are the transposed product `Γᵀ [x̃², x̃]`.
+//! Emission log-densities are computed for a whole block of frames at once: with `x̃ = x − c` for a
+//! centre `c` (the data mean during training, the mean of the state means otherwise, which keeps the
+//! expansion free of cancellation), `log N(x; μ, σ²) = κ − ½ Σ_d x̃_d²/σ_d² + Σ_d x̃_d μ̃_d/σ_d²`. For
+//! diagonal models that is `Σ_d x̃_d (w₂ x̃_d + w₁) + κ` over data stored with frames in vector lanes,
+//! and the M-step statistics `Σ_t γ_t x̃_t²`, `Σ_t γ_t x̃_t` come from the same layout ([`lanes`]); for
+//! full covariances the emissions are a triangular product per state and the statistics `Γᵀ x̃` and
+//! `x̃ᵀ diag(γ) x̃` (faer, SIMD-dispatched at run time).
 //!
 //! The M-step is hmmlearn's MAP update (means prior and weight, covariance prior and weight, the
 //! same formulas, including the `max(·, 1e-5)` guard on diagonal denominators), so that a model
@@ -30,6 +32,8 @@ use crate::kmeans::kmeans;
 use crate::markov::{Topology, check_startprob, check_stochastic, check_transmat, draw, update_chain};
 use crate::train::{FitReport, FitScratch, InitStrategy, LatticePool, TrainConfig, forward_backward_all, in_pool};
 use rayon::prelude::*;
+
+mod lanes;
 
 /// Clears the upper halves of the vector registers after a faer product.
 ///
@@ -62,21 +66,24 @@ const ROW_BLOCK: usize = 1024;
 /// of 12000 frames ran 2.8 ms on two threads after a pause, 2.1 ms on one), so only sequences
 /// whose emissions take several milliseconds are shared out.
 const PARALLEL_ROWS: usize = 32 * ROW_BLOCK;
-/// Frames per block when scoring and decoding: the prepared block (2 x D values per frame for
-/// diagonal models) stays in the level-2 cache between its writing and the product that reads it.
+/// Frames per block when scoring and decoding: the prepared block (D values per frame) stays in
+/// the level-2 cache between its writing and the kernel that reads it.
 const SCORE_BLOCK: usize = 256;
 /// Decoding a sequence at least this long (on a pool of more than one thread) offers the emissions
 /// of its back blocks to a second thread while the recursion runs ([`viterbi_dense_pipelined`]);
 /// shorter ones are decoded a block at a time on the calling thread alone.
 const PIPELINE_ROWS: usize = 4 * SCORE_BLOCK;
-/// Training keeps a prepared copy of the whole data up to this size (bytes; for diagonal models
-/// twice the data's), prepared once per fit; larger data is prepared block by block in each
-/// iteration (see [`GaussianHmm::with_prepared`]), which needs no memory beyond the data. Reading
-/// the copy is faster than preparing every block twice per iteration, at least when the machine
-/// is slow: on case A of issue 3 (12 000 x 43 frames, an 8 MB copy) 1.92-2.01 against
+/// Training keeps a prepared copy of the whole data up to this size (bytes; the data's size, in
+/// whole groups of [`lanes::LANES`] frames for diagonal models), prepared once per fit; larger
+/// data is prepared block by block in each iteration (see [`GaussianHmm::with_prepared`]), which
+/// needs no memory beyond the data. Reading the copy is faster than preparing every block twice
+/// per iteration, at least when the machine is slow: on case A of issue 3 (12 000 x 43 frames, an 8 MB copy) 1.92-2.01 against
 /// 2.17-2.20 ms per iteration (best of 20 fits), and no faster in its quicker phase
-/// (`benches/README.md`).
+/// (`benches/README.md`; measured when the diagonal copy held `[x̃², x̃]`, twice the data).
 const PREPARED_WHOLE_BYTES: usize = 32 << 20;
+
+// Blocks of training and scoring start on whole groups of the diagonal layout.
+const _: () = assert!(ROW_BLOCK.is_multiple_of(lanes::LANES) && SCORE_BLOCK.is_multiple_of(lanes::LANES));
 
 /// [`PREPARED_WHOLE_BYTES`], which tests can override on their thread to run either path.
 fn prepared_whole_bytes() -> usize {
@@ -509,12 +516,12 @@ impl GaussianHmm {
     /// shared between the threads.
     fn prepare_all(&self, x: &[f64], center: &[f64], z: &mut Vec<f64>, parallel: bool) {
         let d = self.dim;
-        let width = if self.covariance == Covariance::Diagonal { 2 * d } else { d };
         let rows = x.len() / d;
-        grow_zeroed(z, rows * width);
+        grow_zeroed(z, self.prepared_len(rows));
         let fill = |(x, z): (&[f64], &mut [f64])| self.prepare_rows(x, center, z);
         if parallel && rows > ROW_BLOCK {
-            x.par_chunks(ROW_BLOCK * d).zip(z.par_chunks_mut(ROW_BLOCK * width)).for_each(fill);
+            // (Blocks of whole groups: ROW_BLOCK is a multiple of LANES.)
+            x.par_chunks(ROW_BLOCK * d).zip(z.par_chunks_mut(ROW_BLOCK * d)).for_each(fill);
         } else {
             fill((x, &mut z[..]));
         }
@@ -533,20 +540,20 @@ impl GaussianHmm {
         })
     }
 
-    /// Prepared rows of `x` into `z` (exactly as many rows).
+    /// Values of the prepared copy of `rows` frames: D per frame, in whole groups of
+    /// [`lanes::LANES`] frames for diagonal models.
+    fn prepared_len(&self, rows: usize) -> usize {
+        match self.covariance {
+            Covariance::Diagonal => lanes::prepared_len(rows, self.dim),
+            Covariance::Full => rows * self.dim,
+        }
+    }
+
+    /// Prepared rows of `x` into `z` (exactly [`Self::prepared_len`] values).
     fn prepare_rows(&self, x: &[f64], center: &[f64], z: &mut [f64]) {
         let d = self.dim;
         match self.covariance {
-            Covariance::Diagonal => {
-                for (row, out) in x.chunks_exact(d).zip(z.chunks_exact_mut(2 * d)) {
-                    let (sq, lin) = out.split_at_mut(d);
-                    for ((s, l), (&a, &c)) in sq.iter_mut().zip(lin.iter_mut()).zip(row.iter().zip(center)) {
-                        let v = a - c;
-                        *s = v * v;
-                        *l = v;
-                    }
-                }
-            }
+            Covariance::Diagonal => lanes::prepare(x, center, d, z),
             Covariance::Full => {
                 for (row, out) in x.chunks_exact(d).zip(z.chunks_exact_mut(d)) {
                     for (o, (&a, &c)) in out.iter_mut().zip(row.iter().zip(center)) {
@@ -557,11 +564,10 @@ impl GaussianHmm {
         }
     }
 
-    /// T x K log emission densities of prepared data.
-    fn log_emissions_prepared(&self, z: &[f64], terms: &Terms, center: &[f64], out: &mut Vec<f64>) {
-        let width = if self.covariance == Covariance::Diagonal { 2 * self.dim } else { self.dim };
+    /// T x K log emission densities of the prepared data of `rows` frames.
+    fn log_emissions_prepared(&self, z: &[f64], rows: usize, terms: &Terms, center: &[f64], out: &mut Vec<f64>) {
         out.clear();
-        out.resize(z.len() / width * self.n_states, 0.0);
+        out.resize(rows * self.n_states, 0.0);
         self.log_emissions_into(z, terms, center, out);
     }
 
@@ -590,25 +596,15 @@ impl GaussianHmm {
         }
     }
 
-    /// [`Self::log_emissions_prepared`] into a slice of exactly T x K values.
+    /// [`Self::log_emissions_prepared`] into a slice of exactly T x K values (T frames prepared
+    /// in `z`).
     fn log_emissions_into(&self, z: &[f64], terms: &Terms, center: &[f64], out: &mut [f64]) {
         let (k, d) = (self.n_states, self.dim);
         match terms {
-            Terms::Diagonal { w, konst, .. } => {
-                let t = z.len() / (2 * d);
-                let zr = MatRef::from_row_major_slice(z, t, 2 * d);
-                let wr = MatRef::from_row_major_slice(w, k, 2 * d).transpose();
-                let o = MatMut::from_row_major_slice_mut(out, t, k);
-                matmul(o, Accum::Replace, zr, wr, 1.0, Par::Seq);
-                clear_upper_simd_state();
-                for row in out.chunks_exact_mut(k) {
-                    for (v, c) in row.iter_mut().zip(konst) {
-                        *v += c;
-                    }
-                }
-            }
+            Terms::Diagonal { w, konst, .. } => lanes::log_emissions(z, w, konst, k, d, out),
             Terms::Full { linv, konst } => {
-                let t = z.len() / d;
+                let t = out.len() / k;
+                let z = &z[..t * d];
                 let mut diff = vec![0.0; t * d];
                 let mut y = Mat::<f64>::zeros(t, d);
                 for s in 0..k {
@@ -642,7 +638,7 @@ impl GaussianHmm {
         let Derived { center, terms, .. } = self.derived()?;
         let z = self.prepare(x, center);
         let mut out = Vec::new();
-        self.log_emissions_prepared(&z, terms, center, &mut out);
+        self.log_emissions_prepared(&z, x.len() / self.dim, terms, center, &mut out);
         Ok(out)
     }
 
@@ -785,13 +781,13 @@ impl GaussianHmm {
                 // The data the products read, a block of ROW_BLOCK frames at a time: the prepared
                 // copy of the whole data when it is small (prepared once), otherwise the data itself,
                 // each block prepared as it is read (see `with_prepared`).
-                let width = if full { d } else { 2 * d };
-                let whole = n * width * 8 <= whole_limit;
-                let (x, stride) = if whole {
+                // (Both are D values per frame, in blocks of whole groups of lanes.)
+                let whole = self.prepared_len(n) * 8 <= whole_limit;
+                let x = if whole {
                     self.prepare_all(seqs.all(), &center, z, config.parallel);
-                    (&z[..], width)
+                    &z[..]
                 } else {
-                    (seqs.all(), d)
+                    seqs.all()
                 };
                 let st = scaled_stride(&self.chain());
                 // (Every value is written before it is read: the emissions and the posteriors of each
@@ -827,13 +823,13 @@ impl GaussianHmm {
                     let parallel = config.parallel && n > ROW_BLOCK;
                     if parallel {
                         logb.par_chunks_mut(ROW_BLOCK * k)
-                            .zip(x.par_chunks(ROW_BLOCK * stride))
+                            .zip(x.par_chunks(ROW_BLOCK * d))
                             .zip(emit.par_chunks_mut(ROW_BLOCK * st))
                             .zip(shift.par_chunks_mut(ROW_BLOCK))
                             .for_each(emissions);
                     } else {
                         logb.chunks_mut(ROW_BLOCK * k)
-                            .zip(x.chunks(ROW_BLOCK * stride))
+                            .zip(x.chunks(ROW_BLOCK * d))
                             .zip(emit.chunks_mut(ROW_BLOCK * st))
                             .zip(shift.chunks_mut(ROW_BLOCK))
                             .for_each(emissions);
@@ -844,12 +840,12 @@ impl GaussianHmm {
                         prepared(rows, &mut |z| gaussian_stats(z, g, k, d, full, out))
                     };
                     if parallel {
-                        x.par_chunks(ROW_BLOCK * stride)
+                        x.par_chunks(ROW_BLOCK * d)
                             .zip(gamma.par_chunks(ROW_BLOCK * k))
                             .zip(parts.par_iter_mut())
                             .for_each(block_stats);
                     } else {
-                        x.chunks(ROW_BLOCK * stride)
+                        x.chunks(ROW_BLOCK * d)
                             .zip(gamma.chunks(ROW_BLOCK * k))
                             .zip(parts.iter_mut())
                             .for_each(block_stats);
@@ -1406,17 +1402,16 @@ impl ForwardFilter {
 }
 
 /// Sufficient statistics of the emissions: per state the posterior mass and the weighted sums of
-/// the prepared data (diagonal: per state Σγx̃² then Σγx̃, 2D values, as one product writes them;
-/// full: Σγx̃ and Σγx̃x̃ᵀ). Kept between iterations (training refills them in place).
+/// the prepared data (diagonal: per state Σγx̃² then Σγx̃, 2D values, as [`lanes::stats`] writes
+/// them; full: Σγx̃ and Σγx̃x̃ᵀ). Kept between iterations (training refills them in place).
 #[derive(Debug, Clone, Default)]
 pub(crate) struct GaussianStats {
     full: bool,
     post: Vec<f64>,
     moments: Vec<f64>,
     obs_outer: Vec<f64>,
-    /// The diagonal product as faer writes it fastest, channel-major (K values per channel),
-    /// transposed into `moments` after each block.
-    product: Vec<f64>,
+    /// The diagonal kernel's scratch.
+    lanes: lanes::StatsScratch,
 }
 
 impl GaussianStats {
@@ -1465,9 +1460,9 @@ fn gaussian_stats(z: &[f64], gamma: &[f64], k: usize, d: usize, full: bool, s: &
             *p += g;
         }
     }
-    let g = MatRef::from_row_major_slice(gamma, t, k);
     if full {
-        let x = MatRef::from_row_major_slice(z, t, d);
+        let g = MatRef::from_row_major_slice(gamma, t, k);
+        let x = MatRef::from_row_major_slice(&z[..t * d], t, d);
         matmul(MatMut::from_row_major_slice_mut(&mut s.moments, k, d), Accum::Replace, g.transpose(), x, 1.0, Par::Seq);
         clear_upper_simd_state();
         let mut weighted = vec![0.0; t * d];
@@ -1484,19 +1479,7 @@ fn gaussian_stats(z: &[f64], gamma: &[f64], k: usize, d: usize, full: bool, s: &
             clear_upper_simd_state();
         }
     } else {
-        // (Written column-major, K values per channel: the product's output is then K rows of
-        // the microkernels' tall side instead of K columns split 4 + 4 + 2, 15 % faster for
-        // K = 10, D = 43; transposed after, a few hundred values.)
-        let zm = MatRef::from_row_major_slice(z, t, 2 * d);
-        s.product.resize(2 * d * k, 0.0);
-        let out = MatMut::from_column_major_slice_mut(&mut s.product, k, 2 * d);
-        matmul(out, Accum::Replace, g.transpose(), zm, 1.0, Par::Seq);
-        clear_upper_simd_state();
-        for (j, column) in s.product.chunks_exact(k).enumerate() {
-            for (st, &v) in column.iter().enumerate() {
-                s.moments[st * 2 * d + j] = v;
-            }
-        }
+        lanes::stats(z, gamma, k, d, &mut s.lanes, &mut s.moments);
     }
 }
 
