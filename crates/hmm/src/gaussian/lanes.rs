@@ -45,12 +45,12 @@ pub(crate) fn prepare(x: &[f64], center: &[f64], dim: usize, z: &mut [f64]) {
     let frames = x.len() / dim;
     let groups = frames.div_ceil(LANES);
     assert!(z.len() >= groups * LANES * dim && center.len() >= dim);
-    for (g, group) in z.chunks_exact_mut(LANES * dim).take(groups).enumerate() {
-        let first = g * LANES;
-        let n = LANES.min(frames - first);
-        for (j, lanes) in group.chunks_exact_mut(LANES).enumerate() {
-            for (l, v) in lanes.iter_mut().enumerate() {
-                *v = if l < n { x[(first + l) * dim + j] - center[j] } else { 0.0 };
+    for (group, rows) in z.chunks_exact_mut(LANES * dim).take(groups).zip(x.chunks(LANES * dim)) {
+        // (The padding frames of a last, partial group stay zero.)
+        group.fill(0.0);
+        for (l, row) in rows.chunks_exact(dim).enumerate() {
+            for ((v, &a), &c) in group[l..].iter_mut().step_by(LANES).zip(row).zip(center) {
+                *v = a - c;
             }
         }
     }
@@ -289,10 +289,13 @@ unsafe fn stats_any<V: Quad>(
         let n = SUB_FRAMES.min(frames - t0);
         // Whole groups: the padding frames' data is zero, and so are their posteriors here.
         let vectors = n.div_ceil(LANES) * (LANES / 4);
-        for (s, row) in gamma_t.chunks_exact_mut(SUB_FRAMES).enumerate() {
-            for (i, g) in row[..vectors * 4].iter_mut().enumerate() {
-                *g = if i < n { gamma[(t0 + i) * k + s] } else { 0.0 };
+        for (i, g) in gamma[t0 * k..(t0 + n) * k].chunks_exact(k).enumerate() {
+            for (s, &v) in g.iter().enumerate() {
+                gamma_t[s * SUB_FRAMES + i] = v;
             }
+        }
+        for row in gamma_t.chunks_exact_mut(SUB_FRAMES) {
+            row[n..vectors * 4].fill(0.0);
         }
         let block = z.as_ptr().add(t0 * dim);
         let mut s0 = 0;
