@@ -319,7 +319,7 @@ unsafe fn stats_any<V: Quad>(
     }
 }
 
-/// States `s0..s0 + J` over the `vectors` vectors of frames of one sub-block (`block`: its
+/// States `s0..s0 + J` over the `vectors` vectors of frames (whole groups) of one sub-block (`block`: its
 /// first group), added into their lanes' sums (`sums`: per state and channel, the vector of
 /// `Σγx̃²` then that of `Σγx̃`).
 ///
@@ -338,14 +338,21 @@ unsafe fn stats_tile<V: Quad, const J: usize>(
         let at = |j: usize| ((s0 + j) * dim + d) * 2 * 4;
         let mut sq: [V; J] = std::array::from_fn(|j| V::load(sums.as_ptr().add(at(j))));
         let mut lin: [V; J] = std::array::from_fn(|j| V::load(sums.as_ptr().add(at(j) + 4)));
-        for v in 0..vectors {
-            let x = V::load(block.add((v / 2) * LANES * dim + d * LANES + (v % 2) * 4));
-            let x2 = x.mul(x);
+        // A group at a time (pointers stepped, no index arithmetic), both of its vectors into
+        // the same sums.
+        let (mut x_at, mut g_at) = (block.add(d * LANES), gamma_t.as_ptr().add(s0 * SUB_FRAMES));
+        for _ in 0..vectors / 2 {
+            let (x0, x1) = (V::load(x_at), V::load(x_at.add(4)));
+            let (q0, q1) = (x0.mul(x0), x1.mul(x1));
             for j in 0..J {
-                let g = V::load(gamma_t.as_ptr().add((s0 + j) * SUB_FRAMES + v * 4));
-                sq[j] = g.mul_add(x2, sq[j]);
-                lin[j] = g.mul_add(x, lin[j]);
+                let (g0, g1) = (V::load(g_at.add(j * SUB_FRAMES)), V::load(g_at.add(j * SUB_FRAMES + 4)));
+                lin[j] = g0.mul_add(x0, lin[j]);
+                sq[j] = g0.mul_add(q0, sq[j]);
+                lin[j] = g1.mul_add(x1, lin[j]);
+                sq[j] = g1.mul_add(q1, sq[j]);
             }
+            x_at = x_at.add(LANES * dim);
+            g_at = g_at.add(LANES);
         }
         for j in 0..J {
             sq[j].store(sums.as_mut_ptr().add(at(j)));
