@@ -10,9 +10,10 @@
 //! both kernels use whole vectors. The emissions keep up to [`TILE`] states' sums of two vectors
 //! of frames in registers, channel by channel; the statistics keep up to [`TILE`] states' sums for
 //! one channel over a sub-block of frames whose posteriors were transposed into state-major rows.
-//! On case A of issue 3 (12 000 frames, 43 channels, 10 states) one thread took 450-460 against
-//! 660-730 µs for faer's product of the emissions, and 620-650 against 670-1 070 µs for the
-//! statistics (best of 200, in a scratch crate, on the 2-core AMD EPYC these benchmarks run on).
+//! On case A of issue 3 (12 000 frames, 43 channels, 10 states) one thread took 448-461 against
+//! 607-951 µs for faer's product of the emissions, and 567-607 against 646-1 070 µs for the
+//! statistics (best of 200, in a scratch crate, on the 2-core AMD EPYC these benchmarks run on;
+//! `benches/README.md`, eighteenth session).
 //!
 //! The same code runs on AVX2 with fused multiply-adds where the CPU has them, and on plain
 //! arrays of four otherwise (a multiply and an add: the results then differ in the last bits).
@@ -411,7 +412,7 @@ pub(crate) mod tests {
             let konst: Vec<f64> = (0..k).map(|_| rng.random_range(-5.0..5.0)).collect();
             let gamma: Vec<f64> = (0..t * k).map(|_| rng.random_range(0.0..1.0)).collect();
             let (e_ref, m_ref) = naive(&x, &c, &w, &konst, &gamma, k, d);
-            let mut results = Vec::new();
+            // (Where the CPU has no AVX2 and FMA, both passes run the portable kernels.)
             for portable in [false, true] {
                 PORTABLE.with(|p| p.set(portable));
                 let mut z = vec![f64::NAN; prepared_len(t, d)];
@@ -426,11 +427,8 @@ pub(crate) mod tests {
                         "t={t} k={k} d={d} portable={portable}: {a} vs {b}"
                     );
                 }
-                results.push((e, m));
             }
             PORTABLE.with(|p| p.set(false));
-            // (Where the CPU has no AVX2, both runs were the portable kernels.)
-            assert_eq!(results[0].0.len(), results[1].0.len());
         }
     }
 
