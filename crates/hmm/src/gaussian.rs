@@ -77,9 +77,10 @@ const PIPELINE_ROWS: usize = 4 * SCORE_BLOCK;
 /// whole groups of [`lanes::LANES`] frames for diagonal models), prepared once per fit; larger
 /// data is prepared block by block in each iteration (see [`GaussianHmm::with_prepared`]), which
 /// needs no memory beyond the data. Reading the copy is faster than preparing every block twice
-/// per iteration, at least when the machine is slow: on case A of issue 3 (12 000 x 43 frames, an 8 MB copy) 1.92-2.01 against
-/// 2.17-2.20 ms per iteration (best of 20 fits), and no faster in its quicker phase
-/// (`benches/README.md`; measured when the diagonal copy held `[x̃², x̃]`, twice the data).
+/// per iteration, at least when the machine is slow: on case A of issue 3 (12 000 x 43 frames,
+/// an 8 MB copy) 1.92-2.01 against 2.17-2.20 ms per iteration (best of 20 fits), and no faster in
+/// its quicker phase (`benches/README.md`; measured when the diagonal copy held `[x̃², x̃]`, twice
+/// the data).
 const PREPARED_WHOLE_BYTES: usize = 32 << 20;
 
 // Blocks of training and scoring start on whole groups of the diagonal layout.

@@ -320,9 +320,9 @@ unsafe fn stats_any<V: Quad>(
     }
 }
 
-/// States `s0..s0 + J` over the `vectors` vectors of frames (whole groups) of one sub-block (`block`: its
-/// first group), added into their lanes' sums (`sums`: per state and channel, the vector of
-/// `Σγx̃²` then that of `Σγx̃`).
+/// States `s0..s0 + J` over the `vectors` vectors of frames (whole groups) of one sub-block
+/// (`block`: its first group), added into their lanes' sums (`sums`: per state and channel, the
+/// vector of `Σγx̃²` then that of `Σγx̃`).
 ///
 /// # Safety
 /// `block` points to the sub-block's groups; `gamma_t` and `sums` have the sizes [`stats`] makes.
