@@ -41,17 +41,80 @@ pub(crate) fn prepared_len(frames: usize, dim: usize) -> usize {
 }
 
 /// Centres the frames of `x` (rows of `dim`) on `center` into the first [`prepared_len`] values
-/// of `z`, in the grouped layout (the padding frames are zero).
+/// of `z`, in the grouped layout (the padding frames are zero). Scoring and decoding prepare
+/// every block they read, so this is on their path: with AVX2, whole groups are transposed four
+/// frames by four channels in registers.
 pub(crate) fn prepare(x: &[f64], center: &[f64], dim: usize, z: &mut [f64]) {
     let frames = x.len() / dim;
     let groups = frames.div_ceil(LANES);
     assert!(z.len() >= groups * LANES * dim && center.len() >= dim);
-    for (group, rows) in z.chunks_exact_mut(LANES * dim).take(groups).zip(x.chunks(LANES * dim)) {
-        // (The padding frames of a last, partial group stay zero.)
-        group.fill(0.0);
+    let whole = frames / LANES;
+    #[cfg(target_arch = "x86_64")]
+    if avx2() {
+        // SAFETY: AVX2 is present (checked just above); the sizes were checked.
+        unsafe { prepare_groups_avx2(x, center, dim, z, whole) };
+    } else {
+        prepare_groups(x, center, dim, z, 0, whole);
+    }
+    #[cfg(not(target_arch = "x86_64"))]
+    prepare_groups(x, center, dim, z, 0, whole);
+    prepare_groups(x, center, dim, z, whole, groups);
+}
+
+/// Groups `g0..g1` of [`prepare`], value by value (the last one may be partial: its padding
+/// frames are zero).
+fn prepare_groups(x: &[f64], center: &[f64], dim: usize, z: &mut [f64], g0: usize, g1: usize) {
+    let rows = x.chunks(LANES * dim).skip(g0);
+    for (group, rows) in z.chunks_exact_mut(LANES * dim).skip(g0).take(g1 - g0).zip(rows) {
+        if rows.len() < LANES * dim {
+            group.fill(0.0);
+        }
         for (l, row) in rows.chunks_exact(dim).enumerate() {
             for ((v, &a), &c) in group[l..].iter_mut().step_by(LANES).zip(row).zip(center) {
                 *v = a - c;
+            }
+        }
+    }
+}
+
+/// The first `whole` groups of [`prepare`] (all whole), four frames by four channels at a time:
+/// four rows loaded, transposed by unpacks and lane permutes, centred and stored as four
+/// channels' vectors; the channels beyond a multiple of four value by value.
+///
+/// # Safety
+/// AVX2; `x` holds `whole` groups of frames and `z` their prepared values.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2")]
+unsafe fn prepare_groups_avx2(x: &[f64], center: &[f64], dim: usize, z: &mut [f64], whole: usize) {
+    let quads = dim / 4;
+    for g in 0..whole {
+        for half in 0..2 {
+            let first = g * LANES + 4 * half;
+            let src = x.as_ptr().add(first * dim);
+            let dst = z.as_mut_ptr().add(g * LANES * dim + 4 * half);
+            for q in 0..quads {
+                let j = 4 * q;
+                let r0 = _mm256_loadu_pd(src.add(j));
+                let r1 = _mm256_loadu_pd(src.add(dim + j));
+                let r2 = _mm256_loadu_pd(src.add(2 * dim + j));
+                let r3 = _mm256_loadu_pd(src.add(3 * dim + j));
+                let (t0, t1) = (_mm256_unpacklo_pd(r0, r1), _mm256_unpackhi_pd(r0, r1));
+                let (t2, t3) = (_mm256_unpacklo_pd(r2, r3), _mm256_unpackhi_pd(r2, r3));
+                let channels = [
+                    _mm256_permute2f128_pd::<0x20>(t0, t2),
+                    _mm256_permute2f128_pd::<0x20>(t1, t3),
+                    _mm256_permute2f128_pd::<0x31>(t0, t2),
+                    _mm256_permute2f128_pd::<0x31>(t1, t3),
+                ];
+                for (c, v) in channels.into_iter().enumerate() {
+                    let centred = _mm256_sub_pd(v, _mm256_broadcast_sd(&center[j + c]));
+                    _mm256_storeu_pd(dst.add((j + c) * LANES), centred);
+                }
+            }
+            for j in 4 * quads..dim {
+                for l in 0..4 {
+                    *dst.add(j * LANES + l) = *src.add(l * dim + j) - center[j];
+                }
             }
         }
     }
@@ -146,6 +209,17 @@ impl Quad for __m256d {
         unsafe { self.store(v.as_mut_ptr()) };
         v.sum()
     }
+}
+
+/// Whether the AVX2 transposition of [`prepare`] runs here.
+#[cfg(target_arch = "x86_64")]
+#[inline(always)]
+fn avx2() -> bool {
+    #[cfg(test)]
+    if tests::PORTABLE.with(|p| p.get()) {
+        return false;
+    }
+    std::arch::is_x86_feature_detected!("avx2")
 }
 
 /// Whether the AVX2 kernels run here.
