@@ -222,15 +222,11 @@ fn avx2() -> bool {
     std::arch::is_x86_feature_detected!("avx2")
 }
 
-/// Whether the AVX2 kernels run here.
+/// Whether the AVX2 kernels run here (they also need FMA).
 #[cfg(target_arch = "x86_64")]
 #[inline(always)]
 fn avx2_fma() -> bool {
-    #[cfg(test)]
-    if tests::PORTABLE.with(|p| p.get()) {
-        return false;
-    }
-    std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("fma")
+    avx2() && std::arch::is_x86_feature_detected!("fma")
 }
 
 /// Log emissions of the frames of `z` (grouped, [`prepare`]) into `out` (rows of `k`, as many
