@@ -32,8 +32,10 @@ pub(crate) const LANES: usize = 8;
 /// registers: 2 x 5 accumulators, the data and its square, and a broadcast fit the sixteen.
 const TILE: usize = 5;
 /// Frames per sub-block of the statistics: its transposed posteriors (K x 256 values) and its
-/// data stay in the level-2 cache while every state tile and channel passes over them.
-pub(crate) const SUB_FRAMES: usize = 256;
+/// data stay in the level-2 cache while every state tile and channel passes over them. Whole
+/// groups, so that each sub-block starts on one.
+const SUB_FRAMES: usize = 256;
+const _: () = assert!(SUB_FRAMES.is_multiple_of(LANES));
 
 /// Prepared values for `frames` frames of `dim` channels: whole groups.
 pub(crate) fn prepared_len(frames: usize, dim: usize) -> usize {
@@ -48,17 +50,15 @@ pub(crate) fn prepare(x: &[f64], center: &[f64], dim: usize, z: &mut [f64]) {
     let frames = x.len() / dim;
     let groups = frames.div_ceil(LANES);
     assert!(z.len() >= groups * LANES * dim && center.len() >= dim);
-    let whole = frames / LANES;
     #[cfg(target_arch = "x86_64")]
     if avx2() {
+        let whole = frames / LANES;
         // SAFETY: AVX2 is present (checked just above); the sizes were checked.
         unsafe { prepare_groups_avx2(x, center, dim, z, whole) };
-    } else {
-        prepare_groups(x, center, dim, z, 0, whole);
+        // (A partial last group value by value.)
+        return prepare_groups(x, center, dim, z, whole, groups);
     }
-    #[cfg(not(target_arch = "x86_64"))]
-    prepare_groups(x, center, dim, z, 0, whole);
-    prepare_groups(x, center, dim, z, whole, groups);
+    prepare_groups(x, center, dim, z, 0, groups);
 }
 
 /// Groups `g0..g1` of [`prepare`], value by value (the last one may be partial: its padding
