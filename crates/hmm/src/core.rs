@@ -2206,9 +2206,26 @@ fn scaled_log_likelihood(chain: &Chain, logb: &[f64], lattice: &mut ScaledLattic
     (0..t_len).all(|t| fwd.step(t)).then(|| fwd.log_likelihood())
 }
 
-/// [`exp_kernel`] over a slice (tests).
-#[cfg(test)]
-fn exp_in_place(v: &mut [f64]) {
+/// e^x of every value of `v` in place (0 below −700), vectorised ([`exp_kernel`]): in AVX2 with fused
+/// multiply-adds where the processor has them, else in the portable form. Within 2 ulp of
+/// `f64::exp`, and several times faster over a slice than one `exp` call per value.
+pub fn exp_in_place(v: &mut [f64]) {
+    #[cfg(target_arch = "x86_64")]
+    if std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("fma") {
+        #[target_feature(enable = "avx2,fma")]
+        fn avx2_fma(v: &mut [f64]) {
+            for x in v.iter_mut() {
+                *x = exp_kernel::<true>(*x);
+            }
+        }
+        // SAFETY: AVX2 and FMA are present (checked just above).
+        return unsafe { avx2_fma(v) };
+    }
+    exp_in_place_portable(v);
+}
+
+/// [`exp_in_place`] without fused multiply-adds, on any processor.
+fn exp_in_place_portable(v: &mut [f64]) {
     for x in v.iter_mut() {
         *x = exp_kernel::<false>(*x);
     }
@@ -3141,16 +3158,18 @@ mod tests {
         let mut xs: Vec<f64> = (0..20_000).map(|_| rng.random_range(-700.0..709.0)).collect();
         xs.extend((0..20_000).map(|_| rng.random_range(-2.0..2.0)));
         xs.extend([0.0, -0.0, 1.0, -1.0, 709.0, -699.999, 1e-300, -1e-300]);
-        let mut ys = xs.clone();
-        exp_in_place(&mut ys);
-        for (&x, &y) in xs.iter().zip(&ys) {
-            let want = x.exp();
-            let ulp = (want.to_bits() as i64 - y.to_bits() as i64).abs();
-            assert!(ulp <= 2, "exp({x}) = {y}, libm {want}: {ulp} ulp");
+        for path in [exp_in_place as fn(&mut [f64]), exp_in_place_portable] {
+            let mut ys = xs.clone();
+            path(&mut ys);
+            for (&x, &y) in xs.iter().zip(&ys) {
+                let want = x.exp();
+                let ulp = (want.to_bits() as i64 - y.to_bits() as i64).abs();
+                assert!(ulp <= 2, "exp({x}) = {y}, libm {want}: {ulp} ulp");
+            }
+            let mut cut = vec![-700.5, -1e4, f64::NEG_INFINITY];
+            path(&mut cut);
+            assert_eq!(cut, vec![0.0; 3]);
         }
-        let mut cut = vec![-700.5, -1e4, f64::NEG_INFINITY];
-        exp_in_place(&mut cut);
-        assert_eq!(cut, vec![0.0; 3]);
         // The path the scaled pass uses (with fused multiply-adds where the CPU has them):
         // factors relative to each row's largest value, one value per row here.
         let mut e = vec![0.0; xs.len()];

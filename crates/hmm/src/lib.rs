@@ -32,6 +32,7 @@ pub mod markov;
 pub mod packed_f64;
 pub mod train;
 
+pub use crate::core::exp_in_place;
 pub use categorical::CategoricalHmm;
 pub use data::{Sequences, SymbolSequences};
 pub use distance::{ScoredModel, hmm_distance};

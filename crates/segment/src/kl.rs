@@ -62,6 +62,7 @@
 //! the frame rate) and `C` (a quantile of `d(p_t, p_{t-W})` over the warm-up, times `W` and a scale)
 //! are estimated from the first `warmup` seconds, which are buffered and then replayed.
 
+use mneme_hmm::exp_in_place;
 use serde::{Deserialize, Serialize};
 
 use crate::standardize::{Scaling, Standardizer};
@@ -285,6 +286,8 @@ struct KnownRuntime {
     window_self: f64,
     /// Ring of `W`: `Σ_i k_w(z_i, x_t)`.
     cross: Vec<f64>,
+    /// Scratch of the `n` kernel values `k_w(z_i, x_t)` of the newest point.
+    cross_terms: Vec<f64>,
     cost: f64,
     entry: usize,
     active: bool,
@@ -483,8 +486,9 @@ impl Core {
             for j in 0..geo.embedding {
                 e += self.d2[((t - j * geo.delay) % rows_d2) * band + lag];
             }
-            self.k[krow + lag] = (-e * self.inv4s2).exp();
+            self.k[krow + lag] = -e * self.inv4s2;
         }
+        exp_in_place(&mut self.k[krow..=krow + max_klag]);
         for lag in max_klag + 1..band {
             self.k[krow + lag] = 0.0;
         }
@@ -637,7 +641,26 @@ impl Core {
         self.backtrack_and_commit(t, decided_at, out);
     }
 
+    /// Brings known runtime `kidx`'s window sums up to frame `t` (its distances to the new frame
+    /// and the new embedded point), in AVX2 where the processor has it: the same operations in the
+    /// same order, in wider vectors, so the results do not depend on the path.
     fn update_known(&mut self, kidx: usize, t: usize) {
+        #[cfg(target_arch = "x86_64")]
+        if std::arch::is_x86_feature_detected!("avx2") {
+            // SAFETY: the processor has AVX2 (checked just above).
+            return unsafe { self.update_known_avx2(kidx, t) };
+        }
+        self.update_known_any(kidx, t);
+    }
+
+    #[cfg(target_arch = "x86_64")]
+    #[target_feature(enable = "avx2")]
+    fn update_known_avx2(&mut self, kidx: usize, t: usize) {
+        self.update_known_any(kidx, t);
+    }
+
+    #[inline(always)]
+    fn update_known_any(&mut self, kidx: usize, t: usize) {
         let geo = self.geo;
         let (w, dim, lag0) = (geo.window, self.dim, geo.embedding_span());
         let rows_d2 = lag0 + 1;
@@ -662,22 +685,24 @@ impl Core {
                 for j in 0..geo.embedding {
                     e += kn.d2w[((t - j * geo.delay) % rows_d2) * w + v];
                 }
-                (-e * inv4s2).exp()
+                -e * inv4s2
             } else {
                 0.0
             };
         }
+        exp_in_place(&mut kn.kw[krow..=krow + max_v]);
         // Cross term of the new point against the known points.
         let d = geo.embedding * dim;
         let xt = &mut self.xt;
         for j in 0..geo.embedding {
             xt[j * dim..(j + 1) * dim].copy_from_slice(frame(t - j * geo.delay));
         }
-        let mut sum = 0.0;
-        for z in kn.points.chunks_exact(d) {
-            sum += (-weighted_sq_dist(z, xt, &kn.embedded_weights) * inv4s2).exp();
+        let terms = &mut kn.cross_terms;
+        for (e, z) in terms.iter_mut().zip(kn.points.chunks_exact(d)) {
+            *e = -weighted_sq_dist(z, xt, &kn.embedded_weights) * inv4s2;
         }
-        kn.cross[t % w] = sum;
+        exp_in_place(terms);
+        kn.cross[t % w] = terms.iter().sum();
         // Weighted self-sum of the window [t-W+1, t]: exact every W frames, incremental otherwise.
         let kw_at = |kw: &[f64], i: usize, v: usize| kw[(i % (w + 1)) * w + v];
         if (t - lag0).is_multiple_of(w) || t < lag0 + w {
@@ -808,15 +833,34 @@ impl Core {
         let gamma = self.verify_gamma;
         // sums[p][q]: kernel sum over ordered pairs of quarter p x quarter q (p <= q kept).
         let mut sums = [[0.0f64; 4]; 4];
-        for i in lo..hi {
+        // Raw squared distances r(a, b), b < a, of the frames behind the embedded points: a ring of
+        // the last `lag0 + 1` frames' rows, so that each pair of frames is measured once.
+        let (base, ring) = (lo - lag0, lag0 + 1);
+        let width = hi - base;
+        let mut raw = vec![0.0; ring * width];
+        // Kernel values of point i against the points before it (once per verification, not per frame).
+        let mut row = Vec::with_capacity(hi - lo);
+        for i in base..hi {
+            let r = (i % ring) * width;
+            for b in base..i {
+                raw[r + b - base] = sq_dist(self.frame(i), self.frame(b));
+            }
+            if i < lo {
+                continue;
+            }
             let qi = quarter(i);
             sums[qi][qi] += 1.0;
-            for j in lo..i {
+            row.clear();
+            row.extend((lo..i).map(|j| {
                 let mut e = 0.0;
                 for k in 0..geo.embedding {
-                    e += sq_dist(self.frame(i - k * geo.delay), self.frame(j - k * geo.delay));
+                    let lag = k * geo.delay;
+                    e += raw[((i - lag) % ring) * width + j - lag - base];
                 }
-                let k = (-gamma * e).exp();
+                -gamma * e
+            }));
+            exp_in_place(&mut row);
+            for (j, &k) in (lo..i).zip(&row) {
                 let qj = quarter(j);
                 if qi == qj {
                     sums[qi][qi] += 2.0 * k;
@@ -1078,6 +1122,7 @@ impl KnownRuntime {
             kw: vec![0.0; (w + 1) * w],
             window_self: 0.0,
             cross: vec![0.0; w],
+            cross_terms: vec![0.0; n],
             cost: old.map_or(0.0, |o| o.cost),
             entry: old.map_or(0, |o| o.entry),
             active: old.is_some_and(|o| o.active),
@@ -1275,7 +1320,8 @@ impl KlSegmenter {
                             + k.points.capacity()
                             + k.d2w.capacity()
                             + k.kw.capacity()
-                            + k.cross.capacity())
+                            + k.cross.capacity()
+                            + k.cross_terms.capacity())
                             * f
                     })
                     .sum::<usize>()
@@ -1618,7 +1664,7 @@ fn nearest_neighbour_sigma(z: &[f64], dim: usize, geo: KlGeometry, rate: f64) ->
 }
 
 /// `|a - b|²` with four independent accumulators (so that it vectorises).
-#[inline]
+#[inline(always)]
 fn sq_dist(a: &[f64], b: &[f64]) -> f64 {
     let mut acc = [0.0f64; 4];
     let (ca, cb) = (a.chunks_exact(4), b.chunks_exact(4));
@@ -1629,11 +1675,11 @@ fn sq_dist(a: &[f64], b: &[f64]) -> f64 {
             acc[k] += d * d;
         }
     }
-    (acc[0] + acc[1]) + (acc[2] + acc[3]) + tail
+    (acc[0] + acc[2]) + (acc[1] + acc[3]) + tail
 }
 
 /// `Σ w_c (a_c - b_c)²` with four independent accumulators.
-#[inline]
+#[inline(always)]
 fn weighted_sq_dist(a: &[f64], b: &[f64], w: &[f64]) -> f64 {
     let mut acc = [0.0f64; 4];
     let (ca, cb, cw) = (a.chunks_exact(4), b.chunks_exact(4), w.chunks_exact(4));
@@ -1645,5 +1691,5 @@ fn weighted_sq_dist(a: &[f64], b: &[f64], w: &[f64]) -> f64 {
             acc[k] += w[k] * d * d;
         }
     }
-    (acc[0] + acc[1]) + (acc[2] + acc[3]) + tail
+    (acc[0] + acc[2]) + (acc[1] + acc[3]) + tail
 }
