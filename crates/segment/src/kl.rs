@@ -643,7 +643,8 @@ impl Core {
 
     /// Brings known runtime `kidx`'s window sums up to frame `t` (its distances to the new frame
     /// and the new embedded point), in AVX2 where the processor has it: the same operations in the
-    /// same order, in wider vectors, so the results do not depend on the path.
+    /// same order in wider vectors, and the same exponentials ([`exp_in_place`]), so the result
+    /// does not depend on the path.
     fn update_known(&mut self, kidx: usize, t: usize) {
         #[cfg(target_arch = "x86_64")]
         if std::arch::is_x86_feature_detected!("avx2") {
