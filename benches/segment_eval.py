@@ -5,8 +5,8 @@ For every stream condition (seed x warp x noise) this script
   1. builds the stream with `mneme stream` (two shuffled passes over the 15 clips, 1-2 cycles each),
   2. runs `mneme segment` with default parameters: Kohlmorgen-Lemm without and with scaffolding (known
      states = the 15 clips, each played once), the same without its seen states (segments it closed
-     itself, kept as states) and without its verification of switches, and the windowed mean-shift
-     baseline,
+     itself, kept as states), with runs of up to three such segments kept too (48 states), and
+     without its verification of switches, and the windowed mean-shift baseline,
   3. runs ruptures (pinned in requirements-peers.txt) on the same CSV: Pelt and KernelCPD with an RBF
      kernel and a fixed penalty rule (pen = 2 log T on per-channel standardised signals, the same for
      every stream), and KernelCPD given the true number of boundaries (oracle upper bound),
@@ -97,9 +97,12 @@ def main():
             unverified.write_text("verify_block = 0.0\n")
             unseen = work / "unseen.toml"
             unseen.write_text("seen_states = 0\n")
+            runs = work / "runs.toml"
+            runs.write_text("seen_states = 48\nseen_runs = 2\n")
             for k, (name, extra) in enumerate((
                 ("mneme KL", []),
                 ("mneme KL without seen states", ["--config", str(unseen)]),
+                ("mneme KL, runs of seen segments (48 states, seen_runs = 2)", ["--config", str(runs)]),
                 ("mneme KL without the verification", ["--config", str(unverified)]),
                 ("mneme KL + scaffolding (15 known clips)", ["--known", *CLIPS]),
                 ("mneme windowed mean shift (baseline)", ["--method", "window"]),

@@ -54,8 +54,11 @@
 //! channel activity), the most recent `seen_states` of them kept. A motion that comes back is then
 //! entered whole, every phase at once, as with a known primitive; switches into or out of a seen
 //! state are verified like window switches, because a seen segment may hold part of a motion only.
-//! Seen states are kept across [`Segmenter::flush`] and known-state changes, and cost one known
-//! state's `O(W·m·D)` per frame each.
+//! With `seen_runs = r`, each such segment is also joined to the up to `r` segments before it that
+//! were decoded in window states (runs no longer than `seen_max_length`), so that a motion the
+//! first pass cut into phases can be entered whole the next time; off by default, because a pass
+//! then needs about three times as many states. Seen states are kept across [`Segmenter::flush`]
+//! and known-state changes, and cost one known state's `O(W·m·D)` per frame each.
 //!
 //! Calibration. Unless given, the standardisation, `σ` (mean distance of an embedded point to its `d`
 //! nearest neighbours, over warm-up points thinned to about 20 Hz so that the rule does not depend on
@@ -143,6 +146,10 @@ pub struct KlConfig {
     pub seen_min_length: f64,
     /// Longest segment (s) kept as a seen state: a longer one has mostly missed a change.
     pub seen_max_length: f64,
+    /// How many segments before a closed one are joined to it as seen states too (runs of up to
+    /// `seen_runs + 1` consecutive segments decoded in window states, each as long as a seen segment
+    /// may be). A motion that was cut into phases the first time can then be entered whole.
+    pub seen_runs: usize,
 }
 
 impl Default for KlConfig {
@@ -172,6 +179,7 @@ impl Default for KlConfig {
             seen_states: 16,
             seen_min_length: 1.5,
             seen_max_length: 8.0,
+            seen_runs: 0,
         }
     }
 }
@@ -371,6 +379,10 @@ struct Core {
     seen_serial: u64,
     /// Where the segment that the next reported boundary closes began (frame of this stream).
     segment_start: usize,
+    /// Segments joined into runs of seen states at most, and the starts of the last ones closed in
+    /// window states (oldest first, at most `seen_runs`).
+    seen_runs: usize,
+    run_starts: Vec<usize>,
     /// Channel-activity rule of known states (threshold, inactive weight).
     activity: (f64, f64),
 }
@@ -419,6 +431,8 @@ impl Core {
             seen_max: 0,
             seen_serial: 0,
             segment_start: 0,
+            seen_runs: 0,
+            run_starts: Vec::new(),
             activity: (0.1, 0.2),
         }
     }
@@ -428,6 +442,7 @@ impl Core {
         self.last_commit = 0;
         self.committed_any = false;
         self.segment_start = 0;
+        self.run_starts.clear();
         self.candidates.clear();
         self.verifying.clear();
         for k in &mut self.known {
@@ -468,8 +483,16 @@ impl Core {
         let rows_d2 = lag0 + 1;
         let drow = (t % rows_d2) * band;
         let max_lag = t.min(band - 1);
-        for lag in 0..=max_lag {
-            self.d2[drow + lag] = sq_dist(self.frame(t), self.frame(t - lag));
+        let (quads, cap) = ((max_lag + 1) / 4, self.raw_cap);
+        let (raw, d2) = (&self.raw, &mut self.d2[drow..drow + band]);
+        let frame = |i: usize| &raw[(i % cap) * dim..(i % cap) * dim + dim];
+        for q in 0..quads {
+            let l = 4 * q;
+            let others = std::array::from_fn(|k| frame(t - l - k));
+            d2[l..l + 4].copy_from_slice(&dists4::<false>(frame(t), others, &[]));
+        }
+        for (lag, d) in d2.iter_mut().enumerate().take(max_lag + 1).skip(4 * quads) {
+            *d = sq_dist(frame(t), frame(t - lag));
         }
         // Known states: keep their window sums current.
         for kidx in 0..self.known.len() {
@@ -671,8 +694,14 @@ impl Core {
         let kn = &mut self.known[kidx];
         // Weighted raw distances |y_t - y_{t-v}|²_w for v < W (within frames seen).
         let row = (t % rows_d2) * w;
-        for v in 0..w.min(t + 1) {
-            kn.d2w[row + v] = weighted_sq_dist(frame(t), frame(t - v), &kn.weights);
+        let (lags, d2w) = (w.min(t + 1), &mut kn.d2w[row..row + w]);
+        for q in 0..lags / 4 {
+            let v = 4 * q;
+            let others = std::array::from_fn(|k| frame(t - v - k));
+            d2w[v..v + 4].copy_from_slice(&dists4::<true>(frame(t), others, &kn.weights));
+        }
+        for (v, d) in d2w.iter_mut().enumerate().take(lags).skip(lags / 4 * 4) {
+            *d = weighted_sq_dist(frame(t), frame(t - v), &kn.weights);
         }
         if t < lag0 {
             return;
@@ -680,18 +709,19 @@ impl Core {
         let inv4s2 = self.inv4s2;
         let krow = (t % (w + 1)) * w;
         let max_v = (t - lag0).min(w - 1);
-        for v in 0..w {
-            kn.kw[krow + v] = if v <= max_v {
-                let mut e = 0.0;
-                for j in 0..geo.embedding {
-                    e += kn.d2w[((t - j * geo.delay) % rows_d2) * w + v];
-                }
-                -e * inv4s2
-            } else {
-                0.0
-            };
+        // Embedded distances summed lag by lag (the same order as point by point), then kernels.
+        let kw = &mut kn.kw[krow..krow + w];
+        kw.fill(0.0);
+        for j in 0..geo.embedding {
+            let d2w = &kn.d2w[((t - j * geo.delay) % rows_d2) * w..][..w];
+            for (e, &d) in kw[..=max_v].iter_mut().zip(d2w) {
+                *e += d;
+            }
         }
-        exp_in_place(&mut kn.kw[krow..=krow + max_v]);
+        for e in kw[..=max_v].iter_mut() {
+            *e = -*e * inv4s2;
+        }
+        exp_in_place(&mut kw[..=max_v]);
         // Cross term of the new point against the known points.
         let d = geo.embedding * dim;
         let xt = &mut self.xt;
@@ -699,29 +729,46 @@ impl Core {
             xt[j * dim..(j + 1) * dim].copy_from_slice(frame(t - j * geo.delay));
         }
         let terms = &mut kn.cross_terms;
-        for (e, z) in terms.iter_mut().zip(kn.points.chunks_exact(d)) {
+        let mut quads = kn.points.chunks_exact(4 * d);
+        let mut e = terms.chunks_exact_mut(4);
+        for (z, e) in (&mut quads).zip(&mut e) {
+            let others = std::array::from_fn(|k| &z[k * d..(k + 1) * d]);
+            let dist = dists4::<true>(xt, others, &kn.embedded_weights);
+            for (e, dist) in e.iter_mut().zip(dist) {
+                *e = -dist * inv4s2;
+            }
+        }
+        for (e, z) in e.into_remainder().iter_mut().zip(quads.remainder().chunks_exact(d)) {
             *e = -weighted_sq_dist(z, xt, &kn.embedded_weights) * inv4s2;
         }
         exp_in_place(terms);
         kn.cross[t % w] = terms.iter().sum();
         // Weighted self-sum of the window [t-W+1, t]: exact every W frames, incremental otherwise.
-        let kw_at = |kw: &[f64], i: usize, v: usize| kw[(i % (w + 1)) * w + v];
+        let rows_kw = w + 1;
         if (t - lag0).is_multiple_of(w) || t < lag0 + w {
             let lo = (t + 1).saturating_sub(w).max(lag0);
             let mut s = 0.0;
             for i in lo..=t {
                 s += 1.0;
+                let row = &kn.kw[(i % rows_kw) * w..][..w];
                 for j in lo..i {
-                    s += 2.0 * kw_at(&kn.kw, i, i - j);
+                    s += 2.0 * row[i - j];
                 }
             }
             kn.window_self = s;
         } else {
             let mut add = 1.0;
             let mut sub = 1.0;
+            let newest = &kn.kw[(t % rows_kw) * w..][..w];
+            // Row of frame j, stepped with j instead of by a division per frame.
+            let mut rj = (t + 1 - w) % rows_kw;
             for j in t + 1 - w..t {
-                add += 2.0 * kw_at(&kn.kw, t, t - j);
-                sub += 2.0 * kw_at(&kn.kw, j, j - (t - w));
+                add += 2.0 * newest[t - j];
+                sub += 2.0 * kn.kw[rj * w + j - (t - w)];
+                rj += 1;
+                if rj == rows_kw {
+                    rj = 0;
+                }
             }
             kn.window_self += add - sub;
         }
@@ -843,7 +890,14 @@ impl Core {
         let mut row = Vec::with_capacity(hi - lo);
         for i in base..hi {
             let r = (i % ring) * width;
-            for b in base..i {
+            let row_i = &mut raw[r..r + (i - base)];
+            let mut quads = row_i.chunks_exact_mut(4);
+            for (q, out) in (&mut quads).enumerate() {
+                let b = base + 4 * q;
+                out.copy_from_slice(&dists4::<false>(self.frame(i), std::array::from_fn(|k| self.frame(b + k)), &[]));
+            }
+            let done = i - base - quads.into_remainder().len();
+            for b in base + done..i {
                 raw[r + b - base] = sq_dist(self.frame(i), self.frame(b));
             }
             if i < lo {
@@ -936,6 +990,18 @@ impl Core {
         // A segment decoded in a known or seen state is known already.
         if matches!(c.previous, SegmentState::Window(_)) {
             self.remember(start, frame);
+            // Runs ending here, shortest first.
+            for k in (0..self.run_starts.len()).rev() {
+                self.remember(self.run_starts[k], frame);
+            }
+            if self.seen_runs > 0 {
+                if self.run_starts.len() == self.seen_runs {
+                    self.run_starts.remove(0);
+                }
+                self.run_starts.push(start);
+            }
+        } else {
+            self.run_starts.clear();
         }
     }
 
@@ -1313,6 +1379,7 @@ impl KlSegmenter {
                 + c.best.capacity() * std::mem::size_of::<BestRecord>()
                 + (c.candidates.capacity() + c.scratch_candidates.capacity() + c.verifying.capacity())
                     * std::mem::size_of::<Candidate>()
+                + c.run_starts.capacity() * std::mem::size_of::<usize>()
                 + c.known
                     .iter()
                     .map(|k| {
@@ -1444,6 +1511,8 @@ impl KlSegmenter {
             Core::new(self.geo, self.dim, calibration.sigma, calibration.switch_cost, self.config.known_switch_factor);
         core.retrospective = self.config.retrospective;
         core.seen_cap = self.config.seen_states;
+        core.seen_runs = self.config.seen_runs;
+        core.run_starts = Vec::with_capacity(self.config.seen_runs);
         core.seen_min = (self.config.seen_min_length * self.config.rate).round() as usize;
         core.seen_max = (self.config.seen_max_length * self.config.rate).round() as usize;
         core.activity = (self.config.activity_threshold, self.config.inactive_weight);
@@ -1664,12 +1733,19 @@ fn nearest_neighbour_sigma(z: &[f64], dim: usize, geo: KlGeometry, rate: f64) ->
     if sigma.is_finite() && sigma > 0.0 { sigma } else { 1.0 }
 }
 
-/// `|a - b|²` with four independent accumulators (so that it vectorises).
+/// `|a - b|²`: four independent sums over groups of four channels, added as `(s₀ + s₂) + (s₁ + s₃)`,
+/// then the remaining channels. In AVX2 where the processor has it (one vector holds the four sums;
+/// the same operations in the same order, so the same result).
 #[inline(always)]
 fn sq_dist(a: &[f64], b: &[f64]) -> f64 {
+    #[cfg(target_arch = "x86_64")]
+    if std::arch::is_x86_feature_detected!("avx2") {
+        // SAFETY: the processor has AVX2 (checked just above).
+        return unsafe { dist_avx2::<false>(a, b, &[]) };
+    }
     let mut acc = [0.0f64; 4];
     let (ca, cb) = (a.chunks_exact(4), b.chunks_exact(4));
-    let tail: f64 = ca.remainder().iter().zip(cb.remainder()).map(|(x, y)| (x - y) * (x - y)).sum();
+    let tail = sq_dist_tail(ca.remainder(), cb.remainder());
     for (x, y) in ca.zip(cb) {
         for k in 0..4 {
             let d = x[k] - y[k];
@@ -1679,13 +1755,17 @@ fn sq_dist(a: &[f64], b: &[f64]) -> f64 {
     (acc[0] + acc[2]) + (acc[1] + acc[3]) + tail
 }
 
-/// `Σ w_c (a_c - b_c)²` with four independent accumulators.
+/// `Σ w_c (a_c - b_c)²`, summed as in [`sq_dist`].
 #[inline(always)]
 fn weighted_sq_dist(a: &[f64], b: &[f64], w: &[f64]) -> f64 {
+    #[cfg(target_arch = "x86_64")]
+    if std::arch::is_x86_feature_detected!("avx2") {
+        // SAFETY: the processor has AVX2 (checked just above).
+        return unsafe { dist_avx2::<true>(a, b, w) };
+    }
     let mut acc = [0.0f64; 4];
     let (ca, cb, cw) = (a.chunks_exact(4), b.chunks_exact(4), w.chunks_exact(4));
-    let tail: f64 =
-        ca.remainder().iter().zip(cb.remainder()).zip(cw.remainder()).map(|((x, y), w)| w * (x - y) * (x - y)).sum();
+    let tail = weighted_sq_dist_tail(ca.remainder(), cb.remainder(), cw.remainder());
     for ((x, y), w) in ca.zip(cb).zip(cw) {
         for k in 0..4 {
             let d = x[k] - y[k];
@@ -1693,4 +1773,100 @@ fn weighted_sq_dist(a: &[f64], b: &[f64], w: &[f64]) -> f64 {
         }
     }
     (acc[0] + acc[2]) + (acc[1] + acc[3]) + tail
+}
+
+/// The channels after the last group of four, of [`sq_dist`].
+#[inline(always)]
+fn sq_dist_tail(a: &[f64], b: &[f64]) -> f64 {
+    a.iter().zip(b).map(|(x, y)| (x - y) * (x - y)).sum()
+}
+
+/// The channels after the last group of four, of [`weighted_sq_dist`].
+#[inline(always)]
+fn weighted_sq_dist_tail(a: &[f64], b: &[f64], w: &[f64]) -> f64 {
+    a.iter().zip(b).zip(w).map(|((x, y), w)| w * (x - y) * (x - y)).sum()
+}
+
+/// [`sq_dist`] (`WEIGHTED = false`, `w` unused) or [`weighted_sq_dist`] of `shared` against four
+/// others, each summed exactly as alone; in AVX2 the four sums run side by side, so that they do
+/// not wait on each other.
+#[inline(always)]
+fn dists4<const WEIGHTED: bool>(shared: &[f64], others: [&[f64]; 4], w: &[f64]) -> [f64; 4] {
+    #[cfg(target_arch = "x86_64")]
+    if std::arch::is_x86_feature_detected!("avx2") {
+        // SAFETY: the processor has AVX2 (checked just above).
+        return unsafe { dists4_avx2::<WEIGHTED>(shared, others, w) };
+    }
+    others.map(|o| if WEIGHTED { weighted_sq_dist(shared, o, w) } else { sq_dist(shared, o) })
+}
+
+/// [`dists4`] in AVX2: four accumulators, lane `k` of each the portable code's `acc[k]`.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2")]
+#[inline]
+unsafe fn dists4_avx2<const WEIGHTED: bool>(shared: &[f64], others: [&[f64]; 4], w: &[f64]) -> [f64; 4] {
+    use std::arch::x86_64::*;
+    let len = shared.len();
+    assert!(others.iter().all(|o| o.len() >= len) && (!WEIGHTED || w.len() >= len));
+    let groups = len / 4;
+    let mut acc = [_mm256_setzero_pd(); 4];
+    for g in 0..groups {
+        // SAFETY: `4 g + 3 < len`, and every other operand is at least as long (asserted above).
+        unsafe {
+            let x = _mm256_loadu_pd(shared.as_ptr().add(4 * g));
+            let wg = if WEIGHTED { _mm256_loadu_pd(w.as_ptr().add(4 * g)) } else { x };
+            for (a, o) in acc.iter_mut().zip(&others) {
+                let d = _mm256_sub_pd(x, _mm256_loadu_pd(o.as_ptr().add(4 * g)));
+                let t = if WEIGHTED { _mm256_mul_pd(wg, d) } else { d };
+                *a = _mm256_add_pd(*a, _mm256_mul_pd(t, d));
+            }
+        }
+    }
+    let n = 4 * groups;
+    let mut out = [0.0f64; 4];
+    for ((r, a), o) in out.iter_mut().zip(acc).zip(&others) {
+        let tail = if WEIGHTED {
+            weighted_sq_dist_tail(&shared[n..], &o[n..len], &w[n..len])
+        } else {
+            sq_dist_tail(&shared[n..], &o[n..len])
+        };
+        let pair = _mm_add_pd(_mm256_castpd256_pd128(a), _mm256_extractf128_pd::<1>(a));
+        let mut lanes = [0.0f64; 2];
+        // SAFETY: `lanes` holds two values.
+        unsafe { _mm_storeu_pd(lanes.as_mut_ptr(), pair) };
+        *r = lanes[0] + lanes[1] + tail;
+    }
+    out
+}
+
+/// [`sq_dist`] (`WEIGHTED = false`, `w` unused) or [`weighted_sq_dist`] in AVX2: lane `k` of the
+/// accumulator is the portable code's `acc[k]`, updated by the same operations.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2")]
+#[inline]
+unsafe fn dist_avx2<const WEIGHTED: bool>(a: &[f64], b: &[f64], w: &[f64]) -> f64 {
+    use std::arch::x86_64::*;
+    assert!(b.len() >= a.len() && (!WEIGHTED || w.len() >= a.len()));
+    let groups = a.len() / 4;
+    let mut acc = _mm256_setzero_pd();
+    for g in 0..groups {
+        // SAFETY: `4 g + 3 < a.len()`, and `b` and `w` are at least as long (asserted above).
+        unsafe {
+            let d = _mm256_sub_pd(_mm256_loadu_pd(a.as_ptr().add(4 * g)), _mm256_loadu_pd(b.as_ptr().add(4 * g)));
+            let t = if WEIGHTED { _mm256_mul_pd(_mm256_loadu_pd(w.as_ptr().add(4 * g)), d) } else { d };
+            acc = _mm256_add_pd(acc, _mm256_mul_pd(t, d));
+        }
+    }
+    let n = 4 * groups;
+    let tail = if WEIGHTED {
+        weighted_sq_dist_tail(&a[n..], &b[n..a.len()], &w[n..a.len()])
+    } else {
+        sq_dist_tail(&a[n..], &b[n..a.len()])
+    };
+    // (acc₀ + acc₂, acc₁ + acc₃), then their sum.
+    let pair = _mm_add_pd(_mm256_castpd256_pd128(acc), _mm256_extractf128_pd::<1>(acc));
+    let mut lanes = [0.0f64; 2];
+    // SAFETY: `lanes` holds two values.
+    unsafe { _mm_storeu_pd(lanes.as_mut_ptr(), pair) };
+    lanes[0] + lanes[1] + tail
 }

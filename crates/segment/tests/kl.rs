@@ -644,3 +644,37 @@ fn seen_states_are_capped_and_kept_across_streams_and_known_state_changes() {
             .is_err()
     );
 }
+
+#[test]
+fn runs_of_segments_closed_in_window_states_are_kept_as_seen_states_too() {
+    let rate = 30.0;
+    // Six modes in turn, each new when it first closes; room for every state made.
+    let order: Vec<usize> = (0..30).map(|i| i % 6).collect();
+    let (frames, _) = switching_stream(rate, 3, 6, &order, (2.0, 3.0), 11);
+    let mut counts = Vec::new();
+    for runs in 0..3 {
+        let config = KlConfig { seen_states: 1000, seen_runs: runs, ..KlConfig::at_rate(rate) };
+        let mut seg = KlSegmenter::new(3, config.clone()).unwrap();
+        let found = segment_all(&mut seg, &frames).unwrap();
+        // The states the boundaries imply: each segment closed out of a window state that lasts
+        // 1.5-8 s, and each run of up to `runs` such segments before it joined to it.
+        let fits =
+            |s: usize, e: usize| (config.seen_min_length..=config.seen_max_length).contains(&((e - s) as f64 / rate));
+        let mut expected = 0;
+        let mut window_starts: Vec<usize> = Vec::new();
+        let mut start = 0;
+        for b in &found {
+            if matches!(b.previous, SegmentState::Window(_)) {
+                expected += usize::from(fits(start, b.frame));
+                expected += window_starts.iter().rev().take(runs).filter(|&&s| fits(s, b.frame)).count();
+                window_starts.push(start);
+            } else {
+                window_starts.clear();
+            }
+            start = b.frame;
+        }
+        assert_eq!(seg.seen_count(), expected, "runs {runs}: {found:?}");
+        counts.push(expected);
+    }
+    assert!(counts[0] < counts[1] && counts[1] < counts[2], "{counts:?}");
+}
