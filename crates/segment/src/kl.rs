@@ -1743,6 +1743,12 @@ fn sq_dist(a: &[f64], b: &[f64]) -> f64 {
         // SAFETY: the processor has AVX2 (checked just above).
         return unsafe { dist_avx2::<false>(a, b, &[]) };
     }
+    sq_dist_portable(a, b)
+}
+
+/// [`sq_dist`] on any processor.
+#[inline(always)]
+fn sq_dist_portable(a: &[f64], b: &[f64]) -> f64 {
     let mut acc = [0.0f64; 4];
     let (ca, cb) = (a.chunks_exact(4), b.chunks_exact(4));
     let tail = sq_dist_tail(ca.remainder(), cb.remainder());
@@ -1763,6 +1769,12 @@ fn weighted_sq_dist(a: &[f64], b: &[f64], w: &[f64]) -> f64 {
         // SAFETY: the processor has AVX2 (checked just above).
         return unsafe { dist_avx2::<true>(a, b, w) };
     }
+    weighted_sq_dist_portable(a, b, w)
+}
+
+/// [`weighted_sq_dist`] on any processor.
+#[inline(always)]
+fn weighted_sq_dist_portable(a: &[f64], b: &[f64], w: &[f64]) -> f64 {
     let mut acc = [0.0f64; 4];
     let (ca, cb, cw) = (a.chunks_exact(4), b.chunks_exact(4), w.chunks_exact(4));
     let tail = weighted_sq_dist_tail(ca.remainder(), cb.remainder(), cw.remainder());
@@ -1869,4 +1881,44 @@ unsafe fn dist_avx2<const WEIGHTED: bool>(a: &[f64], b: &[f64], w: &[f64]) -> f6
     // SAFETY: `lanes` holds two values.
     unsafe { _mm_storeu_pd(lanes.as_mut_ptr(), pair) };
     lanes[0] + lanes[1] + tail
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// The AVX2 distances are the portable ones, bit for bit, alone and four at a time.
+    #[test]
+    #[cfg(target_arch = "x86_64")]
+    fn avx2_distances_equal_the_portable_sums() {
+        if !std::arch::is_x86_feature_detected!("avx2") {
+            return;
+        }
+        let mut state = 0x9e37_79b9_7f4a_7c15u64;
+        let mut next = move || {
+            state ^= state << 13;
+            state ^= state >> 7;
+            state ^= state << 17;
+            (state >> 11) as f64 / (1u64 << 53) as f64 * 6.0 - 3.0
+        };
+        for len in (0..14).chain([35, 36, 70, 72]) {
+            let x: Vec<f64> = (0..len).map(|_| next()).collect();
+            let w: Vec<f64> = (0..len).map(|_| next().abs()).collect();
+            let others: Vec<Vec<f64>> = (0..4).map(|_| (0..len).map(|_| next()).collect()).collect();
+            let refs: [&[f64]; 4] = std::array::from_fn(|k| &others[k][..]);
+            // SAFETY: the processor has AVX2 (checked above).
+            let (plain4, weighted4) =
+                unsafe { (dists4_avx2::<false>(&x, refs, &[]), dists4_avx2::<true>(&x, refs, &w)) };
+            for (k, o) in others.iter().enumerate() {
+                let (plain, weighted) = (sq_dist_portable(&x, o), weighted_sq_dist_portable(&x, o, &w));
+                // SAFETY: as above.
+                let (plain1, weighted1) = unsafe { (dist_avx2::<false>(&x, o, &[]), dist_avx2::<true>(&x, o, &w)) };
+                for (got, want) in
+                    [(plain1, plain), (plain4[k], plain), (weighted1, weighted), (weighted4[k], weighted)]
+                {
+                    assert_eq!(got.to_bits(), want.to_bits(), "length {len}: {got} against {want}");
+                }
+            }
+        }
+    }
 }
