@@ -5,7 +5,8 @@ Issue 4 asks that `mneme segment` work without tuning from 10 to 240 Hz and from
 The defaults were chosen on 60 Hz streams of the 36 heading-invariant channels. This script builds
 the same shuffled streams of all 15 fixture clips (two passes, 1-2 cycles, seeds given, warp +-10 %
 without noise and +-20 % with noise) in other forms, and scores `mneme segment` with its defaults
-(verified and unverified) by `mneme score`:
+(verified and unverified, and with runs of seen segments: 48 states, `seen_runs = 2`) by
+`mneme score`:
 
   - rates 10, 30, 60, 120 and 240 Hz of the heading-invariant channels (36);
   - channel sets at 60 Hz: 6 channels (pelvis height and tilt, both knees: a pelvis IMU and two
@@ -59,14 +60,16 @@ def main():
     conditions.append(("60 Hz, 28 joint channels (no root)", 60, "joints", None, None))
     conditions.append(("60 Hz, 141 marker channels (47 markers, no noise)", 60, "markers", None, 0.0))
     conditions.append(("60 Hz, 141 marker channels (5 mm noise)", 60, "markers", None, 0.005))
-    print("| stream | channels | P / R / F1 ±0.5 s | without the verification | delay (s) |")
-    print("|---|---|---|---|---|")
+    print("| stream | channels | P / R / F1 ±0.5 s | without the verification | runs of seen segments | delay (s) |")
+    print("|---|---|---|---|---|---|")
     with tempfile.TemporaryDirectory() as tmp:
         work = Path(tmp)
         unverified_cfg = work / "unverified.toml"
         unverified_cfg.write_text("verify_block = 0.0\n")
+        runs_cfg = work / "runs.toml"
+        runs_cfg.write_text("seen_states = 48\nseen_runs = 2\n")
         for name, rate, features, subset, noise_override in conditions:
-            totals = {"verified": [0, 0, 0, 0.0], "unverified": [0, 0, 0, 0.0]}
+            totals = {"verified": [0, 0, 0, 0.0], "unverified": [0, 0, 0, 0.0], "runs": [0, 0, 0, 0.0]}
             channels = None
             for seed in seeds:
                 for warp, noise in ((0.1, 0.0), (0.2, 0.02)):
@@ -81,7 +84,8 @@ def main():
                         select(csv, subset, sub)
                         csv = sub
                     channels = len(csv.read_text().split("\n", 1)[0].split(",")) - 1
-                    for kind, extra in (("verified", []), ("unverified", ["--config", str(unverified_cfg)])):
+                    for kind, extra in (("verified", []), ("unverified", ["--config", str(unverified_cfg)]),
+                                        ("runs", ["--config", str(runs_cfg)])):
                         out = work / "b.json"
                         run([exe, "segment", "--input", str(csv), "--json", str(out), *extra])
                         sc = work / "score.json"
@@ -94,7 +98,7 @@ def main():
                         t[2] += c["matched"]
                         t[3] += (entry["mean_delay"] or 0.0) * c["matched"]
             cells = []
-            for kind in ("verified", "unverified"):
+            for kind in ("verified", "unverified", "runs"):
                 truth, det, match, _ = totals[kind]
                 p = match / det if det else 0.0
                 r = match / truth if truth else 1.0
@@ -102,7 +106,7 @@ def main():
                 cells.append(f"{p:.2f} / {r:.2f} / **{f:.2f}**")
             v = totals["verified"]
             delay = v[3] / v[2] if v[2] else float("nan")
-            print(f"| {name} | {channels} | {cells[0]} | {cells[1]} | {delay:.2f} |", flush=True)
+            print(f"| {name} | {channels} | {cells[0]} | {cells[1]} | {cells[2]} | {delay:.2f} |", flush=True)
     print(f"\nseeds {args.seeds}, two streams per seed (warp ±10 % without noise, ±20 % with feature "
           f"noise 0.02, or 5 mm on markers); 29 true boundaries per stream.", file=sys.stderr)
 
