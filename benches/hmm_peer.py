@@ -21,10 +21,17 @@ MNEME_REPEATS fits and the steady row gives the median of the last STEADY of the
 That is the cost per iteration as in a Python session or the daemon.
 (The stream has 11 852 frames, so case A's "T = 12000" is all of it.)
 
-    make peers && cargo build --release -p mneme-cli && .venv-peers/bin/python benches/hmm_peer.py
+Paired rounds: the machine's speed drifts within seconds, and a single hmmlearn measurement and a
+single mneme measurement taken a few seconds apart can fall in different phases of it. So after the
+table, cases A, B (2 threads) and C (decode) are measured again in ROUNDS rounds (--rounds), each
+round timing hmmlearn and then mneme back to back (steady rows for A and B, best of 5 for C); the
+ratio of each round is printed, with their median and how many rounds met the issue's target.
+
+    make peers && cargo build --release -p mneme-cli && .venv-peers/bin/python benches/hmm_peer.py [--rounds N]
 """
 from __future__ import annotations
 
+import argparse
 import json
 import pathlib
 import platform
@@ -104,7 +111,27 @@ def agree(a, b):
     return max(abs(x - y) / max(abs(y), 1.0) for x, y in zip(a, b))
 
 
+def mneme_decode(tmp):
+    """mneme's decode of tmp/x.npy under tmp/trained.json, five calls in one process."""
+    settle()
+    subprocess.run([str(MNEME), "hmm", "score", "--model", str(tmp / "trained.json"), "--input", str(tmp / "x.npy"),
+                    "--repeats", "5", "--json", str(tmp / "score.json")], check=True, capture_output=True)
+    return json.loads((tmp / "score.json").read_text())
+
+
+def hmmlearn_decode_best(ref, X):
+    best = float("inf")
+    for _ in range(5):
+        t0 = time.perf_counter()
+        ref.decode(X)
+        best = min(best, time.perf_counter() - t0)
+    return best
+
+
 def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--rounds", type=int, default=5, help="paired rounds after the table (0: none)")
+    args = ap.parse_args()
     rows = []
     with tempfile.TemporaryDirectory() as t:
         tmp = pathlib.Path(t)
@@ -118,8 +145,10 @@ def main() -> None:
         trans = np.full((k, k), 0.1 / (k - 1)) + np.eye(k) * (0.9 - 0.1 / (k - 1))
         means = X[np.linspace(0, len(X) - 1, k).astype(int)]
         covars = np.tile(X.var(axis=0), (k, 1))
-        ref, t_ref, t_best, t_med = hmmlearn_fit(X, [len(X)], k, start, trans, means, covars, 10)
-        rep = run_mneme(tmp, X, [len(X)], model_json(k, d, "Ergodic", start, trans, means, covars), 10)
+        case_a = (X, [len(X)], k, start, trans, means, covars, 10)
+        init_a = model_json(k, d, "Ergodic", start, trans, means, covars)
+        ref, t_ref, t_best, t_med = hmmlearn_fit(*case_a)
+        rep = run_mneme(tmp, X, [len(X)], init_a, 10)
         diff = agree(rep["history"], ref.monitor_.history)
         rows.append((f"A fit, K=10 ergodic, T={len(X)}, per iteration, first fit", t_ref, rep["seconds_per_iteration"], diff))
         rows.append((f"A fit, same, best of {REPEATS} fits", t_best, rep["best_seconds_per_iteration"], diff))
@@ -138,10 +167,8 @@ def main() -> None:
             ll_ref = ref.score(X)
             t_score.append(time.perf_counter() - t0)
         np.save(tmp / "x.npy", X)
-        settle()
-        subprocess.run([str(MNEME), "hmm", "score", "--model", str(tmp / "trained.json"), "--input", str(tmp / "x.npy"),
-                        "--repeats", "5", "--json", str(tmp / "score.json")], check=True, capture_output=True)
-        sc = json.loads((tmp / "score.json").read_text())
+        sc = mneme_decode(tmp)
+        ref_a = ref
         same_path = float(np.mean(np.array(sc["viterbi_path"]) == path_ref))
         dv, ds = abs(sc["viterbi_logprob"] - lp_ref) / abs(lp_ref), abs(sc["log_likelihood"] - ll_ref) / abs(ll_ref)
         rows.append((f"C Viterbi (decode), T={len(X)}, K=10, mean of 5", np.mean(t_dec), sc["decode_seconds"], dv))
@@ -164,7 +191,8 @@ def main() -> None:
         parts = np.array_split(np.arange(100), k)
         means = np.array([XB[:100][p].mean(axis=0) for p in parts])
         covars = np.tile(XB.var(axis=0), (k, 1))
-        ref, t_ref, t_best, t_med = hmmlearn_fit(XB, lengths, k, start, trans, means, covars, 20)
+        case_b = (XB, lengths, k, start, trans, means, covars, 20)
+        ref, t_ref, t_best, t_med = hmmlearn_fit(*case_b)
         init = model_json(k, d, "LeftToRight", start, trans, means, covars)
         rep2 = run_mneme(tmp, XB, lengths, init, 20)
         rep1 = run_mneme(tmp, XB, lengths, init, 20, single_thread=True)
@@ -177,12 +205,37 @@ def main() -> None:
         rows.append((f"B fit, same, 1 thread, best of {REPEATS} fits", t_best, rep1["best_seconds_per_iteration"], diff1))
         rows.append((f"B fit, same, 1 thread, steady", t_med, rep1["steady_seconds_per_iteration"], diff1))
 
+        # Paired rounds: each round times hmmlearn, then mneme, back to back.
+        rounds = {"A fit, steady (target 50x)": [], "B fit, 2 threads, steady (target 50x)": [],
+                  "C Viterbi, best of 5 (target 20x)": []}
+        for _ in range(args.rounds):
+            _, _, _, h = hmmlearn_fit(*case_a)
+            m = run_mneme(tmp, X, [len(X)], init_a, 10)["steady_seconds_per_iteration"]
+            rounds["A fit, steady (target 50x)"].append((h, m))
+            np.save(tmp / "x.npy", X)
+            h = hmmlearn_decode_best(ref_a, X)
+            m = mneme_decode(tmp)["decode_best_seconds"]
+            rounds["C Viterbi, best of 5 (target 20x)"].append((h, m))
+            _, _, _, h = hmmlearn_fit(*case_b)
+            m = run_mneme(tmp, XB, lengths, init, 20)["steady_seconds_per_iteration"]
+            rounds["B fit, 2 threads, steady (target 50x)"].append((h, m))
+
     print(f"machine: {platform.machine()}, {platform.python_implementation()} {platform.python_version()}, hmmlearn {hmmlearn.__version__}, numpy {np.__version__}")
     print(f"data: real features, D = {d}; identical initial parameters; every iteration run")
     print(f"{'case':<70} {'hmmlearn':>10} {'mneme':>10} {'ratio':>8} {'rel. diff':>10}")
     for name, a, b, diff in rows:
         print(f"{name:<70} {a * 1e3:>8.2f}ms {b * 1e3:>8.3f}ms {a / b:>7.1f}x {diff:>10.1e}")
     print(f"Viterbi paths identical on {100 * same_path:.2f} % of frames")
+    if args.rounds > 0:
+        print(f"paired rounds ({args.rounds}): ratio of each round (hmmlearn / mneme, timed back to back)")
+        for name, pairs in rounds.items():
+            ratios = [h / m for h, m in pairs]
+            target = float(name.split("target ")[1].rstrip("x)"))
+            met = sum(r >= target for r in ratios)
+            print(f"  {name:<38} median {np.median(ratios):6.1f}x   rounds: "
+                  + " ".join(f"{r:.1f}" for r in ratios) + f"   (target met in {met} of {len(ratios)}; hmmlearn "
+                  + f"{min(h for h, _ in pairs) * 1e3:.1f}-{max(h for h, _ in pairs) * 1e3:.1f} ms, mneme "
+                  + f"{min(m for _, m in pairs) * 1e3:.3f}-{max(m for _, m in pairs) * 1e3:.3f} ms)")
 
 
 if __name__ == "__main__":
