@@ -57,7 +57,10 @@
 //! With `seen_runs = r`, each such segment is also joined to the up to `r` segments before it that
 //! were decoded in window states (runs no longer than `seen_max_length`), so that a motion the
 //! first pass cut into phases can be entered whole the next time; off by default, because a pass
-//! then needs about three times as many states. Seen states are kept across [`Segmenter::flush`]
+//! then needs about three times as many states. With `seen_short_heads` (on by default), a segment
+//! too short to be kept (decoded in window states too) goes into the seen state of the segment
+//! right after it: often the first phase of a motion, or its entry, which the seen state then
+//! holds when the motion comes back. Seen states are kept across [`Segmenter::flush`]
 //! and known-state changes, and cost one known state's `O(W·m·D)` per frame each.
 //!
 //! Calibration. Unless given, the standardisation, `σ` (mean distance of an embedded point to its `d`
@@ -150,6 +153,11 @@ pub struct KlConfig {
     /// `seen_runs + 1` consecutive segments decoded in window states, each as long as a seen segment
     /// may be). A motion that was cut into phases the first time can then be entered whole.
     pub seen_runs: usize,
+    /// Whether a segment shorter than `seen_min_length`, decoded in window states, goes into the
+    /// seen state of the segment right after it (when that one is kept and the two together are
+    /// at most `seen_max_length`). A motion whose first phase was cut off then comes back whole
+    /// instead of as its first phase, a new window state, then the seen rest.
+    pub seen_short_heads: bool,
 }
 
 impl Default for KlConfig {
@@ -180,6 +188,7 @@ impl Default for KlConfig {
             seen_min_length: 1.5,
             seen_max_length: 8.0,
             seen_runs: 0,
+            seen_short_heads: true,
         }
     }
 }
@@ -278,6 +287,8 @@ struct KnownRuntime {
     id: u64,
     /// A segment of the stream kept by the segmenter itself, not a caller's state.
     seen: bool,
+    /// For a seen state, the frames `[start, end)` of the stream it was made from.
+    span: (usize, usize),
     weights: Vec<f64>,
     /// `weights` repeated for each delayed copy (length `m·D`).
     embedded_weights: Vec<f64>,
@@ -383,6 +394,10 @@ struct Core {
     /// window states (oldest first, at most `seen_runs`).
     seen_runs: usize,
     run_starts: Vec<usize>,
+    /// Whether short segments go into the next seen state, and the last segment closed in window
+    /// states if it was too short to be kept (its start and end).
+    short_heads: bool,
+    short_head: Option<(usize, usize)>,
     /// Channel-activity rule of known states (threshold, inactive weight).
     activity: (f64, f64),
 }
@@ -433,6 +448,8 @@ impl Core {
             segment_start: 0,
             seen_runs: 0,
             run_starts: Vec::new(),
+            short_heads: false,
+            short_head: None,
             activity: (0.1, 0.2),
         }
     }
@@ -443,6 +460,7 @@ impl Core {
         self.committed_any = false;
         self.segment_start = 0;
         self.run_starts.clear();
+        self.short_head = None;
         self.candidates.clear();
         self.verifying.clear();
         for k in &mut self.known {
@@ -989,7 +1007,22 @@ impl Core {
         let start = std::mem::replace(&mut self.segment_start, frame);
         // A segment decoded in a known or seen state is known already.
         if matches!(c.previous, SegmentState::Window(_)) {
-            self.remember(start, frame);
+            // A short segment just before this one goes into its state (or this one alone, if the
+            // two together cannot be kept).
+            let head = self.short_head.take().filter(|&(_, end)| end == start).map(|(s, _)| s);
+            let len = frame.saturating_sub(start);
+            let joined = match head {
+                Some(s) if self.short_heads && len >= self.seen_min && frame.saturating_sub(s) <= self.seen_max => {
+                    self.remember(s, frame)
+                }
+                _ => false,
+            };
+            if !joined {
+                self.remember(start, frame);
+            }
+            if len < self.seen_min {
+                self.short_head = Some((start, frame));
+            }
             // Runs ending here, shortest first.
             for k in (0..self.run_starts.len()).rev() {
                 self.remember(self.run_starts[k], frame);
@@ -1002,12 +1035,13 @@ impl Core {
             }
         } else {
             self.run_starts.clear();
+            self.short_head = None;
         }
     }
 
     /// Keeps the segment `[start, end)` as a seen state if its length qualifies and its frames are
-    /// still in the ring; the oldest seen state goes when there are more than `seen_cap`.
-    fn remember(&mut self, start: usize, end: usize) {
+    /// still in the ring (true then); the oldest seen state goes when there are more than `seen_cap`.
+    fn remember(&mut self, start: usize, end: usize) -> bool {
         let len = end.saturating_sub(start);
         let lag0 = self.geo.embedding_span();
         if self.seen_cap == 0
@@ -1015,11 +1049,12 @@ impl Core {
             || len > self.seen_max
             || self.t > start + self.raw_cap
         {
-            return;
+            return false;
         }
         let rows: Vec<&[f64]> = (start..end).map(|i| self.frame(i)).collect();
         let weights = activity_weights(&rows, self.activity.0, self.activity.1);
-        let rt = KnownRuntime::build(self.seen_serial, true, &rows, weights, self.geo, self.inv4s2, None);
+        let mut rt = KnownRuntime::build(self.seen_serial, true, &rows, weights, self.geo, self.inv4s2, None);
+        rt.span = (start, end);
         self.seen_serial += 1;
         if self.known.iter().filter(|k| k.seen).count() >= self.seen_cap
             && let Some(oldest) = self.known.iter().position(|k| k.seen)
@@ -1029,6 +1064,7 @@ impl Core {
         self.known.push(rt);
         let kidx = self.known.len() - 1;
         self.catch_up(kidx);
+        true
     }
 
     /// Brings a new known runtime's window sums up to date from the frames in the ring.
@@ -1180,6 +1216,7 @@ impl KnownRuntime {
         Self {
             id,
             seen,
+            span: (0, 0),
             embedded_weights,
             weights,
             points,
@@ -1402,6 +1439,15 @@ impl KlSegmenter {
         self.core.as_ref().map_or(0, |c| c.known.iter().filter(|k| k.seen).count())
     }
 
+    /// The seen states held now, oldest first: their ids (as in [`SegmentState::Seen`]) and the
+    /// frames `[start, end)` each was made from, in the stream that made it (frame 0 is that
+    /// stream's first). For inspecting what the segmenter remembers.
+    pub fn seen_spans(&self) -> Vec<(u64, usize, usize)> {
+        self.core
+            .as_ref()
+            .map_or_else(Vec::new, |c| c.known.iter().filter(|k| k.seen).map(|k| (k.id, k.span.0, k.span.1)).collect())
+    }
+
     /// Switches of the path that the verification dropped since the segmenter was made (the
     /// difference between the decoder's committed switches and the reported boundaries).
     pub fn rejected_switches(&self) -> usize {
@@ -1512,6 +1558,7 @@ impl KlSegmenter {
         core.retrospective = self.config.retrospective;
         core.seen_cap = self.config.seen_states;
         core.seen_runs = self.config.seen_runs;
+        core.short_heads = self.config.seen_short_heads;
         core.run_starts = Vec::with_capacity(self.config.seen_runs);
         core.seen_min = (self.config.seen_min_length * self.config.rate).round() as usize;
         core.seen_max = (self.config.seen_max_length * self.config.rate).round() as usize;

@@ -678,3 +678,48 @@ fn runs_of_segments_closed_in_window_states_are_kept_as_seen_states_too() {
     }
     assert!(counts[0] < counts[1] && counts[1] < counts[2], "{counts:?}");
 }
+
+#[test]
+fn a_segment_too_short_to_keep_goes_into_the_seen_state_after_it() {
+    let rate = 30.0;
+    // Eight modes for 1-3 s each: some segments are shorter than a seen segment may be.
+    let order: Vec<usize> = (0..40).map(|i| (i * 5) % 8).collect();
+    let mut joined = 0;
+    for seed in 0..3 {
+        let (frames, _) = switching_stream(rate, 3, 8, &order, (1.0, 3.0), seed);
+        for heads in [false, true] {
+            let config = KlConfig { seen_states: 1000, seen_short_heads: heads, ..KlConfig::at_rate(rate) };
+            let mut seg = KlSegmenter::new(3, config.clone()).unwrap();
+            let found = segment_all(&mut seg, &frames).unwrap();
+            // The spans the boundaries imply: each segment closed out of a window state that lasts
+            // 1.5-8 s, with the segment before it if that one was shorter (and closed out of a
+            // window state too) and the two last at most 8 s.
+            let (min, max) = ((config.seen_min_length * rate) as usize, (config.seen_max_length * rate) as usize);
+            let mut expected = Vec::new();
+            let (mut start, mut short) = (0, None::<(usize, usize)>);
+            for b in &found {
+                if matches!(b.previous, SegmentState::Window(_)) {
+                    let len = b.frame - start;
+                    let head = short.take().filter(|&(_, end)| end == start).map(|(s, _)| s);
+                    match head {
+                        Some(s) if heads && len >= min && b.frame - s <= max => {
+                            expected.push((s, b.frame));
+                            joined += 1;
+                        }
+                        _ if (min..=max).contains(&len) => expected.push((start, b.frame)),
+                        _ => {}
+                    }
+                    if len < min {
+                        short = Some((start, b.frame));
+                    }
+                } else {
+                    short = None;
+                }
+                start = b.frame;
+            }
+            let spans: Vec<(usize, usize)> = seg.seen_spans().iter().map(|&(_, s, e)| (s, e)).collect();
+            assert_eq!(spans, expected, "seed {seed}, short heads {heads}: {found:?}");
+        }
+    }
+    assert!(joined >= 3, "only {joined} short segments joined to the next");
+}
