@@ -501,17 +501,9 @@ impl Core {
         let rows_d2 = lag0 + 1;
         let drow = (t % rows_d2) * band;
         let max_lag = t.min(band - 1);
-        let (quads, cap) = ((max_lag + 1) / 4, self.raw_cap);
-        let (raw, d2) = (&self.raw, &mut self.d2[drow..drow + band]);
+        let (raw, cap) = (&self.raw, self.raw_cap);
         let frame = |i: usize| &raw[(i % cap) * dim..(i % cap) * dim + dim];
-        for q in 0..quads {
-            let l = 4 * q;
-            let others = std::array::from_fn(|k| frame(t - l - k));
-            d2[l..l + 4].copy_from_slice(&dists4::<false>(frame(t), others, &[]));
-        }
-        for (lag, d) in d2.iter_mut().enumerate().take(max_lag + 1).skip(4 * quads) {
-            *d = sq_dist(frame(t), frame(t - lag));
-        }
+        dists_to::<false>(frame(t), |lag| frame(t - lag), &[], &mut self.d2[drow..drow + max_lag + 1]);
         // Known states: keep their window sums current.
         for kidx in 0..self.known.len() {
             self.update_known(kidx, t);
@@ -712,15 +704,7 @@ impl Core {
         let kn = &mut self.known[kidx];
         // Weighted raw distances |y_t - y_{t-v}|²_w for v < W (within frames seen).
         let row = (t % rows_d2) * w;
-        let (lags, d2w) = (w.min(t + 1), &mut kn.d2w[row..row + w]);
-        for q in 0..lags / 4 {
-            let v = 4 * q;
-            let others = std::array::from_fn(|k| frame(t - v - k));
-            d2w[v..v + 4].copy_from_slice(&dists4::<true>(frame(t), others, &kn.weights));
-        }
-        for (v, d) in d2w.iter_mut().enumerate().take(lags).skip(lags / 4 * 4) {
-            *d = weighted_sq_dist(frame(t), frame(t - v), &kn.weights);
-        }
+        dists_to::<true>(frame(t), |v| frame(t - v), &kn.weights, &mut kn.d2w[row..row + w.min(t + 1)]);
         if t < lag0 {
             return;
         }
@@ -746,18 +730,10 @@ impl Core {
         for j in 0..geo.embedding {
             xt[j * dim..(j + 1) * dim].copy_from_slice(frame(t - j * geo.delay));
         }
-        let terms = &mut kn.cross_terms;
-        let mut quads = kn.points.chunks_exact(4 * d);
-        let mut e = terms.chunks_exact_mut(4);
-        for (z, e) in (&mut quads).zip(&mut e) {
-            let others = std::array::from_fn(|k| &z[k * d..(k + 1) * d]);
-            let dist = dists4::<true>(xt, others, &kn.embedded_weights);
-            for (e, dist) in e.iter_mut().zip(dist) {
-                *e = -dist * inv4s2;
-            }
-        }
-        for (e, z) in e.into_remainder().iter_mut().zip(quads.remainder().chunks_exact(d)) {
-            *e = -weighted_sq_dist(z, xt, &kn.embedded_weights) * inv4s2;
+        let (terms, points) = (&mut kn.cross_terms, &kn.points);
+        dists_to::<true>(xt, |i| &points[i * d..(i + 1) * d], &kn.embedded_weights, terms);
+        for e in terms.iter_mut() {
+            *e = -*e * inv4s2;
         }
         exp_in_place(terms);
         kn.cross[t % w] = terms.iter().sum();
@@ -908,16 +884,7 @@ impl Core {
         let mut row = Vec::with_capacity(hi - lo);
         for i in base..hi {
             let r = (i % ring) * width;
-            let row_i = &mut raw[r..r + (i - base)];
-            let mut quads = row_i.chunks_exact_mut(4);
-            for (q, out) in (&mut quads).enumerate() {
-                let b = base + 4 * q;
-                out.copy_from_slice(&dists4::<false>(self.frame(i), std::array::from_fn(|k| self.frame(b + k)), &[]));
-            }
-            let done = i - base - quads.into_remainder().len();
-            for b in base + done..i {
-                raw[r + b - base] = sq_dist(self.frame(i), self.frame(b));
-            }
+            dists_to::<false>(self.frame(i), |b| self.frame(base + b), &[], &mut raw[r..r + (i - base)]);
             if i < lo {
                 continue;
             }
@@ -1857,6 +1824,20 @@ fn dists4<const WEIGHTED: bool>(shared: &[f64], others: [&[f64]; 4], w: &[f64]) 
         return unsafe { dists4_avx2::<WEIGHTED>(shared, others, w) };
     }
     others.map(|o| if WEIGHTED { weighted_sq_dist(shared, o, w) } else { sq_dist(shared, o) })
+}
+
+/// [`sq_dist`] (`WEIGHTED = false`, `w` unused) or [`weighted_sq_dist`] of `shared` against
+/// `other(i)` for every `i < out.len()`, into `out`: four at a time ([`dists4`]), the rest one by
+/// one, every value summed exactly as alone.
+#[inline(always)]
+fn dists_to<'a, const WEIGHTED: bool>(shared: &[f64], other: impl Fn(usize) -> &'a [f64], w: &[f64], out: &mut [f64]) {
+    let done = out.len() / 4 * 4;
+    for (q, four) in out[..done].chunks_exact_mut(4).enumerate() {
+        four.copy_from_slice(&dists4::<WEIGHTED>(shared, std::array::from_fn(|k| other(4 * q + k)), w));
+    }
+    for (i, d) in out.iter_mut().enumerate().skip(done) {
+        *d = if WEIGHTED { weighted_sq_dist(shared, other(i), w) } else { sq_dist(shared, other(i)) };
+    }
 }
 
 /// [`dists4`] in AVX2: four accumulators, lane `k` of each the portable code's `acc[k]`.
