@@ -12,7 +12,10 @@ For every stream condition (seed x warp x noise) this script
      every stream), and KernelCPD given the true number of boundaries (oracle upper bound),
   4. scores every method's boundaries with `mneme score` (the same Rust metric code for all),
 and prints a markdown table of micro-averaged precision / recall / F1 at +-0.2, 0.5 and 1.0 s, mean
-detection delay and seconds per stream. Run it with the peers venv:
+detection delay and seconds per stream, then a second table at +-0.5 s by pass: the first pass,
+where no motion has been seen before, and the second, where every motion has been seen once (the
+same one-to-one matching as `mneme score`; a boundary belongs to the pass of the instance it
+starts, an unmatched detection to the pass of the instance it falls in). Run it with the peers venv:
 
     make peers && .venv-peers/bin/python benches/segment_eval.py [--quick]
 """
@@ -50,6 +53,42 @@ def score(exe, labels, boundaries_json, work):
     out = work / "score.json"
     run([exe, "score", "--labels", str(labels), "--boundaries", str(boundaries_json), "--json", str(out)])
     return json.loads(out.read_text())["scores"]
+
+
+def match_sweep(truth, detected, tol):
+    """Matched (truth index, detection index) pairs: the sweep of `count_boundaries` in
+    crates/eval/src/metrics.rs (both lists sorted; the earliest compatible pair matches)."""
+    pairs, i, j = [], 0, 0
+    while i < len(truth) and j < len(detected):
+        if abs(truth[i] - detected[j]) <= tol:
+            pairs.append((i, j))
+            i += 1
+            j += 1
+        elif detected[j] < truth[i]:
+            j += 1
+        else:
+            i += 1
+    return pairs
+
+
+def counts_by_pass(truth, detected, clips, tol):
+    """[truth, detected, matched] per pass at `tol` frames. Instance k (0-based) is in pass
+    k // clips; true boundary j starts instance j + 1."""
+    truth, detected = sorted(truth), sorted(detected)
+    pairs = match_sweep(truth, detected, tol)
+    passes = (len(truth) + 1 + clips - 1) // clips
+    out = [[0, 0, 0] for _ in range(passes)]
+    for j in range(len(truth)):
+        out[(j + 1) // clips][0] += 1
+    matched = {d: t for t, d in pairs}
+    for d, frame in enumerate(detected):
+        if d in matched:
+            k = matched[d] + 1
+            out[k // clips][2] += 1
+        else:
+            k = sum(1 for b in truth if b <= frame)
+        out[min(k // clips, passes - 1)][1] += 1
+    return out
 
 
 def ruptures_methods(signal, n_true):
@@ -122,6 +161,12 @@ def main():
                 agg["secs"] += secs
                 agg["streams"] += 1
                 agg["seconds_of_motion"] += frames / rate
+                frames_found = [b["frame"] for b in json.loads(path.read_text())["boundaries"]]
+                by_pass = counts_by_pass(truth["boundaries"], frames_found, len(truth["label_names"]), 0.5 * rate)
+                for k, c in enumerate(by_pass):
+                    acc = agg.setdefault("by_pass", {}).setdefault(k, [0, 0, 0])
+                    for n in range(3):
+                        acc[n] += c[n]
                 for entry in s:
                     c = entry["counts"]
                     t = agg["tol"].setdefault(entry["tolerance"], {"truth": 0, "detected": 0, "matched": 0, "delay": 0.0})
@@ -147,6 +192,18 @@ def main():
         delay = f"{t['delay'] / t['matched']:.2f}" if t["matched"] and "ruptures" not in name else "off-line"
         print(f"| {name} | " + " | ".join(cells) + f" | {delay} | {agg['secs'] / agg['streams']:.2f} |")
         rows.append({"method": name, **agg})
+    passes = sorted(next(iter(totals.values()))["by_pass"])
+    print("\n| method | " + " | ".join(f"pass {k + 1}: P / R / F1 ±0.5 s" for k in passes) + " |")
+    print("|" + "---|" * (len(passes) + 1))
+    for name, agg in totals.items():
+        cells = []
+        for k in passes:
+            truth_n, det_n, match_n = agg["by_pass"][k]
+            p = match_n / det_n if det_n else 0.0
+            r = match_n / truth_n if truth_n else 1.0
+            f = 2 * p * r / (p + r) if p + r > 0 else 0.0
+            cells.append(f"{p:.2f} / {r:.2f} / **{f:.2f}**")
+        print(f"| {name} | " + " | ".join(cells) + " |")
     streams = next(iter(totals.values()))["streams"]
     print(f"\n{streams} streams, {sum(a['seconds_of_motion'] for a in [next(iter(totals.values()))]):.0f} s of motion "
           f"in all; mneme timings include process start and file reading.")
