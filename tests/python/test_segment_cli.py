@@ -82,3 +82,37 @@ def test_generic_stream_at_another_rate(mneme_bin, tmp_path):
     assert doc["rate"] == pytest.approx(rate)
     found = [b["time"] for b in doc["boundaries"]]
     assert len(found) == 2 and abs(found[0] - 8) < 0.6 and abs(found[1] - 16) < 0.6, found
+
+
+def test_eval_harness_counts_by_pass_add_up_to_mneme_score(mneme_bin, stream, root, tmp_path):
+    """benches/segment_eval.py splits the counts by pass with its own copy of the matching; summed
+    over the passes they must be `mneme score`'s, for the segmenter's boundaries and for others."""
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location("segment_eval", root / "benches/segment_eval.py")
+    harness = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(harness)
+    labels = json.loads((stream / "s.json").read_text())
+    truth, rate, clips = labels["boundaries"], labels["rate"], len(labels["label_names"])
+    out = tmp_path / "b.json"
+    run(mneme_bin, "segment", "--input", stream / "s.csv", "--json", out)
+    rng = np.random.default_rng(7)
+    candidates = {
+        "segmenter": [b["frame"] for b in json.loads(out.read_text())["boundaries"]],
+        "truth": list(truth),
+        "jittered": sorted(int(b + rng.integers(-25, 26)) for b in truth),
+        "random": sorted(int(f) for f in rng.choice(labels["frames"], size=3 * len(truth), replace=False)),
+    }
+    for name, frames in candidates.items():
+        path = tmp_path / f"{name}.json"
+        path.write_text(json.dumps({"boundaries": [{"frame": f} for f in frames]}))
+        run(mneme_bin, "score", "--labels", stream / "s.json", "--boundaries", path, "--json", tmp_path / "sc.json")
+        entry = next(e for e in json.loads((tmp_path / "sc.json").read_text())["scores"] if e["tolerance"] == 0.5)
+        by_pass = harness.counts_by_pass(truth, frames, clips, 0.5 * rate)
+        assert len(by_pass) == 2, name
+        summed = [sum(p[n] for p in by_pass) for n in range(3)]
+        c = entry["counts"]
+        assert summed == [c["truth"], c["detected"], c["matched"]], name
+    # The truth itself: every boundary matched in its own pass (clips - 1 inside the first pass).
+    assert harness.counts_by_pass(truth, list(truth), clips, 0.5 * rate) == [
+        [clips - 1, clips - 1, clips - 1], [len(truth) - clips + 1] * 3]
