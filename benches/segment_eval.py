@@ -14,8 +14,8 @@ For every stream condition (seed x warp x noise) this script
 and prints a markdown table of micro-averaged precision / recall / F1 at +-0.2, 0.5 and 1.0 s, mean
 detection delay and seconds per stream, then a second table at +-0.5 s by pass: the first pass,
 where no motion has been seen before, and the second, where every motion has been seen once (the
-same one-to-one matching as `mneme score`; a boundary belongs to the pass of the instance it
-starts, an unmatched detection to the pass of the instance it falls in). Run it with the peers venv:
+pairs `mneme score` matched; a boundary belongs to the pass of the instance it starts, an
+unmatched detection to the pass of the instance it falls in). Run it with the peers venv:
 
     make peers && .venv-peers/bin/python benches/segment_eval.py [--quick]
 """
@@ -55,38 +55,23 @@ def score(exe, labels, boundaries_json, work):
     return json.loads(out.read_text())["scores"]
 
 
-def match_sweep(truth, detected, tol):
-    """Matched (truth index, detection index) pairs: the sweep of `count_boundaries` in
-    crates/eval/src/metrics.rs (both lists sorted; the earliest compatible pair matches)."""
-    pairs, i, j = [], 0, 0
-    while i < len(truth) and j < len(detected):
-        if abs(truth[i] - detected[j]) <= tol:
-            pairs.append((i, j))
-            i += 1
-            j += 1
-        elif detected[j] < truth[i]:
-            j += 1
-        else:
-            i += 1
-    return pairs
-
-
-def counts_by_pass(truth, detected, clips, tol):
-    """[truth, detected, matched] per pass at `tol` frames. Instance k (0-based) is in pass
-    k // clips; true boundary j starts instance j + 1."""
-    truth, detected = sorted(truth), sorted(detected)
-    pairs = match_sweep(truth, detected, tol)
+def counts_by_pass(truth, detected, clips, matches):
+    """[truth, detected, matched] per pass, from `mneme score`'s matched [true frame, detected
+    frame] pairs. Instance k (0-based) is in pass k // clips; true boundary j starts instance
+    j + 1; an unmatched detection counts in the pass of the instance it falls in."""
+    truth = sorted(truth)
     passes = (len(truth) + 1 + clips - 1) // clips
     out = [[0, 0, 0] for _ in range(passes)]
     for j in range(len(truth)):
         out[(j + 1) // clips][0] += 1
-    matched = {d: t for t, d in pairs}
-    for d, frame in enumerate(detected):
-        if d in matched:
-            k = matched[d] + 1
-            out[k // clips][2] += 1
-        else:
-            k = sum(1 for b in truth if b <= frame)
+    unmatched = list(detected)
+    for t, d in matches:
+        k = truth.index(t) + 1
+        out[k // clips][1] += 1
+        out[k // clips][2] += 1
+        unmatched.remove(d)
+    for frame in unmatched:
+        k = sum(1 for b in truth if b <= frame)
         out[min(k // clips, passes - 1)][1] += 1
     return out
 
@@ -162,7 +147,8 @@ def main():
                 agg["streams"] += 1
                 agg["seconds_of_motion"] += frames / rate
                 frames_found = [b["frame"] for b in json.loads(path.read_text())["boundaries"]]
-                by_pass = counts_by_pass(truth["boundaries"], frames_found, len(truth["label_names"]), 0.5 * rate)
+                half = next(e for e in s if e["tolerance"] == 0.5)
+                by_pass = counts_by_pass(truth["boundaries"], frames_found, len(truth["label_names"]), half["matches"])
                 for k, c in enumerate(by_pass):
                     acc = agg.setdefault("by_pass", {}).setdefault(k, [0, 0, 0])
                     for n in range(3):

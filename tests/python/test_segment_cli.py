@@ -84,9 +84,10 @@ def test_generic_stream_at_another_rate(mneme_bin, tmp_path):
     assert len(found) == 2 and abs(found[0] - 8) < 0.6 and abs(found[1] - 16) < 0.6, found
 
 
-def test_eval_harness_counts_by_pass_add_up_to_mneme_score(mneme_bin, stream, root, tmp_path):
-    """benches/segment_eval.py splits the counts by pass with its own copy of the matching; summed
-    over the passes they must be `mneme score`'s, for the segmenter's boundaries and for others."""
+def test_score_json_lists_its_matches_and_the_harness_splits_them_by_pass(mneme_bin, stream, root, tmp_path):
+    """`mneme score --json` lists the pairs it matched (one-to-one, within the tolerance, as many as
+    its counts say); benches/segment_eval.py splits them by pass, and its counts per pass add up to
+    `mneme score`'s and put each boundary in its own pass."""
     import importlib.util
 
     spec = importlib.util.spec_from_file_location("segment_eval", root / "benches/segment_eval.py")
@@ -97,22 +98,34 @@ def test_eval_harness_counts_by_pass_add_up_to_mneme_score(mneme_bin, stream, ro
     out = tmp_path / "b.json"
     run(mneme_bin, "segment", "--input", stream / "s.csv", "--json", out)
     rng = np.random.default_rng(7)
+    second = truth[clips - 1:]
     candidates = {
         "segmenter": [b["frame"] for b in json.loads(out.read_text())["boundaries"]],
         "truth": list(truth),
+        "second pass only, and one cut inside the first instance": [0] + second,
         "jittered": sorted(int(b + rng.integers(-25, 26)) for b in truth),
         "random": sorted(int(f) for f in rng.choice(labels["frames"], size=3 * len(truth), replace=False)),
     }
+    split = {}
     for name, frames in candidates.items():
-        path = tmp_path / f"{name}.json"
+        path = tmp_path / "d.json"
         path.write_text(json.dumps({"boundaries": [{"frame": f} for f in frames]}))
         run(mneme_bin, "score", "--labels", stream / "s.json", "--boundaries", path, "--json", tmp_path / "sc.json")
-        entry = next(e for e in json.loads((tmp_path / "sc.json").read_text())["scores"] if e["tolerance"] == 0.5)
-        by_pass = harness.counts_by_pass(truth, frames, clips, 0.5 * rate)
-        assert len(by_pass) == 2, name
-        summed = [sum(p[n] for p in by_pass) for n in range(3)]
-        c = entry["counts"]
-        assert summed == [c["truth"], c["detected"], c["matched"]], name
-    # The truth itself: every boundary matched in its own pass (clips - 1 inside the first pass).
-    assert harness.counts_by_pass(truth, list(truth), clips, 0.5 * rate) == [
-        [clips - 1, clips - 1, clips - 1], [len(truth) - clips + 1] * 3]
+        for entry in json.loads((tmp_path / "sc.json").read_text())["scores"]:
+            pairs, c = entry["matches"], entry["counts"]
+            assert len(pairs) == c["matched"], name
+            assert len({t for t, _ in pairs}) == len(pairs) and all(t in truth for t, _ in pairs), name
+            for d in {d for _, d in pairs}:
+                assert sum(1 for _, x in pairs if x == d) <= frames.count(d), name
+            assert all(abs(t - d) <= entry["tolerance"] * rate for t, d in pairs), name
+            if entry["tolerance"] == 0.5:
+                by_pass = harness.counts_by_pass(truth, frames, clips, pairs)
+                assert len(by_pass) == 2, name
+                assert [sum(p[n] for p in by_pass) for n in range(3)] == [c["truth"], c["detected"], c["matched"]], name
+                split[name] = by_pass
+    n1, n2 = clips - 1, len(truth) - clips + 1
+    assert split["truth"] == [[n1, n1, n1], [n2, n2, n2]]
+    assert split["second pass only, and one cut inside the first instance"] == [[n1, 1, 0], [n2, n2, n2]]
+    # By hand: 3 clips a pass, boundaries at 10-50 (instances 0-2 in the first pass, 3-5 in the
+    # second); a cut at 25 (the last instance of the first pass) matches nothing, 41 matches 40.
+    assert harness.counts_by_pass([10, 20, 30, 40, 50], [25, 41], 3, [[40, 41]]) == [[2, 1, 0], [3, 1, 1]]

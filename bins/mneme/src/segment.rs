@@ -7,7 +7,8 @@ use std::path::{Path, PathBuf};
 use anyhow::{Context, Result, bail};
 use clap::{Args, ValueEnum};
 use mneme_eval::{
-    Detection, StreamConfig, StreamLabels, TOLERANCES, build_stream, count_boundaries, read_csv, read_npy,
+    Detection, StreamConfig, StreamLabels, TOLERANCES, build_stream, count_boundaries, match_boundaries, read_csv,
+    read_npy,
 };
 use mneme_kinematics::FeatureSpec;
 use mneme_segment::{
@@ -98,7 +99,8 @@ pub struct ScoreArgs {
     /// (one cluster id per row, -1 = none) to score label agreement too.
     #[arg(long)]
     pub boundaries: PathBuf,
-    /// Where to write the scores (JSON).
+    /// Where to write the scores (JSON): per tolerance, the scores, the counts and the matched
+    /// `[true frame, detected frame]` pairs.
     #[arg(long)]
     pub json: Option<PathBuf>,
 }
@@ -217,6 +219,10 @@ fn scores(
     let mut lines = Vec::new();
     for tol in TOLERANCES {
         let s = count_boundaries(&labels.boundaries, detections, rate, tol, frames).scores(tol);
+        let matches: Vec<[usize; 2]> = match_boundaries(&labels.boundaries, detections, rate, tol)
+            .into_iter()
+            .map(|(i, j)| [labels.boundaries[i], detections[j].frame])
+            .collect();
         lines.push(format!(
             "±{tol:.1} s: precision {:.3}  recall {:.3}  F1 {:.3}  ({} of {} true, {} detected; over {} under {}){}",
             s.precision,
@@ -243,6 +249,7 @@ fn scores(
                 "over_segmented": s.counts.over_segmented,
                 "under_segmented": s.counts.under_segmented,
             },
+            "matches": matches,
         }));
     }
     (json!(out), lines)

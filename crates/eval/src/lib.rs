@@ -15,5 +15,5 @@ pub use clustering::{ClusterScores, cluster_scores, hungarian};
 pub use dtw::{DtwAlignment, dtw};
 pub use error::{EvalError, Result};
 pub use io::{FeatureTable, StreamLabels, read_csv, read_npy, write_csv, write_npy};
-pub use metrics::{BoundaryCounts, BoundaryScores, Detection, TOLERANCES, count_boundaries};
+pub use metrics::{BoundaryCounts, BoundaryScores, Detection, TOLERANCES, count_boundaries, match_boundaries};
 pub use stream::{LabeledClip, SegmentTruth, Stream, StreamConfig, build_stream, shuffled_order};

@@ -88,32 +88,23 @@ impl BoundaryCounts {
     }
 }
 
-/// Matches `detected` to `truth` (frame indices, any order) within `tolerance` seconds at `rate` Hz
-/// over a stream of `len` frames, and counts.
-pub fn count_boundaries(
-    truth: &[usize],
-    detected: &[Detection],
-    rate: f64,
-    tolerance: f64,
-    len: usize,
-) -> BoundaryCounts {
-    let mut t: Vec<usize> = truth.to_vec();
-    t.sort_unstable();
-    let mut d: Vec<Detection> = detected.to_vec();
-    d.sort_by_key(|x| (x.frame, x.decided_at));
+/// The one-to-one matching every score here uses: `(truth index, detection index)` pairs into the
+/// slices as given (any order), in time order, each within `tolerance` seconds at `rate` Hz. Both
+/// lists are scanned sorted (detections by frame, then decision frame; ties keep their order) and
+/// the earliest compatible pair matches, which gives a matching of maximum cardinality. Exposed so
+/// that a caller can split the matches, by pass of a stream for example, without matching again.
+pub fn match_boundaries(truth: &[usize], detected: &[Detection], rate: f64, tolerance: f64) -> Vec<(usize, usize)> {
+    let mut t: Vec<usize> = (0..truth.len()).collect();
+    t.sort_by_key(|&i| truth[i]);
+    let mut d: Vec<usize> = (0..detected.len()).collect();
+    d.sort_by_key(|&j| (detected[j].frame, detected[j].decided_at));
     let tol = tolerance * rate;
-    let mut truth_matched = vec![false; t.len()];
-    let mut det_matched = vec![false; d.len()];
+    let mut pairs = Vec::with_capacity(t.len().min(d.len()));
     let (mut i, mut j) = (0, 0);
-    let mut counts = BoundaryCounts { truth: t.len(), detected: d.len(), ..Default::default() };
     while i < t.len() && j < d.len() {
-        let (tf, df) = (t[i] as f64, d[j].frame as f64);
+        let (tf, df) = (truth[t[i]] as f64, detected[d[j]].frame as f64);
         if (tf - df).abs() <= tol {
-            truth_matched[i] = true;
-            det_matched[j] = true;
-            counts.matched += 1;
-            counts.delay_sum += (d[j].decided_at as f64 - tf) / rate;
-            counts.offset_sum += (df - tf).abs() / rate;
+            pairs.push((t[i], d[j]));
             i += 1;
             j += 1;
         } else if df < tf {
@@ -122,23 +113,50 @@ pub fn count_boundaries(
             i += 1;
         }
     }
+    pairs
+}
+
+/// Matches `detected` to `truth` (frame indices, any order) within `tolerance` seconds at `rate` Hz
+/// over a stream of `len` frames ([`match_boundaries`]), and counts.
+pub fn count_boundaries(
+    truth: &[usize],
+    detected: &[Detection],
+    rate: f64,
+    tolerance: f64,
+    len: usize,
+) -> BoundaryCounts {
+    let mut truth_matched = vec![false; truth.len()];
+    let mut det_matched = vec![false; detected.len()];
+    let mut counts = BoundaryCounts { truth: truth.len(), detected: detected.len(), ..Default::default() };
+    for (i, j) in match_boundaries(truth, detected, rate, tolerance) {
+        let (tf, d) = (truth[i] as f64, detected[j]);
+        truth_matched[i] = true;
+        det_matched[j] = true;
+        counts.matched += 1;
+        counts.delay_sum += (d.decided_at as f64 - tf) / rate;
+        counts.offset_sum += (d.frame as f64 - tf).abs() / rate;
+    }
     // Over-segmentation: true segments [t_k, t_{k+1}) holding an unmatched detection.
+    let mut t: Vec<usize> = truth.to_vec();
+    t.sort_unstable();
     let mut edges = Vec::with_capacity(t.len() + 2);
     edges.push(0);
     edges.extend(t.iter().copied());
     edges.push(len.max(t.last().map_or(0, |x| x + 1)));
     for seg in edges.windows(2) {
-        if d.iter().zip(&det_matched).any(|(x, &m)| !m && x.frame >= seg[0] && x.frame < seg[1]) {
+        if detected.iter().zip(&det_matched).any(|(x, &m)| !m && x.frame >= seg[0] && x.frame < seg[1]) {
             counts.over_segmented += 1;
         }
     }
     // Under-segmentation: detected segments holding an unmatched true boundary.
+    let mut d: Vec<usize> = detected.iter().map(|x| x.frame).collect();
+    d.sort_unstable();
     let mut dedges = Vec::with_capacity(d.len() + 2);
     dedges.push(0);
-    dedges.extend(d.iter().map(|x| x.frame));
-    dedges.push(len.max(d.last().map_or(0, |x| x.frame + 1)));
+    dedges.extend(d.iter().copied());
+    dedges.push(len.max(d.last().map_or(0, |x| x + 1)));
     for seg in dedges.windows(2) {
-        if t.iter().zip(&truth_matched).any(|(&x, &m)| !m && x >= seg[0] && x < seg[1]) {
+        if truth.iter().zip(&truth_matched).any(|(&x, &m)| !m && x >= seg[0] && x < seg[1]) {
             counts.under_segmented += 1;
         }
     }
@@ -176,6 +194,19 @@ mod tests {
         assert_eq!((s.precision, s.recall, s.f1), (0.0, 0.0, 0.0));
         let s = count_boundaries(&[], &det(&[3]), 60.0, 0.5, 100).scores(0.5);
         assert_eq!((s.precision, s.recall), (0.0, 1.0));
+    }
+
+    #[test]
+    fn matches_index_the_slices_as_given() {
+        // Out of order on both sides: the pairs name the caller's indices, in time order.
+        let truth = [300, 100, 200];
+        let found = det(&[305, 260, 101, 95]);
+        let pairs = match_boundaries(&truth, &found, 10.0, 1.0);
+        assert_eq!(pairs, vec![(1, 3), (0, 0)], "95 with 100, 305 with 300");
+        let c = count_boundaries(&truth, &found, 10.0, 1.0, 400);
+        let sorted = count_boundaries(&[100, 200, 300], &det(&[95, 101, 260, 305]), 10.0, 1.0, 400);
+        assert_eq!(c, sorted);
+        assert_eq!(c.matched, pairs.len());
     }
 
     #[test]
